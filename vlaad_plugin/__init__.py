@@ -1,0 +1,1 @@
+"""vlaad-plugin: collision-risk tokens for driving agents."""
