@@ -143,6 +143,8 @@ def test_single_frame_returns_float_and_tensor_form(scorer):
     )
     assert token.logit.shape == (1,) and not token.ready[0]
     token.step(torch.zeros((SIZE, SIZE, 3), dtype=torch.uint8))  # torch input too
+    for _ in range(3):
+        assert isinstance(token.step(None), float)  # no frame due: the cached value, still a float
 
 
 def test_step_none_on_ticks_without_frames(scorer):

@@ -133,6 +133,7 @@ class RiskToken:
         and frame size; otherwise only the listed streams restart (their next tick takes a frame)."""
         if streams is None:
             self._num_streams: int | None = None
+            self._single = False  # started from an (H, W, 3) frame: step(None) returns a float too
             self._frame_shape: tuple[int, ...] | None = None
             self._buffer = None
             self._ticks = np.zeros(0, dtype=np.int64)  # ticks since reset, per stream
@@ -210,9 +211,10 @@ class RiskToken:
                 torch). May be None on ticks where no stream needs a frame (`needs_frame`).
 
         Returns:
-            The collision probability: a float for an `(H, W, 3)` input, else `(N,)` float32.
+            The collision probability: a float for an `(H, W, 3)` input (or None after one), else
+            `(N,)` float32.
         """
-        single = False
+        single = self._single
         if frames is None:
             if self._num_streams is None:
                 raise ValueError("the first step after reset() needs frames: got None")
@@ -226,9 +228,10 @@ class RiskToken:
             check_uint8_frames(frames, (3, 4), "frames", "(H, W, 3) or (N, H, W, 3)")
             if hasattr(frames, "detach"):
                 frames = frames.detach().cpu().numpy()
-            if frames.ndim == 3:
-                single, frames = True, frames[None]
-            self._check_streams(frames)
+            single = frames.ndim == 3
+            if single:
+                frames = frames[None]
+            self._check_streams(frames, single)
         arriving = np.flatnonzero(self.needs_frame)
         if arriving.size:
             self._push(frames, arriving)
@@ -241,12 +244,12 @@ class RiskToken:
         probs = _sigmoid(self._logits).astype(np.float32)
         return float(probs[0]) if single else probs
 
-    def _check_streams(self, frames: np.ndarray) -> None:
+    def _check_streams(self, frames: np.ndarray, single: bool) -> None:
         count, shape = len(frames), tuple(frames.shape[1:])
         if count < 1:
             raise ValueError("frames must hold at least one stream, got shape (0, ...)")
         if self._num_streams is None:
-            self._num_streams, self._frame_shape = count, shape
+            self._num_streams, self._frame_shape, self._single = count, shape, single
             self._ticks = np.zeros(count, dtype=np.int64)
             self._filled = np.zeros(count, dtype=np.int64)
             self._slot = np.zeros(count, dtype=np.int64)
