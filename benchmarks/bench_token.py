@@ -4,7 +4,7 @@
 
 "uncached" is the paper's loop: every tick preprocesses all K frames and runs the backbone.
 "cached" is RiskToken: each new frame is preprocessed once, the backbone runs only when a frame
-arrives. Both run on the same frames, interleaved in blocks so machine noise hits both alike.
+arrives. Both run on the same frames, alternating tick by tick, so machine noise hits both alike.
 Random weights (timing does not depend on them). Prints one table and the cached/uncached ratio.
 """
 
@@ -21,11 +21,15 @@ import torch
 from vlaad_plugin import RiskToken, ScorerConfig, VLAADScorer, __version__
 
 
-def measure(token: RiskToken, frames: np.ndarray) -> float:
-    start = time.perf_counter()
+def measure(tokens: dict[str, RiskToken], frames: np.ndarray) -> dict[str, float]:
+    """Step every token on every tick, alternating tick by tick, so noise hits all alike."""
+    seconds = dict.fromkeys(tokens, 0.0)
     for frame in frames:
-        token.step(frame)
-    return time.perf_counter() - start
+        for mode, token in tokens.items():
+            start = time.perf_counter()
+            token.step(frame)
+            seconds[mode] += time.perf_counter() - start
+    return seconds
 
 
 def bench(name: str, ticks: int, stride: int, repeats: int, streams: int) -> dict:
@@ -38,15 +42,15 @@ def bench(name: str, ticks: int, stride: int, repeats: int, streams: int) -> dic
         mode: RiskToken(scorer, frame_stride=stride, cache=mode == "cached")
         for mode in ("cached", "uncached")
     }
-    for token in tokens.values():  # warm-up: fill the buffers, let the allocator settle
-        measure(token, frames[: stride * 2])
-        token.reset()
+    measure(tokens, frames[: stride * 2])  # warm-up: fill the buffers, let the allocator settle
+    seconds = dict.fromkeys(tokens, 0.0)
+    for token in tokens.values():
         token.reset_stats()
-    seconds = {mode: 0.0 for mode in tokens}
     for _ in range(repeats):
-        for mode, token in tokens.items():
+        for token in tokens.values():
             token.reset()
-            seconds[mode] += measure(token, frames)
+        for mode, value in measure(tokens, frames).items():
+            seconds[mode] += value
     row = {"config": name, "streams": streams, "ticks": ticks * repeats, "stride": stride}
     for mode, token in tokens.items():
         stats = token.stats

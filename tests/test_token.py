@@ -1,6 +1,11 @@
-"""RiskToken: causality, cache == recompute, batch == loop, exact counts, bad input."""
+"""RiskToken: causality, cache == recompute, batch == loop, exact counts, bad input.
+
+Every test runs on both backends: the torch scorer and the ONNX Runtime export of the same tiny
+scorer (`RiskToken.from_onnx`), so the ONNX-backed token has the same properties.
+"""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,9 +19,50 @@ from vlaad_plugin.windows import causal_window, make_snippets, snippet_starts
 SIZE = 16  # frames are upscaled to the tiny backbone's 64 px: small inputs keep examples fast
 
 
+def tiny_onnx(tmp_path_factory, torch_scorer) -> Path:
+    """The tiny scorer's ONNX export for SIZE x SIZE frames, made once per test session.
+
+    tests/test_export.py uses the same cache path with the same scorer (tiny, seed 0).
+    """
+    path = tmp_path_factory.getbasetemp() / "vlaad-onnx-cache" / f"tiny_seed0_{SIZE}px.onnx"
+    if not path.is_file():
+        torch_scorer.export_onnx(path, frame_size=SIZE)
+    return path
+
+
+class OnnxUnderTest:
+    """The ONNX export seen through the scorer interface these tests use."""
+
+    backend_name = "onnx"
+
+    def __init__(self, path: Path) -> None:
+        from vlaad_plugin.export.runtime import OnnxScorer, OnnxTokenBackend
+
+        self.path = path
+        self.backend = OnnxTokenBackend(path, intra_op_num_threads=1)
+        self.reference = OnnxScorer(path, intra_op_num_threads=1)  # the whole uint8 graph
+
+    def token_backend(self):
+        return self.backend
+
+    def score_clips(self, clips) -> torch.Tensor:
+        return torch.from_numpy(self.reference.score_clips(clips))
+
+
 @pytest.fixture(scope="module")
-def scorer():
+def torch_scorer():
     return VLAADScorer(ScorerConfig.tiny(), seed=0).eval()
+
+
+@pytest.fixture(scope="module", params=["torch", "onnx"])
+def scorer(request, torch_scorer, tmp_path_factory):
+    if request.param == "torch":
+        return torch_scorer
+    return OnnxUnderTest(tiny_onnx(tmp_path_factory, torch_scorer))
+
+
+def is_onnx(scorer) -> bool:
+    return isinstance(scorer, OnnxUnderTest)
 
 
 @st.composite
@@ -124,10 +170,13 @@ def test_uncached_counts_every_tick(scorer):
 
 
 def test_save_load_gives_identical_tokens(tmp_path, scorer):
-    scorer.save_pretrained(tmp_path)
     frames = np.random.default_rng(5).integers(0, 256, (12, 2, SIZE, SIZE, 3), dtype=np.uint8)
     a = run(RiskToken(scorer, frame_stride=2), frames, set())
-    b = run(RiskToken.from_pretrained(tmp_path, frame_stride=2), frames, set())
+    if is_onnx(scorer):  # the ONNX file is the saved form: loading it again gives the same token
+        b = run(RiskToken.from_onnx(scorer.path, frame_stride=2), frames, set())
+    else:
+        scorer.save_pretrained(tmp_path)
+        b = run(RiskToken.from_pretrained(tmp_path, frame_stride=2), frames, set())
     assert np.array_equal(a, b)
 
 
@@ -233,7 +282,14 @@ def test_stream_count_and_size_changes_need_reset(scorer):
     with pytest.raises(ValueError, match=r"streams must be indices in \[0, 1\], got \[2\]"):
         token.reset(streams=[2])
     token.reset()
-    assert token.step(np.zeros((3, 20, SIZE, 3), np.uint8)).shape == (3,)
+    if is_onnx(scorer):  # an ONNX graph is exported for one frame size: a clear error instead
+        with pytest.raises(
+            ValueError, match=r"frames must be 16x16 \(H x W, the frame size .* got 20x16"
+        ):
+            token.step(np.zeros((3, 20, SIZE, 3), np.uint8))
+        assert token.step(np.zeros((3, SIZE, SIZE, 3), np.uint8)).shape == (3,)
+    else:
+        assert token.step(np.zeros((3, 20, SIZE, 3), np.uint8)).shape == (3,)
 
 
 def test_windows_helpers():

@@ -14,6 +14,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("vlaad_plugin.collect.cli", "collect the highway-Collide clip dataset"),
     "train": ("vlaad_plugin.training.cli", "train a VLAAD / VLAAD-MIL scorer on a manifest"),
     "evaluate": ("vlaad_plugin.training.cli", "evaluate a trained scorer on a manifest"),
+    "train-ddp": (
+        "vlaad_plugin.distributed.ddp",
+        "train scorer heads data-parallel (torchrun; one process without it)",
+    ),
     "export": ("vlaad_plugin.export.cli", "export a scorer to ONNX"),
     "demo": ("vlaad_plugin.demo", "the main job: the closed-loop comparison end to end"),
 }

@@ -220,6 +220,16 @@ class VLAADScorer(nn.Module):
 
         return TorchTokenBackend(self)
 
+    def export_onnx(self, path: str | Path, **kwargs: Any) -> Path:
+        """Export to one ONNX graph, uint8 `(B, K, H, W, 3)` → logit, probability.
+
+        Keyword arguments (`frame_size`, `int8`, `opset`, `check`) are those of
+        `vlaad_plugin.export.onnx.export_onnx`; run it with `RiskToken.from_onnx(path)`.
+        """
+        from .export.onnx import export_onnx
+
+        return export_onnx(self, path, **kwargs)
+
     # ------------------------------------------------------------------ persistence
     def save_pretrained(self, directory: str | Path) -> Path:
         """Write `config.json` + `model.safetensors` into `directory` (each file atomically)."""

@@ -249,6 +249,9 @@ class RiskToken:
         if count < 1:
             raise ValueError("frames must hold at least one stream, got shape (0, ...)")
         if self._num_streams is None:
+            check = getattr(self.backend, "check_frames", None)  # e.g. an ONNX graph's fixed size
+            if check is not None:
+                check(frames)  # before anything is stored, so a bad first step leaves no state
             self._num_streams, self._frame_shape, self._single = count, shape, single
             self._ticks = np.zeros(count, dtype=np.int64)
             self._filled = np.zeros(count, dtype=np.int64)

@@ -1,0 +1,254 @@
+"""Inject the VLAAD risk token into a TF++-style transformer-decoder policy, exactly.
+
+Appending a zero token to a decoder's memory is *not* a no-op: its key and value are the projection
+biases and it takes a share of every softmax. The exact scheme used here *splits the global-state
+token*:
+
+* ``risk_token = state_token + Δ(risk)``, with ``Δ`` a small MLP whose **last** layer is
+  zero-initialised (so ``Δ = 0`` at init while gradients still reach it);
+* the memory grows by one token (the risk token, appended last);
+* a fixed additive ``memory_mask`` of ``-ln 2`` on the two columns (state, risk): while the two
+  tokens are identical they together carry exactly the attention weight the one state token had,
+  so every layer's output is unchanged (up to fp32 rounding, ~1e-7).
+
+The decoder pattern a module must follow (``TFPPStylePolicy`` does):
+
+1. its ``forward`` builds a memory tensor ``(B, S, D)`` (or ``(S, B, D)`` when the decoder is not
+   ``batch_first``) that contains the global-state token at index ``state_index`` (default: the
+   module's ``state_token_index`` attribute, else ``-1``, the last token);
+2. it passes that memory to ``self.<decoder_attr>(tgt, memory, ...)`` (``decoder_attr`` may be a
+   dotted path), a module whose ``forward`` has a ``memory_mask`` argument that is *added* to the
+   cross-attention logits as a float mask of shape ``(T, S)`` or ``(B * heads, T, S)``, and
+   optionally ``memory_key_padding_mask`` ``(B, S)`` — exactly ``nn.TransformerDecoder``'s
+   contract;
+3. the memory's last dimension is ``d_model`` (read from ``config.d_model``, the decoder's first
+   layer, or the ``d_model`` argument).
+
+How the risk is passed: the patched module's ``forward`` takes one extra keyword, ``risk`` — a
+float or a ``(B,)`` / ``(B, 1)`` tensor / array of probabilities in ``[0, 1]`` — and is otherwise
+called as before. New parameters live under ``risk_encoder`` (``risk_*``). The patched module's
+class is a generated subclass, so ``isinstance`` checks against the original class still hold;
+``risk_injection_settings`` records the settings for ``save_pretrained``.
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+import math
+from typing import Any
+
+import torch
+from torch import nn
+
+__all__ = ["inject_risk", "is_risk_injected", "RISK_PREFIX", "LOG_HALF"]
+
+RISK_PREFIX = "risk_"
+LOG_HALF = -math.log(2.0)
+
+_POLICY_CLASSES: dict[type, type] = {}
+_DECODER_CLASSES: dict[type, type] = {}
+
+
+def is_risk_injected(module: nn.Module) -> bool:
+    """True when ``module`` was returned by :func:`inject_risk`."""
+    return isinstance(module, _RiskPolicyMixin)
+
+
+def inject_risk(
+    policy: nn.Module,
+    *,
+    decoder_attr: str = "decoder",
+    state_index: int | None = None,
+    hidden: int = 32,
+    d_model: int | None = None,
+    batch_first: bool | None = None,
+    inplace: bool = False,
+) -> nn.Module:
+    """Return ``policy`` patched to consume the risk token (outputs identical at init).
+
+    Args:
+        policy: a module following the decoder pattern in this module's docstring.
+        decoder_attr: (dotted) attribute path of the decoder inside ``policy``.
+        state_index: index of the global-state token in the memory; default: the policy's
+            ``state_token_index`` attribute, else ``-1``.
+        hidden: hidden width of the risk MLP ``Δ``.
+        d_model: memory token width; inferred when omitted.
+        batch_first: memory layout; inferred from ``nn.TransformerDecoder`` layers when omitted.
+        inplace: patch ``policy`` itself instead of a deep copy.
+
+    Returns:
+        The patched module; call it as before plus ``risk=`` (see the module docstring).
+    """
+    if not isinstance(policy, nn.Module):
+        raise TypeError(f"policy must be a torch.nn.Module, got {type(policy).__name__}")
+    if is_risk_injected(policy):
+        raise ValueError("policy already has a risk token (inject_risk was applied twice?)")
+    if isinstance(hidden, bool) or not isinstance(hidden, int) or hidden < 1:
+        raise ValueError(f"hidden must be an int >= 1, got {hidden!r}")
+    try:
+        decoder = policy.get_submodule(decoder_attr)
+    except AttributeError as err:
+        raise ValueError(
+            f"policy has no decoder at {decoder_attr!r}; pass decoder_attr= the attribute path "
+            f"of its transformer decoder ({type(policy).__name__} children: "
+            f"{[n for n, _ in policy.named_children()]})"
+        ) from err
+    params = inspect.signature(type(decoder).forward).parameters
+    if "memory_mask" not in params:
+        raise TypeError(
+            f"{type(decoder).__name__}.forward has no memory_mask argument; the exact scheme needs "
+            "an additive float cross-attention mask like nn.TransformerDecoder's"
+        )
+    if state_index is None:
+        state_index = int(getattr(policy, "state_token_index", -1))
+    if d_model is None:
+        d_model = _infer_d_model(policy, decoder)
+    if batch_first is None:
+        batch_first = _infer_batch_first(decoder)
+
+    if not inplace:
+        policy = copy.deepcopy(policy)
+        decoder = policy.get_submodule(decoder_attr)
+    try:
+        device = next(policy.parameters()).device
+    except StopIteration:
+        device = torch.device("cpu")
+    risk_encoder = nn.Sequential(nn.Linear(1, hidden), nn.ReLU(), nn.Linear(hidden, d_model))
+    # Zero only the last connection: Δ = 0 at init, and dL/dW_last = grad * hidden != 0.
+    nn.init.zeros_(risk_encoder[2].weight)
+    nn.init.zeros_(risk_encoder[2].bias)
+    policy.risk_encoder = risk_encoder.to(device)
+
+    policy.__class__ = _patched_class(type(policy), _POLICY_CLASSES, _RiskPolicyMixin)
+    decoder.__class__ = _patched_class(type(decoder), _DECODER_CLASSES, _RiskDecoderMixin)
+    decoder._risk_delta = None
+    decoder._risk_state_index = state_index
+    decoder._risk_batch_first = batch_first
+    policy._risk_decoder_attr = decoder_attr
+    policy.risk_injection_settings = {
+        "decoder_attr": decoder_attr,
+        "state_index": state_index,
+        "hidden": hidden,
+        "d_model": d_model,
+        "batch_first": batch_first,
+    }
+    return policy
+
+
+def _patched_class(base: type, cache: dict[type, type], mixin: type) -> type:
+    if base not in cache:
+        cache[base] = type(f"RiskInjected{base.__name__}", (mixin, base), {})
+    return cache[base]
+
+
+def _infer_d_model(policy: nn.Module, decoder: nn.Module) -> int:
+    cfg = getattr(policy, "config", None)
+    if isinstance(getattr(cfg, "d_model", None), int):
+        return cfg.d_model
+    layers = getattr(decoder, "layers", None)
+    if layers is not None and len(layers) and hasattr(layers[0], "multihead_attn"):
+        return int(layers[0].multihead_attn.embed_dim)
+    raise ValueError("cannot infer the memory width; pass d_model=")
+
+
+def _infer_batch_first(decoder: nn.Module) -> bool:
+    layers = getattr(decoder, "layers", None)
+    if layers is not None and len(layers) and hasattr(layers[0], "multihead_attn"):
+        return bool(layers[0].multihead_attn.batch_first)
+    if hasattr(decoder, "batch_first"):
+        return bool(decoder.batch_first)
+    raise ValueError("cannot infer the decoder's memory layout; pass batch_first=")
+
+
+def _risk_tensor(risk: Any, device: torch.device) -> torch.Tensor:
+    if risk is None:
+        raise TypeError(
+            "this policy has a risk token: call it with risk= (B,) probabilities in [0, 1]"
+        )
+    r = torch.as_tensor(risk, device=device)
+    if r.dtype == torch.bool or not (r.dtype.is_floating_point or r.dtype in _INT_DTYPES):
+        raise TypeError(f"risk must be float probabilities in [0, 1], got dtype {r.dtype}")
+    r = r.to(torch.float32)
+    if r.ndim == 2 and r.shape[1] == 1:
+        r = r[:, 0]
+    if r.ndim > 1:
+        raise ValueError(f"risk must be a scalar, (B,) or (B, 1), got shape {tuple(r.shape)}")
+    r = r.reshape(-1)  # (B,) or (1,)
+    if r.numel() and (not torch.isfinite(r).all() or r.min() < 0 or r.max() > 1):
+        raise ValueError(
+            f"risk must be probabilities in [0, 1], got values in [{float(r.min())}, "
+            f"{float(r.max())}] — a logit? apply a sigmoid (RiskToken.step returns probabilities)"
+        )
+    return r
+
+
+_INT_DTYPES = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
+
+
+class _RiskPolicyMixin:
+    """Forward with ``risk=``: computes Δ(risk) and hands it to the patched decoder."""
+
+    def forward(self, *args, risk=None, **kwargs):
+        r = _risk_tensor(risk, self.risk_encoder[0].weight.device)  # (B,)
+        delta = self.risk_encoder((2.0 * r - 1.0)[:, None])  # (B, D)
+        decoder = self.get_submodule(self._risk_decoder_attr)
+        decoder._risk_delta = delta
+        try:
+            return super().forward(*args, **kwargs)
+        finally:
+            decoder._risk_delta = None
+
+
+class _RiskDecoderMixin:
+    """Decoder forward that appends the risk token and the fixed ``-ln 2`` mask columns."""
+
+    def forward(self, *args, **kwargs):
+        delta = self._risk_delta
+        if delta is None:
+            raise RuntimeError(
+                "risk-injected decoder called outside its policy's forward(risk=...); call the "
+                "policy, not the decoder"
+            )
+        base_forward = super().forward
+        sig = inspect.signature(base_forward)
+        names = list(sig.parameters)
+        mem_name = "memory" if "memory" in names else names[1]
+        bound = sig.bind(*args, **kwargs)
+        bound.apply_defaults()
+        a = bound.arguments
+        tgt, memory = a[names[0]], a[mem_name]
+        bf = self._risk_batch_first
+        mem = memory if bf else memory.transpose(0, 1)  # (B, S, D)
+        b, s, d = mem.shape
+        idx = self._risk_state_index % s
+        if delta.shape[0] not in (1, b):
+            raise ValueError(f"risk must have one value per sample (B = {b}), got {delta.shape[0]}")
+        risk_token = mem[:, idx] + delta.to(mem.dtype).expand(b, d)  # (B, D)
+        mem = torch.cat([mem, risk_token[:, None]], dim=1)  # (B, S+1, D)
+        a[mem_name] = mem if bf else mem.transpose(0, 1)
+        t = tgt.shape[1] if bf else tgt.shape[0]
+        a["memory_mask"] = _extend_mask(a.get("memory_mask"), t, s, idx, mem.dtype, mem.device)
+        kpm = a.get("memory_key_padding_mask")
+        if kpm is not None:
+            if kpm.dtype == torch.bool:  # same mask type as the float memory_mask
+                kpm = torch.zeros(kpm.shape, dtype=mem.dtype, device=mem.device).masked_fill(
+                    kpm, float("-inf")
+                )
+            a["memory_key_padding_mask"] = torch.cat([kpm, kpm[:, idx : idx + 1]], dim=1)
+        return base_forward(*bound.args, **bound.kwargs)
+
+
+def _extend_mask(mask, t: int, s: int, idx: int, dtype, device) -> torch.Tensor:
+    """Float additive mask over S+1 memory columns with ``-ln 2`` on (state, risk)."""
+    if mask is None:
+        mask = torch.zeros(t, s, dtype=dtype, device=device)  # (T, S)
+    elif mask.dtype == torch.bool:
+        mask = torch.zeros(mask.shape, dtype=dtype, device=device).masked_fill(mask, float("-inf"))
+    else:
+        mask = mask.to(dtype)
+    mask = torch.cat([mask, mask[..., idx : idx + 1]], dim=-1)  # (..., T, S+1)
+    bias = torch.zeros(s + 1, dtype=dtype, device=device)
+    bias[idx] = LOG_HALF
+    bias[s] = LOG_HALF
+    return mask + bias

@@ -1,0 +1,106 @@
+"""`vlaad demo`: the smoke preset end to end (tiny models), its outputs and their schema."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from vlaad_plugin import demo
+from vlaad_plugin.closedloop import report as R
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo-smoke")
+    lines: list[str] = []
+    demo.run_pipeline(demo.PRESETS["smoke"], out, progress=False, log=lines.append)
+    return out, lines
+
+
+def test_smoke_writes_every_output_with_the_right_schema(smoke_run):
+    out, lines = smoke_run
+    for name in (
+        "results.json",
+        "results.md",
+        "stages.json",
+        "plots/ds_per_route.png",
+        "plots/risk_traces.png",
+        "plots/episode_risk.gif",
+        "eval/records.json",
+        "eval/risk_traces.json",
+        "scorers/vlaad_mil/model.safetensors",
+        "scorers/vlaad/model.safetensors",
+        "policies/pretrained/model.safetensors",
+        "policies/finetune_no_token/model.safetensors",
+        "policies/finetune_vlaad/model.safetensors",
+        "policies/finetune_vlaad_mil/model.safetensors",
+    ):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    results = json.loads((out / "results.json").read_text())
+    R.validate_results(results)
+    preset = demo.PRESETS["smoke"]
+    for row in R.ROWS:
+        records = results["rows"][row]
+        assert len(records) == preset.n_routes * preset.n_seeds
+        for rec in records:
+            assert 0.0 <= rec["route_completion"] <= 100.0
+            assert rec["driving_score"] == pytest.approx(
+                rec["route_completion"] * rec["infraction_penalty"]
+            )
+    again = R.recompute_summary(results)
+    assert again["baseline"]["ds"] == pytest.approx(results["summary"]["baseline"]["ds"])
+    pairs = {(t["a"], t["b"]) for t in results["wilcoxon"]}
+    assert {
+        ("finetune_vlaad_mil", "baseline"),
+        ("finetune_vlaad_mil", "finetune_no_token"),
+    } <= pairs
+    assert results["seeds"] == list(range(preset.n_seeds))
+    assert {"torch", "numpy", "highway-env", "scipy"} <= set(results["versions"])
+    assert results["config"]["preset"]["name"] == "smoke"
+    per_tick = results["timings"]["per_tick_ms"]
+    assert per_tick["baseline"]["token"] == 0.0 < per_tick["finetune_vlaad_mil"]["token"]
+    assert set(results["timings"]["stages_s"]) == set(demo.STAGES)
+    md = (out / "results.md").read_text()
+    assert "Col/km" in md and f"{preset.n_routes} held-out routes" in md
+    assert "fine-tuned 5 ep, w/ VLAAD-MIL" in md
+
+
+def test_smoke_finetunes_every_row_for_five_epochs(smoke_run):
+    out, _ = smoke_run
+    stages = json.loads((out / "stages.json").read_text())
+    ft = stages["finetune"]["info"]
+    assert set(ft) == {"finetune_no_token", "finetune_vlaad", "finetune_vlaad_mil"}
+    for row in ft.values():
+        assert row["epochs"] == 5 and row["steps"] == row["expected_steps"] > 0
+    from vlaad_plugin.adapters.tfpp import is_risk_injected
+    from vlaad_plugin.policies.tfpp import TFPPStylePolicy
+
+    assert not is_risk_injected(TFPPStylePolicy.from_pretrained(out / "policies/finetune_no_token"))
+    assert is_risk_injected(TFPPStylePolicy.from_pretrained(out / "policies/finetune_vlaad_mil"))
+
+
+def test_rerun_skips_finished_stages(smoke_run):
+    out, _ = smoke_run
+    before = (out / "eval/records.json").read_text()
+    lines: list[str] = []
+    demo.run_pipeline(demo.PRESETS["smoke"], out, progress=False, log=lines.append)
+    assert all(any(f"[{s}] cached" in line for line in lines) for s in demo.STAGES)
+    assert (out / "eval/records.json").read_text() == before
+    with pytest.raises(ValueError, match="another preset"):
+        demo.run_pipeline(demo.PRESETS["quick"], out, progress=False, log=lines.append)
+
+
+def test_token_preset_still_runs(capsys):
+    from vlaad_plugin.cli import main
+
+    assert main(["demo", "--preset", "token", "--seconds", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "backbone_calls=" in printed and "RiskToken on highway-fast-v0" in printed
+
+
+def test_unsupported_policy_is_a_clear_error(capsys):
+    from vlaad_plugin.cli import main
+
+    assert main(["demo", "--preset", "smoke", "--policy", "sb3", "--out", "/nonexistent"]) == 2
+    assert "--policy sb3" in capsys.readouterr().err

@@ -1,0 +1,29 @@
+"""Closed-loop evaluation: routes, rollouts, CARLA-style metrics, Wilcoxon tests and reports.
+
+```python
+from vlaad_plugin.closedloop import metrics, routes, rollout, stats, report
+```
+
+- :mod:`~vlaad_plugin.closedloop.metrics`: route completion RC, infraction penalty IS (CARLA
+  Leaderboard 2.1's ``1 / (1 + sum c_j n_j)`` and the older product form ``prod p_j ** n_j``),
+  driving score DS = RC x IS, km and collisions per km.
+- :mod:`~vlaad_plugin.closedloop.routes`: evaluation routes = (held-out scenario, seed) pairs.
+- :mod:`~vlaad_plugin.closedloop.rollout`: one closed-loop episode of an agent on a route, and
+  routes x seeds in worker processes behind a pluggable executor.
+- :mod:`~vlaad_plugin.closedloop.stats`: the route-paired one-sided Wilcoxon signed-rank test.
+- :mod:`~vlaad_plugin.closedloop.report`: ``results.md``, ``results.json`` and the plots.
+
+Submodules are imported on first use, so importing this package is light.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__all__ = ["metrics", "routes", "rollout", "stats", "report"]
+
+
+def __getattr__(name: str):
+    if name in __all__:
+        return importlib.import_module(f"vlaad_plugin.closedloop.{name}")
+    raise AttributeError(f"module 'vlaad_plugin.closedloop' has no attribute {name!r}")

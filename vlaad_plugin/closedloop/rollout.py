@@ -1,0 +1,498 @@
+"""Closed-loop episodes of an agent on a route, and routes x seeds across worker processes.
+
+An **agent** is any object with ``reset()`` and ``act(env, frame) -> action`` (``(2,)`` float32
+``[acceleration, steering]`` in [-1, 1]); ``frame`` is the tick's rendered ``(S, S, 3)`` uint8
+frame (``vlaad_plugin.sim.render_frame``). A plain callable ``agent(env, frame)`` works too. If
+the agent has a ``token`` attribute (a ``RiskToken``), the rollout wraps it to time it apart from
+the policy and to record its risk trace.
+
+Agents cross process boundaries as **factories**: small picklable, hashable objects whose
+``build()`` returns the agent (e.g. `TFPPAgentFactory` loads a policy checkpoint and, for the
+token rows, a scorer checkpoint — safetensors + JSON only). Each worker builds an agent once per
+factory and reuses it for all its episodes.
+
+**Executors** are pluggable and are the collection's (``vlaad_plugin.collect.runner``): any
+callable ``executor(fn, items) -> iterator of fn(item) in the order of items`` —
+``SerialExecutor``, ``LocalExecutor(workers)`` (spawned worker processes, the default when
+``workers > 1``), or a Ray executor with the same call. ``fn`` is the module-level `run_task`, and
+items are picklable `EpisodeTask`s.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vlaad_plugin.closedloop.metrics import episode_record
+from vlaad_plugin.closedloop.routes import Route, episode_seed
+
+__all__ = [
+    "RolloutConfig",
+    "EpisodeTask",
+    "run_episode",
+    "run_task",
+    "evaluate",
+    "TFPPAgentFactory",
+    "ConstantAgentFactory",
+    "ExpertAgentFactory",
+    "TimedToken",
+]
+
+_INFRACTION_KEYS = (
+    "type",
+    "tick",
+    "time_s",
+    "message",
+    "other_class",
+    "other_id",
+    "ego_speed",
+    "other_speed",
+    "secondary",
+    "inferred",
+)
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """How closed-loop episodes are driven and what they record.
+
+    Attributes:
+        control_hz: control ticks per second (the agent acts every tick; 20 as TF++).
+        frame_size: rendered frame side in pixels (the policy's and the scorer's input).
+        stuck_speed_mps: below this speed the ego counts as standing still.
+        stuck_seconds: standing still this long ends the route with a ``stuck`` infraction
+            (CARLA's "agent blocked").
+        frame_stride: ticks between recorded frames (5: 4 Hz at 20 Hz ticks, as the token).
+        record_risk: store the token's per-tick risk in the record (``risk`` list).
+        record_frames: store the 4 Hz frames in the record (``frames`` array; for plots / GIFs,
+            not written to results.json).
+    """
+
+    control_hz: int = 20
+    frame_size: int = 128
+    stuck_speed_mps: float = 0.5
+    stuck_seconds: float = 6.0
+    frame_stride: int = 5
+    record_risk: bool = True
+    record_frames: bool = False
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (
+            ("control_hz", 1, 200),
+            ("frame_size", 16, 1024),
+            ("frame_stride", 1, 200),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ValueError(
+                    f"RolloutConfig.{name}: expected an int in [{lo}, {hi}], got {v!r}"
+                )
+        for name in ("stuck_speed_mps", "stuck_seconds"):
+            v = getattr(self, name)
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not (math.isfinite(v) and v > 0)
+            ):
+                raise ValueError(f"RolloutConfig.{name}: expected a finite number > 0, got {v!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+class TimedToken:
+    """Wraps a ``RiskToken``: forwards every call, times ``step`` and keeps the returned risks."""
+
+    def __init__(self, token: Any) -> None:
+        self.inner = token
+        self.seconds = 0.0
+        self.calls = 0
+        self.trace: list[float] = []
+
+    def step(self, frames: Any = None):
+        t0 = time.perf_counter()
+        out = self.inner.step(frames)
+        self.seconds += time.perf_counter() - t0
+        self.calls += 1
+        if isinstance(out, float | int):
+            self.trace.append(float(out))
+        return out
+
+    def reset(self, *args: Any, **kwargs: Any) -> None:
+        self.inner.reset(*args, **kwargs)
+
+    def clear(self) -> None:
+        self.seconds, self.calls, self.trace = 0.0, 0, []
+
+    def __getattr__(self, name: str) -> Any:
+        # Only reached for attributes this proxy does not define (stats, needs_frame, ...).
+        return getattr(self.inner, name)
+
+
+def _compact(inf: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: inf[k] for k in _INFRACTION_KEYS if k in inf}
+
+
+def _unlogged_crash(env, tick: int, dt: float) -> dict[str, Any]:
+    """An infraction for a crash the env flagged without logging a contact.
+
+    highway-env can crash a vehicle through its ``impact`` (a collision predicted one sub-step
+    ahead, applied in ``Vehicle.step``) without ``handle_collisions`` seeing the overlap, so the
+    sim's contact log misses it. The partner is taken to be the nearest other actor.
+    """
+    from highway_env.vehicle.kinematics import Vehicle
+
+    u = env.unwrapped
+    ego = u.vehicle
+    others = [o for o in list(u.road.vehicles) + list(u.road.objects) if o is not ego]
+    kind, other_class = "vehicle", None
+    if others:
+        nearest = min(others, key=lambda o: float(np.linalg.norm(o.position - ego.position)))
+        other_class = type(nearest).__name__
+        if type(nearest).__name__ == "Pedestrian":
+            kind = "pedestrian"
+        elif not isinstance(nearest, Vehicle):
+            kind = "layout"
+    return {
+        "type": kind,
+        "tick": tick,
+        "time_s": round(tick * dt, 4),
+        "message": f"Agent crashed (contact not logged by the sim; nearest actor {other_class})",
+        "other_class": other_class,
+        "ego_speed": round(float(ego.speed), 3),
+        "inferred": True,
+    }
+
+
+def run_episode(
+    agent: Any,
+    route: Route,
+    eval_seed: int = 0,
+    config: RolloutConfig | None = None,
+) -> dict[str, Any]:
+    """Drive one closed-loop episode of ``agent`` on ``route``.
+
+    The episode ends when the route is complete (``route.length_m`` driven, or the env's own goal
+    reached, e.g. an intersection exit), on a collision (the env terminates), when the ego is
+    stuck (``stuck_seconds`` below ``stuck_speed_mps``), or when the time budget runs out.
+
+    Returns:
+        A results.json record (`metrics.episode_record`) with ``outcome`` (completed | collision |
+        stuck | timeout), ``ticks``, ``sim_seconds``, ``timing_ms`` (per-tick means of policy,
+        token, sim step, render), ``token_stats``, optionally ``risk`` (per tick) and ``frames``
+        ((F, S, S, 3) uint8 at ``frame_stride``).
+    """
+    from vlaad_plugin.sim.env import make_env, render_frame
+
+    config = config or RolloutConfig()
+    seed = episode_seed(route.seed, eval_seed)
+    env = make_env(
+        route.scenario,
+        variant=route.variant,
+        frame_size=config.frame_size,
+        control_hz=config.control_hz,
+        simulation_hz=config.control_hz,
+        observation="none",
+        duration_s=route.duration_s + 1.0,  # the route's own budget ends it first
+    )
+    token = getattr(agent, "token", None)
+    timed = None
+    if token is not None:
+        timed = token if isinstance(token, TimedToken) else TimedToken(token)
+        agent.token = timed
+        timed.clear()
+    act = agent.act if hasattr(agent, "act") else agent
+    dt = 1.0 / config.control_hz
+    max_ticks = int(round(route.duration_s * config.control_hz))
+    stuck_ticks = int(math.ceil(config.stuck_seconds * config.control_hz))
+    infractions: list[dict[str, Any]] = []
+    frames: list[np.ndarray] = []
+    t_act = t_sim = t_render = 0.0
+    distance, still, ticks, outcome, completed = 0.0, 0, 0, "timeout", False
+    try:
+        env.reset(seed=seed)
+        if hasattr(agent, "reset"):
+            agent.reset()
+        ego = env.unwrapped.vehicle
+        last_pos = np.array(ego.position, dtype=np.float64)
+        for tick in range(max_ticks):
+            t0 = time.perf_counter()
+            frame = render_frame(env)
+            t1 = time.perf_counter()
+            if config.record_frames and tick % config.frame_stride == 0:
+                frames.append(frame)
+            action = act(env, frame)
+            t2 = time.perf_counter()
+            _, _, terminated, truncated, info = env.step(action)
+            t3 = time.perf_counter()
+            t_render += t1 - t0
+            t_act += t2 - t1
+            t_sim += t3 - t2
+            ticks += 1
+            ego = env.unwrapped.vehicle
+            pos = np.array(ego.position, dtype=np.float64)
+            distance += float(np.linalg.norm(pos - last_pos))
+            last_pos = pos
+            # One infraction per (type, partner) per tick: the sim can log one contact twice.
+            new, seen = [], set()
+            for inf in info.get("infractions", []):
+                key = (inf.get("type"), inf.get("other_id"))
+                if key not in seen:
+                    seen.add(key)
+                    new.append(_compact(inf))
+            if not new and info.get("crashed"):
+                new = [_unlogged_crash(env, ticks, dt)]
+            infractions.extend(new)
+            if new or info.get("crashed"):
+                outcome = "collision"
+                break
+            if distance >= route.length_m:
+                outcome, completed = "completed", True
+                break
+            if terminated:  # the env's goal (intersection exit, end of the merge road)
+                outcome, completed = "completed", True
+                break
+            still = still + 1 if float(ego.speed) < config.stuck_speed_mps else 0
+            if still >= stuck_ticks:
+                outcome = "stuck"
+                infractions.append(
+                    {
+                        "type": "stuck",
+                        "tick": ticks,
+                        "time_s": round(ticks * dt, 4),
+                        "message": f"Agent stood still for {config.stuck_seconds:g} s",
+                    }
+                )
+                break
+            if truncated:
+                break
+    finally:
+        env.close()
+        if timed is not None:
+            agent.token = timed.inner
+    t_token = timed.seconds if timed is not None else 0.0
+    n = max(ticks, 1)
+    extra: dict[str, Any] = {
+        "scenario": route.config_name,
+        "episode_seed": seed,
+        "outcome": outcome,
+        "ticks": ticks,
+        "sim_seconds": round(ticks * dt, 4),
+        "timing_ms": {
+            "policy": 1e3 * (t_act - t_token) / n,
+            "token": 1e3 * t_token / n,
+            "sim": 1e3 * t_sim / n,
+            "render": 1e3 * t_render / n,
+        },
+    }
+    if timed is not None:
+        extra["token_stats"] = dict(getattr(timed.inner, "stats", {}) or {})
+        if config.record_risk:
+            extra["risk"] = [round(r, 5) for r in timed.trace]
+    if config.record_frames:
+        extra["frames"] = np.stack(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8)
+    return episode_record(
+        route=route.name,
+        seed=eval_seed,
+        distance_m=distance,
+        route_length_m=route.length_m,
+        infractions=infractions,
+        completed=completed,
+        **extra,
+    )
+
+
+# ---- agents -------------------------------------------------------------------------------------
+class _TFPPRouteAgent:
+    """`TFPPAgent` behind the rollout protocol, with the training-time navigation command."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self._command: int | None = None
+
+    @property
+    def token(self):
+        return self.inner.token
+
+    @token.setter
+    def token(self, value) -> None:
+        self.inner.token = value
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self._command = None
+
+    def act(self, env, frame) -> np.ndarray:
+        if self._command is None:
+            from vlaad_plugin.imitation import navigation_command
+
+            self._command = int(navigation_command(env))
+        speed = float(env.unwrapped.vehicle.speed)
+        target_point = None
+        if self.inner.policy.config.use_target_point:
+            from vlaad_plugin.closedloop.demos import route_target_point
+
+            target_point = route_target_point(env)
+        return self.inner.act(frame, speed, self._command, target_point)
+
+
+@dataclass(frozen=True)
+class TFPPAgentFactory:
+    """Builds a closed-loop TF++-style agent from checkpoint directories.
+
+    Attributes:
+        policy_dir: ``TFPPStylePolicy.save_pretrained`` directory (risk-injected for token rows).
+        scorer_dir: ``VLAADScorer`` directory for the risk token (None: no token).
+        frame_stride: ticks per token frame (5: 4 Hz frames at 20 Hz ticks).
+    """
+
+    policy_dir: str
+    scorer_dir: str | None = None
+    frame_stride: int = 5
+
+    def build(self) -> Any:
+        from vlaad_plugin.policies.controller import TFPPAgent
+        from vlaad_plugin.policies.tfpp import TFPPStylePolicy
+
+        token = None
+        if self.scorer_dir is not None:
+            from vlaad_plugin import RiskToken
+
+            token = RiskToken.from_pretrained(self.scorer_dir, frame_stride=self.frame_stride)
+        # from_pretrained re-applies inject_risk for a risk-injected checkpoint (its config says so).
+        policy = TFPPStylePolicy.from_pretrained(self.policy_dir)
+        return _TFPPRouteAgent(TFPPAgent(policy, token=token))
+
+
+class _ConstantAgent:
+    def __init__(self, action: tuple[float, float]) -> None:
+        self.action = np.asarray(action, dtype=np.float32)
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, env, frame) -> np.ndarray:
+        return self.action.copy()
+
+
+@dataclass(frozen=True)
+class ConstantAgentFactory:
+    """An agent that always sends one action (default: keep speed, wheels straight): a floor
+    baseline and a cheap agent for tests."""
+
+    action: tuple[float, float] = (0.0, 0.0)
+
+    def build(self) -> Any:
+        return _ConstantAgent(self.action)
+
+
+class _ExpertAgent:
+    def __init__(self) -> None:
+        from vlaad_plugin.policies.expert import PrivilegedExpert
+
+        self.expert = PrivilegedExpert()
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def act(self, env, frame) -> np.ndarray:
+        return self.expert.act(env)
+
+
+@dataclass(frozen=True)
+class ExpertAgentFactory:
+    """The privileged expert (reads the simulator state): the upper reference of a table."""
+
+    def build(self) -> Any:
+        return _ExpertAgent()
+
+
+# ---- tasks and executors ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class EpisodeTask:
+    """One (row, route, evaluation seed) episode to run in any process."""
+
+    row: str
+    factory: Any
+    route: Route
+    eval_seed: int
+    config: RolloutConfig = field(default_factory=RolloutConfig)
+
+
+_AGENTS: dict[Any, Any] = {}
+
+
+def run_task(task: EpisodeTask) -> tuple[str, dict[str, Any]]:
+    """Run one task (agents are built once per factory per process). Returns ``(row, record)``."""
+    agent = _AGENTS.get(task.factory)
+    if agent is None:
+        agent = _AGENTS[task.factory] = task.factory.build()
+    record = run_episode(agent, task.route, task.eval_seed, task.config)
+    return task.row, record
+
+
+def evaluate(
+    agents: Mapping[str, Any],
+    routes: Sequence[Route],
+    seeds: Sequence[int],
+    config: RolloutConfig | None = None,
+    *,
+    executor: Any = None,
+    workers: int = 1,
+    progress: bool = True,
+) -> dict[str, list[dict[str, Any]]]:
+    """Evaluate every agent factory on routes x seeds.
+
+    Args:
+        agents: ``{row name: factory}`` (factories have ``build() -> agent``).
+        routes: the evaluation routes.
+        seeds: evaluation seeds (see `routes.episode_seed`).
+        config: rollout settings.
+        executor: any ``executor(fn, items)`` yielding results in order; default the
+            collection's ``LocalExecutor(workers)`` (``SerialExecutor`` for one worker).
+        workers: local worker processes when no executor is given.
+        progress: a tqdm bar over episodes.
+
+    Returns:
+        ``{row: [record, ...]}`` sorted by (route order, seed).
+    """
+    config = config or RolloutConfig()
+    if not agents:
+        raise ValueError("evaluate expected at least one agent factory, got none")
+    if not routes or not seeds:
+        raise ValueError(f"evaluate expected routes and seeds, got {len(routes)} and {len(seeds)}")
+    if executor is None:
+        from vlaad_plugin.collect.runner import LocalExecutor
+
+        executor = LocalExecutor(workers)
+    # Route-major order: each worker's first tasks spread over rows, so all rows progress together.
+    tasks = [
+        EpisodeTask(row, factory, route, int(s), config)
+        for route in routes
+        for s in seeds
+        for row, factory in agents.items()
+    ]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(tasks), desc="closed-loop episodes", unit="ep")
+    out: dict[str, list[dict[str, Any]]] = {row: [] for row in agents}
+    try:
+        for row, record in executor(run_task, tasks):
+            out[row].append(record)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"{row} {record['route']} DS {record['driving_score']:.1f}")
+    finally:
+        if bar is not None:
+            bar.close()
+    order = {r.name: i for i, r in enumerate(routes)}
+    for row in out:
+        out[row].sort(key=lambda r: (order[r["route"]], r["seed"]))
+    return out

@@ -1,0 +1,121 @@
+"""The dataset card (DATASET.md): the paper's Table 1 columns per split, plus the exact config."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+from pathlib import Path
+
+from vlaad_plugin.collect.config import CollectConfig
+from vlaad_plugin.data.manifest import read_manifest
+
+__all__ = ["card_table", "write_card"]
+
+
+def card_table(records) -> list[dict]:
+    """Rows (train, val, total) with the paper's Table 1 columns, plus normal-clip counts."""
+    rows = []
+    for split in ("train", "val", None):
+        recs = [r for r in records if split is None or r.split == split]
+        col = [r for r in recs if r.label == "collision"]
+        types = Counter(r.infraction["type"] for r in col if r.infraction)
+        normal = [r for r in recs if r.label == "normal"]
+        rows.append(
+            {
+                "split": {"train": "Training", "val": "Validation", None: "Total"}[split],
+                "vehicle": types.get("vehicle", 0),
+                "pedestrian": types.get("pedestrian", 0),
+                "layout": types.get("layout", 0) + types.get("offroad", 0),
+                "collision_clips": len(col),
+                "events": len({r.parent_id for r in col}),
+                "unique_scenarios": len({r.scenario for r in col}),  # of the collision clips
+                "captions": all(r.caption.strip() for r in recs) and bool(recs),
+                "frames": sum(r.num_frames or 0 for r in col),
+                "normal_clips": len(normal),
+                "normal_frames": sum(r.num_frames or 0 for r in normal),
+            }
+        )
+    return rows
+
+
+def _k(n: int) -> str:
+    return f"{n / 1000:.2f}k" if n >= 1000 else str(n)
+
+
+def write_card(out_dir: str | os.PathLike, config: CollectConfig, shard_entries: dict) -> Path:
+    """Write ``out_dir/DATASET.md`` atomically from the manifest and the shard log."""
+    out = Path(out_dir)
+    records = read_manifest(out / "manifest.jsonl")
+    rows = card_table(records)
+    stats = [e["stats"] for e in shard_entries.values()]
+    fail = [s for s in stats if s.get("role") == "failure"]
+    crashed = sum(1 for s in fail if s.get("collision"))
+    dropped = sum(int(s.get("dropped_cuts", 0)) for s in stats)
+    sim_s = sum(float(s.get("sim_s", 0.0)) for s in stats)
+    frames = sum(int(s.get("episode_frames", 0)) for s in stats)
+    expert_eps = [s for s in stats if s.get("role") == "normal"]
+    expert_crashes = sum(1 for s in expert_eps if s.get("collision"))
+    train_sc = sorted({r.scenario for r in records if r.split == "train"})
+    val_sc = sorted({r.scenario for r in records if r.split == "val"})
+    lines = [
+        f"# highway-Collide ({config.name})",
+        "",
+        "Collision and normal driving clips collected in highway-env by `vlaad collect` "
+        "(vlaad-plugin), the highway-env analogue of CARLA-Collide. Collision clips are the "
+        f"naturally occurring failures of the failing agent (`{config.failing_agent}`); normal "
+        "clips are driven by the privileged expert. Frames are top-down RGB "
+        f"{config.frame_size}x{config.frame_size} at {config.frame_hz:g} Hz (control ticks at "
+        f"{config.control_hz} Hz, physics at {config.simulation_hz} Hz), {config.clip_frames} frames "
+        "per clip, stored losslessly.",
+        "",
+        "## Collision clips (the paper's Table 1 columns)",
+        "",
+        "| Split | Veh. Coll. | Ped. Coll. | Lay. Coll. | Total Clips | Unique Scenarios | Captions | Frames |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        tick = "yes" if r["captions"] else "no"
+        lines.append(
+            f"| {r['split']} | {r['vehicle']} | {r['pedestrian']} | {r['layout']} | {r['collision_clips']} | "
+            f"{r['unique_scenarios']} | {tick} | {_k(r['frames'])} |"
+        )
+    lines += [
+        "",
+        "Lay. Coll. counts static obstacles (stalled objects, the ramp-end barrier) and leaving the road "
+        "(the roadside stops the car). Each collision event gives one base clip (collision between "
+        f"{config.base_range_s[0]} s and {config.base_range_s[1]} s) and up to {config.augment} re-cuts "
+        f"with the collision at a uniform position in [{config.aug_range[0]}, {config.aug_range[1]}] of the clip.",
+        "",
+        "## Normal clips",
+        "",
+        "| Split | Normal Clips | Frames |",
+        "|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(f"| {r['split']} | {r['normal_clips']} | {_k(r['normal_frames'])} |")
+    lines += [
+        "",
+        "## Collection",
+        "",
+        f"- collision events: {rows[2]['events']} ({crashed} from {len(fail)} failing-agent "
+        f"episodes, {expert_crashes} from expert episodes); {dropped} cuts dropped at episode "
+        "boundaries",
+        f"- expert episodes: {len(expert_eps)} ({expert_crashes} ended in a collision; their clips stop 2 s before it)",
+        f"- simulated: {sim_s:.0f} s of driving, {frames} frames rendered",
+        f"- training scenario configurations: {', '.join(train_sc) or '-'}",
+        f"- validation scenario configurations (never in training): {', '.join(val_sc) or '-'}",
+        "- splits are by scenario configuration and seed, never by clip",
+        "",
+        "## Exact collection config",
+        "",
+        "```json",
+        json.dumps(config.to_dict(), indent=2, sort_keys=True),
+        "```",
+        "",
+    ]
+    path = out / "DATASET.md"
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text("\n".join(lines))
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,96 @@
+"""`vlaad collect --preset {smoke,quick,full} --out DIR [--resume] [--workers N]`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from vlaad_plugin.collect.config import PRESETS
+
+    parser.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="smoke",
+        help="collection size (default: smoke)",
+    )
+    parser.add_argument(
+        "--out", required=True, help="output folder (manifest.jsonl, clips/, DATASET.md)"
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="continue an interrupted collection in --out"
+    )
+    parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--seed", type=int, default=None, help="base seed (default: the preset's)")
+    parser.add_argument(
+        "--frame-size", type=int, default=None, help="frame side in pixels (default: the preset's)"
+    )
+    parser.add_argument(
+        "--captions",
+        choices=["template", "ollama"],
+        default=None,
+        help="caption source (ollama: local server, falls back to templates)",
+    )
+    parser.add_argument(
+        "--failing-agent",
+        default=None,
+        help="'degraded', 'expert' or 'module:factory' (factory(seed=...) -> agent(env) -> action)",
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=JSON",
+        help="override any CollectConfig field, e.g. --set failure_episodes=5",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from vlaad_plugin.distributed.ray_executor import add_executor_arguments
+
+    add_executor_arguments(parser)  # --executor process|ray, --ray-address, --max-retries
+
+
+def run(args: argparse.Namespace) -> int:
+    from vlaad_plugin.collect.config import preset
+    from vlaad_plugin.collect.runner import collect
+
+    config = preset(args.preset)
+    changes = {}
+    for name in ("seed", "frame_size", "captions", "failing_agent"):
+        value = getattr(args, name)
+        if value is not None:
+            changes[name] = value
+    for item in args.set:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set: expected KEY=JSON, got {item!r}")
+        try:
+            changes[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            changes[key] = raw  # a bare string
+    if changes:
+        config = type(config).from_dict({**config.to_dict(), **changes})
+    from vlaad_plugin.distributed.ray_executor import executor_from_args
+
+    executor = executor_from_args(args)  # None: the local process pool of --workers
+    try:
+        summary = collect(
+            config,
+            args.out,
+            resume=args.resume,
+            workers=args.workers,
+            executor=executor,
+            progress=not args.no_progress,
+        )
+    finally:
+        if executor is not None:
+            executor.shutdown()
+    print(
+        f"collected {summary.clips_written} new clips ({summary.clips_total} in total) from "
+        f"{summary.shards_run}/{summary.shards_total} shards in {summary.wall_s:.1f} s "
+        f"({summary.frames_simulated / max(summary.wall_s, 1e-9):.1f} frames/s); "
+        f"manifest {summary.out_dir}/manifest.jsonl, card {summary.out_dir}/DATASET.md"
+    )
+    return 0

@@ -1,0 +1,273 @@
+"""Collection configuration and presets."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+__all__ = ["CollectConfig", "PRESETS", "preset"]
+
+_FAILING_AGENTS = ("degraded", "expert")
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Everything that determines a collected dataset (same config -> identical dataset).
+
+    Attributes:
+        name: preset name (recorded in the card).
+        scenarios: `vlaad_plugin.sim.SCENARIOS` keys.
+        train_variants / val_variants: scenario variants of each split; disjoint, so validation
+            configurations never appear in training (the Town 12 / Town 13 analogue).
+        failure_episodes / val_failure_episodes: failing-agent episodes per configuration.
+        normal_episodes / val_normal_episodes: expert episodes per configuration.
+        failure_max_s: a failing episode without a collision by then is dropped [s].
+        normal_episode_s: length of an expert episode [s].
+        normal_stride_frames / normal_clips_per_episode: normal windows every this many frames,
+            at most this many per episode.
+        clip_frames: frames per clip (40 = 10 s at 4 Hz).
+        frame_hz: dataset frame rate; control_hz / simulation_hz: the simulator's clocks.
+        frame_size: frame side in pixels.
+        augment: re-cuts per collision with the collision at a uniform position in
+            ``aug_range`` (fractions of the clip); the base cut uses ``base_range_s`` (seconds).
+        failing_agent: ``"degraded"`` (`DegradedExpert`), ``"expert"``, or ``"module:factory"``
+            where ``factory(seed=...)`` returns any ``agent(env) -> action`` callable (the
+            TF++-style policy plugs in here).
+        frame_format: ``".avi"`` (lossless PNG-in-AVI, default), ``".mkv"`` or ``""`` (PNG folder).
+        seed: base seed of all episode seeds.
+        captions: ``"template"`` or ``"ollama"`` (local server; falls back to templates).
+        ollama_url / ollama_models: the Ollama server and the two models sampled with p = 0.5.
+        multi_agent_episodes / val_multi_agent_episodes: episodes per configuration of
+            ``multi_agent_scenarios`` with ``multi_agents`` failing drivers, run through the
+            PettingZoo wrapper (`vlaad_plugin.adapters.pettingzoo`); each vehicle gets its own
+            clip stream (frames centred on it, its own infractions). Custom failing agents must
+            then accept ``act(env, agent_index)``.
+    """
+
+    name: str = "custom"
+    scenarios: tuple[str, ...] = (
+        "highway",
+        "highway-blocked",
+        "merge",
+        "roundabout",
+        "intersection",
+    )
+    train_variants: tuple[int, ...] = (0, 1, 2)
+    val_variants: tuple[int, ...] = (3,)
+    failure_episodes: int = 2
+    val_failure_episodes: int = 2
+    normal_episodes: int = 1
+    val_normal_episodes: int = 1
+    failure_max_s: float = 30.0
+    normal_episode_s: float = 20.0
+    normal_stride_frames: int = 20
+    normal_clips_per_episode: int = 3
+    clip_frames: int = 40
+    frame_hz: float = 4.0
+    control_hz: int = 12
+    simulation_hz: int = 12
+    frame_size: int = 128
+    augment: int = 5
+    base_range_s: tuple[float, float] = (2.5, 7.5)
+    aug_range: tuple[float, float] = (0.1, 0.9)
+    failing_agent: str = "degraded"
+    frame_format: str = ".avi"
+    seed: int = 0
+    captions: str = "template"
+    ollama_url: str = "http://127.0.0.1:11434"
+    ollama_models: tuple[str, ...] = ("llama3.2:3b", "gemma2:2b")
+    multi_agent_episodes: int = 0
+    val_multi_agent_episodes: int = 0
+    multi_agents: int = 2
+    multi_agent_scenarios: tuple[str, ...] = ("highway", "intersection")
+
+    def __post_init__(self) -> None:
+        from vlaad_plugin.sim.scenarios import SCENARIOS
+
+        for name in (
+            "scenarios",
+            "train_variants",
+            "val_variants",
+            "base_range_s",
+            "aug_range",
+            "ollama_models",
+            "multi_agent_scenarios",
+        ):
+            value = getattr(self, name)
+            if isinstance(value, list):
+                object.__setattr__(self, name, tuple(value))
+        bad = [s for s in self.scenarios if s not in SCENARIOS]
+        if not self.scenarios or bad:
+            raise ValueError(
+                f"CollectConfig.scenarios: expected names from {sorted(SCENARIOS)}, got {list(self.scenarios)}"
+            )
+        overlap = set(self.train_variants) & set(self.val_variants)
+        if overlap:
+            raise ValueError(
+                f"CollectConfig: train_variants and val_variants must be disjoint (validation "
+                f"configurations never appear in training), got both containing {sorted(overlap)}"
+            )
+        for s in self.scenarios:
+            n = len(SCENARIOS[s].variants)
+            for v in (*self.train_variants, *self.val_variants):
+                if not (isinstance(v, int) and 0 <= v < n):
+                    raise ValueError(
+                        f"CollectConfig variants: expected ints in [0, {n - 1}] for {s!r}, got {v!r}"
+                    )
+        ints = (
+            ("failure_episodes", 0, 100_000),
+            ("val_failure_episodes", 0, 100_000),
+            ("normal_episodes", 0, 100_000),
+            ("val_normal_episodes", 0, 100_000),
+            ("normal_stride_frames", 1, 10_000),
+            ("normal_clips_per_episode", 0, 10_000),
+            ("clip_frames", 2, 10_000),
+            ("control_hz", 1, 200),
+            ("simulation_hz", 1, 200),
+            ("frame_size", 16, 1024),
+            ("augment", 0, 100),
+            ("seed", 0, 2**31 - 1),
+            ("multi_agent_episodes", 0, 100_000),
+            ("val_multi_agent_episodes", 0, 100_000),
+            ("multi_agents", 2, 8),
+        )
+        for name, lo, hi in ints:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+                raise ValueError(
+                    f"CollectConfig.{name}: expected an int in [{lo}, {hi}], got {value!r}"
+                )
+        for name in ("failure_max_s", "normal_episode_s", "frame_hz"):
+            value = getattr(self, name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int | float)
+                or not (math.isfinite(value) and value > 0)
+            ):
+                raise ValueError(f"CollectConfig.{name}: expected a number > 0, got {value!r}")
+        if self.normal_episode_s * self.frame_hz < self.clip_frames:
+            raise ValueError(
+                f"CollectConfig.normal_episode_s: expected >= clip_frames / frame_hz = "
+                f"{self.clip_frames / self.frame_hz} s (one clip), got {self.normal_episode_s}"
+            )
+        lo, hi = self.base_range_s
+        if not 0 <= lo <= hi <= self.clip_frames / self.frame_hz:
+            raise ValueError(
+                f"CollectConfig.base_range_s: expected 0 <= lo <= hi <= clip length in s, got {self.base_range_s}"
+            )
+        lo, hi = self.aug_range
+        if not 0 <= lo <= hi <= 1:
+            raise ValueError(
+                f"CollectConfig.aug_range: expected 0 <= lo <= hi <= 1, got {self.aug_range}"
+            )
+        if self.failing_agent not in _FAILING_AGENTS and ":" not in self.failing_agent:
+            raise ValueError(
+                f"CollectConfig.failing_agent: expected one of {_FAILING_AGENTS} or 'module:factory', "
+                f"got {self.failing_agent!r}"
+            )
+        if self.frame_format not in (".avi", ".mkv", ""):
+            raise ValueError(
+                f"CollectConfig.frame_format: expected '.avi', '.mkv' or '' (PNG folder), got {self.frame_format!r}"
+            )
+        multi_ok = (
+            "highway",
+            "highway-blocked",
+            "intersection",
+        )  # envs that honour controlled_vehicles
+        bad = [m for m in self.multi_agent_scenarios if m not in multi_ok]
+        if bad:
+            raise ValueError(
+                f"CollectConfig.multi_agent_scenarios: expected names from {multi_ok}, got {bad}"
+            )
+        if self.captions not in ("template", "ollama"):
+            raise ValueError(
+                f"CollectConfig.captions: expected 'template' or 'ollama', got {self.captions!r}"
+            )
+        # The clocks must fit together (checked again by make_env, but fail before any work).
+        from vlaad_plugin.sim.env import _check_rates
+
+        _check_rates(self.control_hz, self.simulation_hz, self.frame_hz)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dict (tuples as lists)."""
+        return {
+            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+            for f in fields(self)
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CollectConfig:
+        """Inverse of `to_dict`; unknown keys raise ValueError listing the valid ones."""
+        names = [f.name for f in fields(cls)]
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise ValueError(f"CollectConfig: unknown key(s) {unknown}; valid keys: {names}")
+        return cls(**d)
+
+    def replace(self, **changes) -> CollectConfig:
+        """A copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **changes)
+
+
+PRESETS: dict[str, CollectConfig] = {
+    # ~1 minute on 2 cores: tiny frames, two scenarios, short episodes; for tests and CI.
+    "smoke": CollectConfig(
+        name="smoke",
+        scenarios=("highway-blocked", "intersection"),
+        train_variants=(0,),
+        val_variants=(3,),
+        failure_episodes=2,
+        val_failure_episodes=1,
+        normal_episodes=1,
+        val_normal_episodes=1,
+        failure_max_s=12.0,
+        normal_episode_s=10.0,
+        normal_stride_frames=20,
+        normal_clips_per_episode=1,
+        clip_frames=20,
+        control_hz=4,
+        simulation_hz=8,
+        frame_size=64,
+        augment=2,
+        base_range_s=(1.0, 3.75),
+    ),
+    # <= ~5 minutes on 2 cores: all scenarios, a few hundred clips, balanced, train + val.
+    "quick": CollectConfig(
+        name="quick",
+        failure_episodes=2,
+        val_failure_episodes=2,
+        normal_episodes=2,
+        val_normal_episodes=2,
+        failure_max_s=25.0,
+        normal_episode_s=25.0,
+        normal_stride_frames=20,
+        normal_clips_per_episode=4,
+        # 4 Hz control / 8 Hz physics: frames look the same at 4 Hz and the sim costs ~2x less
+        control_hz=4,
+        simulation_hz=8,
+    ),
+    # paper scale: thousands of collision clips, tens of thousands of normal clips.
+    "full": CollectConfig(
+        name="full",
+        failure_episodes=400,
+        val_failure_episodes=400,
+        normal_episodes=400,
+        val_normal_episodes=400,
+        failure_max_s=40.0,
+        normal_episode_s=60.0,
+        normal_stride_frames=20,
+        normal_clips_per_episode=10,
+        control_hz=20,
+        simulation_hz=20,
+    ),
+}
+
+
+def preset(name: str) -> CollectConfig:
+    """A preset by name; a miss lists the valid names."""
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}") from None

@@ -1,0 +1,390 @@
+"""Shards: one episode each (split, scenario, variant, role, seed), collected by a pure function.
+
+`collect_shard(config, shard, out_dir)` runs one episode, writes its clips' frames under
+``out_dir/clips/`` (atomically) and returns their `ClipRecord`s; it touches nothing else, so any
+executor (the local process pool, Ray) can run shards anywhere and in any order. Same config and
+shard -> identical records and frames.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vlaad_plugin.collect.captions import Captioner, OllamaClient, frame_facts
+from vlaad_plugin.collect.clips import collision_cuts, normal_windows, position_range
+from vlaad_plugin.collect.config import CollectConfig
+from vlaad_plugin.data.manifest import ClipRecord
+
+__all__ = ["Shard", "ShardResult", "make_shards", "collect_shard", "run_shard", "make_agent"]
+
+ROLES = ("failure", "normal")
+_SPLIT_SEED = {"train": 0, "val": 5_000_000}
+_ROLE_SEED = {"failure": 0, "normal": 2_500_000}
+
+
+@dataclass(frozen=True)
+class Shard:
+    """One episode to collect."""
+
+    split: str
+    scenario: str
+    variant: int
+    role: str
+    seed: int
+    agents: int = 1
+
+    @property
+    def shard_id(self) -> str:
+        tail = f"-x{self.agents}" if self.agents > 1 else ""
+        return f"{self.split}-{self.scenario}-v{self.variant}-{self.role}-s{self.seed}{tail}"
+
+
+@dataclass
+class ShardResult:
+    """What a shard produced: its records and counters for the dataset card and benchmarks."""
+
+    shard_id: str
+    records: list[ClipRecord] = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
+
+
+def make_shards(config: CollectConfig) -> list[Shard]:
+    """All shards of a collection, in a fixed order (the manifest's order)."""
+    shards = []
+    for split, variants, n_fail, n_norm, n_multi in (
+        (
+            "train",
+            config.train_variants,
+            config.failure_episodes,
+            config.normal_episodes,
+            config.multi_agent_episodes,
+        ),
+        (
+            "val",
+            config.val_variants,
+            config.val_failure_episodes,
+            config.val_normal_episodes,
+            config.val_multi_agent_episodes,
+        ),
+    ):
+        for scenario in config.scenarios:
+            for variant in variants:
+                for role, n in (("failure", n_fail), ("normal", n_norm)):
+                    for ep in range(n):
+                        seed = (
+                            config.seed * 10_000_000
+                            + _SPLIT_SEED[split]
+                            + _ROLE_SEED[role]
+                            + variant * 100_000
+                            + ep
+                        )
+                        shards.append(Shard(split, scenario, variant, role, seed % (2**31 - 1)))
+        for scenario in config.multi_agent_scenarios if n_multi else ():
+            for variant in variants:
+                for ep in range(n_multi):
+                    seed = (
+                        config.seed * 10_000_000
+                        + _SPLIT_SEED[split]
+                        + 1_500_000
+                        + variant * 100_000
+                        + ep
+                    )
+                    shards.append(
+                        Shard(
+                            split,
+                            scenario,
+                            variant,
+                            "failure",
+                            seed % (2**31 - 1),
+                            config.multi_agents,
+                        )
+                    )
+    return shards
+
+
+def make_agent(config: CollectConfig, shard: Shard):
+    """The failing agent of a failure shard (any ``agent(env) -> action`` callable)."""
+    from vlaad_plugin.policies.expert import DegradedExpert, PrivilegedExpert
+
+    if config.failing_agent == "degraded":
+        return DegradedExpert(seed=shard.seed)
+    if config.failing_agent == "expert":
+        return PrivilegedExpert()
+    module, _, name = config.failing_agent.partition(":")
+    factory = getattr(importlib.import_module(module), name)
+    agent = factory(seed=shard.seed)
+    if not callable(agent):
+        raise TypeError(
+            f"failing_agent factory {config.failing_agent!r} returned a non-callable {type(agent).__name__}"
+        )
+    return agent
+
+
+def _rng(config: CollectConfig, shard: Shard, salt: str) -> np.random.Generator:
+    key = zlib.crc32(f"{shard.shard_id}|{salt}".encode())
+    return np.random.default_rng([config.seed, key])
+
+
+def _json_safe(obj):
+    return json.loads(
+        json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    )
+
+
+def _agent_for(config: CollectConfig, shard: Shard, k: int):
+    from vlaad_plugin.policies.expert import PrivilegedExpert
+
+    if shard.role == "normal":
+        return PrivilegedExpert()
+    if shard.agents == 1:
+        return make_agent(config, shard)
+    return make_agent(
+        config,
+        Shard(shard.split, shard.scenario, shard.variant, shard.role, shard.seed * 16 + k, 1),
+    )
+
+
+def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int):
+    """Run one episode; per controlled vehicle: frames, facts and first collision (or None)."""
+    from vlaad_plugin.sim import make_env, render_frame
+
+    fps = config.frame_hz
+    n = shard.agents
+    kwargs = dict(
+        seed=shard.seed,
+        variant=shard.variant,
+        frame_size=config.frame_size,
+        control_hz=config.control_hz,
+        simulation_hz=config.simulation_hz,
+        frame_hz=fps,
+        duration_s=max_s + post_frames / fps + 1.0,
+    )
+    agents = [_agent_for(config, shard, k) for k in range(n)]
+    for a in agents:
+        if hasattr(a, "reset"):
+            a.reset()
+    if n == 1:
+        env = make_env(shard.scenario, observation="none", terminate_on_collision=False, **kwargs)
+        env.reset()
+        penv = None
+    else:  # through the PettingZoo wrapper: one clip stream per controlled vehicle
+        from vlaad_plugin.adapters.pettingzoo import parallel_env
+
+        seed = kwargs.pop("seed")
+        penv = parallel_env(shard.scenario, n_agents=n, token=None, **kwargs)
+        penv.reset(seed=seed)
+        env = penv.env
+    vehicles = list(env.unwrapped.controlled_vehicles)
+    stride = env.frame_stride
+    frames = [[render_frame(env, vehicle=v if n > 1 else None)] for v in vehicles]
+    facts = [[frame_facts(env, k)] for k in range(n)]
+    collisions: list[dict | None] = [None] * n
+    ticks = 0
+    while True:
+        actions = [agents[k].act(env, k) if n > 1 else agents[k](env) for k in range(n)]
+        if penv is not None and penv.agents:
+            names = penv.possible_agents
+            live = {names[k]: actions[k] for k in range(n) if names[k] in penv.agents}
+            _, _, _, truncs, infos = penv.step(live)
+            new = [e for a in infos.values() for e in a["infractions"]]
+            truncated = any(truncs.values())
+        else:  # single agent, or every agent has finished: keep filming the aftermath
+            act = tuple(
+                np.zeros(2, np.float32) if vehicles[k].crashed else actions[k] for k in range(n)
+            )
+            _, _, _, truncated, info = env.step(act if n > 1 else act[0])
+            new = info["infractions"]
+        ticks += 1
+        for e in new:
+            k = e["agent"]
+            if collisions[k] is None and not e["secondary"]:
+                collisions[k] = e
+        if ticks % stride == 0:
+            for k, v in enumerate(vehicles):
+                frames[k].append(render_frame(env, vehicle=v if n > 1 else None))
+                facts[k].append(frame_facts(env, k))
+        n_frames = len(frames[0])
+        done = [c is not None and n_frames > c["frame"] + post_frames for c in collisions]
+        if shard.role == "failure" and all(done):
+            break
+        if env.unwrapped.time >= max_s - 1e-9 and all(
+            d or c is None for d, c in zip(done, collisions, strict=True)
+        ):
+            break
+        if truncated:  # `terminated` is only "arrived": keep driving to fill the clip
+            break
+    sim_s = float(env.unwrapped.time)
+    scenario_config = env.scenario_config
+    (penv or env).close()
+    return (
+        frames,
+        facts,
+        collisions,
+        {"sim_s": round(sim_s, 3), "ticks": ticks, "scenario_config": scenario_config},
+    )
+
+
+def run_shard(
+    config: CollectConfig,
+    shard: Shard,
+    out_dir: str | os.PathLike,
+    *,
+    captioner: Captioner | None = None,
+) -> ShardResult:
+    """Run one shard's episode, write its clips' frames and return records + counters."""
+    from vlaad_plugin.data.video import write_frames
+    from vlaad_plugin.sim import get_scenario
+
+    out_dir = Path(out_dir)
+    spec = get_scenario(shard.scenario)
+    L = config.clip_frames
+    fps = config.frame_hz
+    post_frames = L - position_range(L, *config.aug_range, in_seconds=False, fps=fps)[0]
+    max_s = config.failure_max_s if shard.role == "failure" else config.normal_episode_s
+    all_frames, all_facts, collisions, ep = _episode(config, shard, max_s, post_frames)
+    agent_name = (config.failing_agent if shard.role == "failure" else "expert").split(":")[-1]
+    captioner = captioner or _default_captioner(config)
+    rng = _rng(config, shard, "cuts")
+    cap_rng = _rng(config, shard, "captions")
+    records: list[ClipRecord] = []
+    clip_dir = out_dir / "clips"
+    clip_dir.mkdir(parents=True, exist_ok=True)
+    base_rng = position_range(L, *config.base_range_s, in_seconds=True, fps=fps)
+    aug_rng = position_range(L, *config.aug_range, in_seconds=False, fps=fps)
+    stats = {
+        "episode_frames": sum(len(f) for f in all_frames),
+        "sim_s": ep["sim_s"],
+        "ticks": ep["ticks"],
+        "collision": any(c is not None for c in collisions),
+        "collisions": sum(c is not None for c in collisions),
+        "agents": shard.agents,
+        "dropped_cuts": 0,
+        "events": 0,
+        "role": shard.role,
+        "split": shard.split,
+    }
+    for k in range(shard.agents):
+        frames, facts, collision = all_frames[k], all_facts[k], collisions[k]
+        n_frames = len(frames)
+        base = f"{shard.split}-{shard.scenario}-v{shard.variant}-s{shard.seed}"
+        if shard.agents > 1:
+            base += f"-a{k}"
+        common = {
+            "split": shard.split,
+            "num_frames": L,
+            "fps": float(fps),
+            "control_hz": float(config.control_hz),
+            "source": "highway-env" if shard.agents == 1 else "highway-env-multiagent",
+            "agent": agent_name,
+            "scenario": ep["scenario_config"],
+            "seed": shard.seed,
+        }
+
+        def emit(
+            clip_id: str, start: int, frames=frames, n_frames=n_frames, common=common, k=k, **kw
+        ) -> None:
+            rel = f"clips/{clip_id}{config.frame_format}"
+            write_frames(np.stack(frames[start : start + L]), out_dir / rel, fps=fps)
+            meta = {
+                "episode_start_frame": start,
+                "episode_frames": n_frames,
+                "frame_size": config.frame_size,
+                "simulation_hz": float(config.simulation_hz),
+            }
+            if shard.agents > 1:
+                meta.update({"agent_index": k, "controlled_vehicles": shard.agents})
+            records.append(ClipRecord(clip_id=clip_id, frames=rel, meta=meta, **common, **kw))
+
+        if collision is not None:
+            c = min(int(collision["frame"]), n_frames - 1)
+            cuts, dropped = collision_cuts(
+                c,
+                n_frames,
+                clip_frames=L,
+                base_range=base_rng,
+                aug_range=aug_rng,
+                augment=config.augment,
+                rng=rng,
+            )
+            stats["dropped_cuts"] += dropped
+            stats["events"] += 1
+            infraction = _json_safe(collision)
+            infraction["scenario_type"] = shard.scenario
+            pre = facts[max(0, c - L) : c + 1]
+            caption = captioner.collision(infraction, pre, spec.road_type, cap_rng)
+            for cut in cuts:
+                suffix = "c0" if cut.index == 0 else f"c0a{cut.index}"
+                emit(
+                    f"{base}-{suffix}",
+                    cut.start,
+                    label="collision",
+                    caption=caption,
+                    collision_frame=cut.position,
+                    augmented=cut.augmented,
+                    parent_id=f"{base}-c0",
+                    infraction=infraction,
+                )
+        usable = n_frames if collision is None else max(0, int(collision["frame"]) - 2 * int(fps))
+        if shard.role == "normal":
+            for cut in normal_windows(
+                usable,
+                clip_frames=L,
+                stride=config.normal_stride_frames,
+                limit=config.normal_clips_per_episode,
+            ):
+                window = facts[cut.start : cut.start + L]
+                emit(
+                    f"{base}-n{cut.index}",
+                    cut.start,
+                    label="normal",
+                    caption=captioner.normal(window, spec.road_type, cap_rng),
+                    parent_id=f"{base}-n",
+                )
+    stats["clips"] = len(records)
+    stats["llm_captions"] = captioner.llm_captions
+    return ShardResult(shard.shard_id, records, stats)
+
+
+def collect_shard(
+    config: CollectConfig, shard: Shard, out_dir: str | os.PathLike
+) -> list[ClipRecord]:
+    """Run one shard and return its clip records (frames are written under ``out_dir/clips``)."""
+    return run_shard(config, shard, out_dir).records
+
+
+_CAPTIONERS: dict[str, Captioner] = {}
+
+
+def _default_captioner(config: CollectConfig) -> Captioner:
+    key = f"{config.captions}|{config.ollama_url}|{config.ollama_models}"
+    if key not in _CAPTIONERS:  # one per process: an unreachable server warns once
+        client = (
+            OllamaClient(config.ollama_url, config.ollama_models)
+            if config.captions == "ollama"
+            else None
+        )
+        _CAPTIONERS[key] = Captioner(client)
+    return _CAPTIONERS[key]
+
+
+def shard_task(args: tuple[dict, dict, str]) -> dict:
+    """Picklable task for executors: (config dict, shard dict, out_dir) -> JSON-safe result."""
+    config_d, shard_d, out_dir = args
+    config = CollectConfig.from_dict(config_d)
+    result = run_shard(config, Shard(**shard_d), out_dir)
+    return {
+        "shard_id": result.shard_id,
+        "records": [r.to_json() for r in result.records],
+        "stats": result.stats,
+    }
+
+
+def shard_to_dict(shard: Shard) -> dict:
+    return asdict(shard)

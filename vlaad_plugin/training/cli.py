@@ -1,0 +1,170 @@
+"""`vlaad train` and `vlaad evaluate`.
+
+```
+vlaad train --manifest FILE --out RUN_DIR [--mil | --no-mil] [--backbone DIR] [--epochs N] [--seed S]
+vlaad evaluate --run RUN_DIR --manifest FILE [--split held-out|train|val|test|all]
+```
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["add_train_arguments", "run_train", "add_evaluate_arguments", "run_evaluate"]
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--manifest", required=True, type=Path, help="clip manifest (JSONL)")
+    parser.add_argument("--out", required=True, type=Path, help="run directory to write")
+    mil = parser.add_mutually_exclusive_group()
+    mil.add_argument(
+        "--mil",
+        dest="mil",
+        action="store_true",
+        default=True,
+        help="main scorer is VLAAD-MIL (default)",
+    )
+    mil.add_argument(
+        "--no-mil", dest="mil", action="store_false", help="main scorer is clip-level VLAAD"
+    )
+    parser.add_argument(
+        "--backbone",
+        type=Path,
+        default=None,
+        help="local X-CLIP checkpoint or VLAAD scorer dir (frozen); default: train "
+        "the offline default backbone on the training split first",
+    )
+    parser.add_argument(
+        "--train-backbone",
+        action="store_true",
+        help="also train the --backbone checkpoint (frozen otherwise)",
+    )
+    parser.add_argument(
+        "--backbone-steps",
+        type=int,
+        default=150,
+        help="budget of backbone training in optimiser steps (default 150)",
+    )
+    parser.add_argument("--backbone-batch", type=int, default=8, help="clips per backbone step")
+    parser.add_argument("--epochs", type=int, default=50, help="head-training epochs (paper: 50)")
+    parser.add_argument("--batch-size", type=int, default=256, help="head batch (paper: 256)")
+    parser.add_argument("--lr", type=float, default=1e-3, help="Adam lr (paper: 1e-3)")
+    parser.add_argument("--weight-decay", type=float, default=1e-4, help="Adam weight decay")
+    parser.add_argument("--seed", type=int, default=0, help="first seed")
+    parser.add_argument("--seeds", type=int, default=5, help="number of head seeds (paper: 5)")
+    parser.add_argument(
+        "--variants",
+        default="zero_shot,no_text,no_adapter,no_mil,full",
+        help="comma-separated rows of the table to train",
+    )
+    parser.add_argument(
+        "--preset",
+        choices=("embedded", "tiny"),
+        default="embedded",
+        help="architecture of the default backbone (tiny: tests / smoke runs)",
+    )
+    parser.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        help="embedding cache (default: .vlaad-cache beside the manifest)",
+    )
+    parser.add_argument(
+        "--skip-bad",
+        action="store_true",
+        help="skip unreadable clips / bad manifest lines (counted) instead of failing",
+    )
+    parser.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _setup_threads(n: int | None) -> None:
+    if n is not None:
+        import torch
+
+        torch.set_num_threads(max(1, n))
+
+
+def _print_summary(run_dir: Path) -> None:
+    table = (run_dir / "table.md").read_text()
+    print(table)
+    print(f"run directory: {run_dir}")
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from vlaad_plugin.config import ScorerConfig
+    from vlaad_plugin.training.trainer import BackboneTrainConfig, TrainConfig, train_scorer
+
+    _setup_threads(args.threads)
+    try:
+        preset = ScorerConfig.tiny(text_encoder="minilm") if args.preset == "tiny" else None
+        run_dir = train_scorer(
+            args.manifest,
+            args.out,
+            mil=args.mil,
+            backbone=args.backbone,
+            train_backbone_too=args.train_backbone,
+            epochs=args.epochs,
+            seed=args.seed,
+            n_seeds=args.seeds,
+            variants=tuple(v.strip() for v in args.variants.split(",") if v.strip()),
+            scorer_config=preset,
+            train_config=TrainConfig(
+                batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay
+            ),
+            backbone_config=BackboneTrainConfig(
+                steps=args.backbone_steps, batch_clips=args.backbone_batch
+            ),
+            cache_dir=args.cache_dir,
+            skip_bad=args.skip_bad,
+            plots=not args.no_plots,
+            progress=not args.quiet,
+        )
+    except (ValueError, FileNotFoundError) as err:
+        print(f"vlaad train: error: {err}", file=sys.stderr)
+        return 2
+    _print_summary(run_dir)
+    return 0
+
+
+def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--run", required=True, type=Path, help="run directory of `vlaad train`")
+    parser.add_argument("--manifest", required=True, type=Path, help="clip manifest (JSONL)")
+    parser.add_argument(
+        "--split",
+        default="held-out",
+        choices=("held-out", "train", "val", "test", "all"),
+        help="clips to evaluate (held-out: test, or val when there is no test)",
+    )
+    parser.add_argument("--cache-dir", type=Path, default=None, help="embedding cache folder")
+    parser.add_argument("--skip-bad", action="store_true", help="skip unreadable clips")
+    parser.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    from vlaad_plugin.training.trainer import evaluate_run
+
+    _setup_threads(args.threads)
+    try:
+        metrics = evaluate_run(
+            args.run,
+            args.manifest,
+            split=args.split,
+            cache_dir=args.cache_dir,
+            skip_bad=args.skip_bad,
+            plots=not args.no_plots,
+            progress=not args.quiet,
+        )
+    except (ValueError, FileNotFoundError) as err:
+        print(f"vlaad evaluate: error: {err}", file=sys.stderr)
+        return 2
+    _print_summary(Path(args.run))
+    keys = ("auc", "f1", "accuracy", "threshold", "split", "n_clips")
+    print(json.dumps({k: metrics[k] for k in keys}))
+    return 0
