@@ -24,8 +24,6 @@ from __future__ import annotations
 import copy
 import inspect
 import json
-import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -49,6 +47,8 @@ from stable_baselines3.dqn.policies import DQNPolicy
 from stable_baselines3.sac.policies import SACPolicy
 from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
+
+from vlaad_plugin._io import atomic_write_bytes
 
 __all__ = [
     "OBS_KEY",
@@ -877,17 +877,6 @@ def _hyperparameters(model: BaseAlgorithm) -> dict[str, Any]:
     return out
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_risk_model(model: BaseAlgorithm, directory: str | Path) -> Path:
     """Write a patched model as `config.json` + `policy.safetensors` (no pickle) and return the dir.
 
@@ -925,8 +914,8 @@ def save_risk_model(model: BaseAlgorithm, directory: str | Path) -> Path:
         "num_timesteps": int(model.num_timesteps),
         "aliases": aliases,
     }
-    _atomic_write(directory / "policy.safetensors", st_save(tensors))
-    _atomic_write(directory / "config.json", json.dumps(config, indent=2).encode())
+    atomic_write_bytes(directory / "policy.safetensors", st_save(tensors))
+    atomic_write_bytes(directory / "config.json", json.dumps(config, indent=2).encode())
     return directory
 
 

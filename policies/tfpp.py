@@ -22,7 +22,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -30,6 +29,8 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from vlaad_plugin._io import atomic_write
 
 __all__ = [
     "TFPPConfig",
@@ -475,8 +476,8 @@ class TFPPStylePolicy(nn.Module):
         if risk is not None:
             meta["risk_injection"] = dict(risk)
         state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        _atomic_write(directory / WEIGHTS_NAME, lambda p: save_file(state, str(p)))
-        _atomic_write(
+        atomic_write(directory / WEIGHTS_NAME, lambda p: save_file(state, str(p)))
+        atomic_write(
             directory / CONFIG_NAME,
             lambda p: p.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n"),
         )
@@ -544,15 +545,3 @@ def load_state_dict_allowing_risk(
             f"{list(result.unexpected_keys)} (only risk_* parameters may be missing)"
         )
     return list(result.missing_keys)
-
-
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        write(tmp_path)
-        os.replace(tmp_path, path)
-    except BaseException:
-        tmp_path.unlink(missing_ok=True)
-        raise

@@ -91,6 +91,23 @@ def test_rerun_skips_finished_stages(smoke_run):
         demo.run_pipeline(demo.PRESETS["quick"], out, progress=False, log=lines.append)
 
 
+def test_changing_only_the_evaluation_reruns_evaluate_and_report(smoke_run, tmp_path):
+    import dataclasses
+    import shutil
+
+    src, _ = smoke_run
+    out = tmp_path / "copy"
+    shutil.copytree(src, out)
+    lines: list[str] = []
+    more_seeds = dataclasses.replace(demo.PRESETS["smoke"], n_seeds=2)
+    demo.run_pipeline(more_seeds, out, progress=False, log=lines.append)
+    assert any("[finetune] cached" in line for line in lines)
+    assert any("[evaluate] running" in line for line in lines)
+    results = json.loads((out / "results.json").read_text())
+    assert results["seeds"] == [0, 1]
+    assert len(results["rows"]["baseline"]) == 2 * more_seeds.n_routes
+
+
 def test_token_preset_still_runs(capsys):
     from vlaad_plugin.cli import main
 

@@ -64,6 +64,8 @@ STAGES = (
     "report",
 )
 ROWS = ("baseline", "finetune_no_token", "finetune_vlaad", "finetune_vlaad_mil")
+# Preset fields that only change the evaluation: a run directory can be re-evaluated with them.
+_EVALUATION_FIELDS = ("n_routes", "n_seeds", "route_seconds", "workers")
 _DEMO_SEED_BASE = 8_000_000  # policy demonstrations (disjoint from collect and route seeds)
 _FINETUNE_SEED_BASE = 8_500_000
 
@@ -172,7 +174,8 @@ PRESETS: dict[str, DemoPreset] = {
         route_seconds=3.0,
         workers=1,
     ),
-    # The README's run: ~20 minutes on 2 CPU cores.
+    # The README's run: the paper's 20 routes x 3 seeds with small models; ~10 minutes on 2 idle
+    # CPU cores (measured), within ~20 minutes on a busy one.
     "quick": DemoPreset(
         name="quick",
         collect="quick",
@@ -185,12 +188,12 @@ PRESETS: dict[str, DemoPreset] = {
         finetune_demo_episodes=5,
         dagger_episodes=5,
         dagger_seconds=6.0,
-        n_routes=10,
-        n_seeds=2,
+        n_routes=20,
+        n_seeds=3,
         route_seconds=12.0,
         workers=2,
     ),
-    # Paper scale: 20 routes x 3 seeds, full-length routes, the default policy.
+    # Paper scale: the full collection, full-length routes (20 x 3), the default policy.
     "full": DemoPreset(
         name="full",
         collect="full",
@@ -306,10 +309,18 @@ class _Run:
         previous = self.state.get("_preset")
         current = json.loads(json.dumps(preset.to_dict()))  # tuples -> lists, as stored
         if previous is not None and previous != current:
-            raise ValueError(
-                f"{root} holds a run of another preset configuration ({previous.get('name')!r}); "
-                "use another --out or delete it"
+            changed = sorted(
+                k for k in set(previous) | set(current) if previous.get(k) != current.get(k)
             )
+            if set(changed) - set(_EVALUATION_FIELDS):
+                raise ValueError(
+                    f"{root} holds a run of another preset configuration "
+                    f"({previous.get('name')!r}; fields {changed} differ); use another --out or "
+                    "delete it"
+                )
+            log(f"evaluation settings changed ({changed}): re-running evaluate and report")
+            for s in ("evaluate", "report"):
+                self.state.pop(s, None)
         self.state["_preset"] = current
         if redo is not None:
             for s in STAGES[STAGES.index(redo) :]:

@@ -25,7 +25,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -33,6 +32,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from vlaad_plugin._io import atomic_write
 
 __all__ = [
     "TrainConfig",
@@ -209,9 +210,9 @@ class DrivingDataset:
 
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_write(path, lambda p: save_file(self.arrays, str(p)))
+        atomic_write(path, lambda p: save_file(self.arrays, str(p)))
         meta = {"format": "vlaad-driving-dataset", "version": 1, "rows": len(self), **self.meta}
-        _atomic_write(
+        atomic_write(
             path.with_suffix(path.suffix + ".json"),
             lambda p: p.write_text(json.dumps(meta, indent=2, sort_keys=True, default=str) + "\n"),
         )
@@ -231,18 +232,6 @@ class DrivingDataset:
         for k in ("format", "version", "rows"):
             meta.pop(k, None)
         return cls(load_file(str(path)), meta)
-
-
-def _atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        write(tmp_path)
-        os.replace(tmp_path, path)
-    except BaseException:
-        tmp_path.unlink(missing_ok=True)
-        raise
 
 
 TICKS_PER_FRAME = 5  # 20 Hz control ticks, 4 Hz frames: the closed-loop RiskToken's frame_stride

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from vlaad_plugin._io import atomic_write_text
+
 __all__ = [
     "ACTION_NAMES",
     "DemoConfig",
@@ -449,7 +451,5 @@ def use_policy_stats(root: str | Path, preprocessor: Any) -> Path:
         merged.update({k: np.asarray(v, dtype=np.float64) for k, v in sub.items()})
         stats[key] = merged
     path = root / "meta" / "stats.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(serialize_dict(stats), indent=4))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(serialize_dict(stats), indent=4))
     return path

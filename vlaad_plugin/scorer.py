@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +18,7 @@ from torch import nn
 from transformers import XCLIPConfig
 
 from ._checks import check_uint8_frames
+from ._io import atomic_write_bytes
 from ._version import __version__
 from .backbone import VideoEncoder, freeze, load_xclip
 from .config import ScorerConfig
@@ -40,19 +39,6 @@ def lse_pool(snippet_logits: torch.Tensor, gamma: float, dim: int = -1) -> torch
     """
     count = snippet_logits.shape[dim]
     return (torch.logsumexp(gamma * snippet_logits, dim=dim) - math.log(count)) / gamma
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 class VLAADScorer(nn.Module):
@@ -239,7 +225,7 @@ class VLAADScorer(nn.Module):
         directory.mkdir(parents=True, exist_ok=True)
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
         meta = {"format": FORMAT, "format_version": str(FORMAT_VERSION)}
-        _atomic_write_bytes(directory / WEIGHTS_NAME, save(tensors, metadata=meta))
+        atomic_write_bytes(directory / WEIGHTS_NAME, save(tensors, metadata=meta))
         document = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -248,7 +234,7 @@ class VLAADScorer(nn.Module):
             "threshold": float(self.threshold),
             "provenance": self.provenance,
         }
-        _atomic_write_bytes(
+        atomic_write_bytes(
             directory / CONFIG_NAME, (json.dumps(document, indent=2) + "\n").encode()
         )
         return directory

@@ -7,6 +7,7 @@ import os
 from collections import Counter
 from pathlib import Path
 
+from vlaad_plugin._io import atomic_write_text
 from vlaad_plugin.collect.config import CollectConfig
 from vlaad_plugin.data.manifest import read_manifest
 
@@ -115,7 +116,5 @@ def write_card(out_dir: str | os.PathLike, config: CollectConfig, shard_entries:
         "",
     ]
     path = out / "DATASET.md"
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text("\n".join(lines))
-    os.replace(tmp, path)
+    atomic_write_text(path, "\n".join(lines))
     return path

@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.collect.card import write_card
 from vlaad_plugin.collect.config import CollectConfig
 from vlaad_plugin.collect.shards import make_shards, shard_task, shard_to_dict
@@ -130,9 +131,7 @@ class _JsonlLog:
 
 
 def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    atomic_write_json(path, obj, indent=2, sort_keys=True)
 
 
 def collect(

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from vlaad_plugin._io import atomic_write
 from vlaad_plugin.training import metrics as M
 
 __all__ = ["plot_risk_traces", "plot_roc", "write_all"]
@@ -25,10 +26,7 @@ def _plt():
 
 
 def _save(fig, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight"))
 
 
 def plot_risk_traces(
