@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from vlaad_plugin._io import atomic_write_json, atomic_write_text
+
 __all__ = [
     "DemoPreset",
     "PRESETS",
@@ -328,9 +330,7 @@ class _Run:
         self._save()
 
     def _save(self) -> None:
-        tmp = self.state_path.with_name(".stages.json.tmp")
-        tmp.write_text(json.dumps(self.state, indent=2) + "\n")
-        os.replace(tmp, self.state_path)
+        atomic_write_json(self.state_path, self.state, indent=2)
 
     def done(self, stage: str) -> bool:
         return stage in self.state
@@ -723,9 +723,7 @@ def run_pipeline(
 
         rows = evaluate(factories, routes, seeds, rollout_cfg, executor=executor, progress=progress)
         eval_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = eval_path.with_name(".records.json.tmp")
-        tmp.write_text(json.dumps(rows))
-        os.replace(tmp, eval_path)
+        atomic_write_json(eval_path, rows)
         return {"episodes": sum(len(v) for v in rows.values())}
 
     r.stage("evaluate", evaluate_stage)
@@ -865,10 +863,10 @@ def _report(
         },
     )
     report.write_results_json(results, root / "results.json")
-    (root / "results.md").write_text(report.results_markdown(results))
+    atomic_write_text(root / "results.md", report.results_markdown(results))
     report.plot_ds_per_route(results, plots / "ds_per_route.png")
     traces_path = root / "eval" / "risk_traces.json"
-    traces_path.write_text(json.dumps(trace_info, indent=1))
+    atomic_write_json(traces_path, trace_info, indent=1)
     return {"wilcoxon": tests}
 
 
@@ -880,9 +878,7 @@ def _finalise_timings(root: Path, r: _Run) -> None:
     results["timings"]["stages_s"] = r.seconds()
     results["timings"]["total_s"] = float(sum(r.seconds().values()))
     report.write_results_json(results, path)
-    tmp = root / ".results.md.tmp"
-    tmp.write_text(report.results_markdown(results))
-    os.replace(tmp, root / "results.md")
+    atomic_write_text(root / "results.md", report.results_markdown(results))
 
 
 # ------------------------------------------------------------------------------- token preset

@@ -17,7 +17,6 @@ enough to recompute every number of the table (`recompute_summary` does).
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -26,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from vlaad_plugin._io import atomic_write, atomic_write_json
 from vlaad_plugin.closedloop.metrics import aggregate
 
 __all__ = [
@@ -60,13 +60,6 @@ RECORD_KEYS = (
     "infraction_penalty",
     "driving_score",
 )
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def _clean(obj: Any) -> Any:
@@ -260,16 +253,12 @@ def results_markdown(results: Mapping[str, Any], *, command: str | None = None) 
 def write_results_json(results: Mapping[str, Any], path: str | os.PathLike) -> Path:
     validate_results(results)
     path = Path(path)
-    _atomic_write(path, (json.dumps(results, indent=1, allow_nan=False) + "\n").encode())
+    atomic_write_json(path, results, indent=1, allow_nan=False)
     return path
 
 
 def _savefig(fig, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    os.replace(tmp, path)
-    return path
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, bbox_inches="tight"))
 
 
 def plot_ds_per_route(results: Mapping[str, Any], path: str | os.PathLike) -> Path:
@@ -371,11 +360,14 @@ def write_risk_gif(
             draw.text((2, img.height - 12), "COLLISION", fill=(255, 0, 0))
         draw.text((img.width - 48, img.height - 12), f"{i / frame_hz:5.2f}s", fill=(0, 0, 0))
         images.append(img)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.gif")
-    images[0].save(
-        tmp, save_all=True, append_images=images[1:], duration=int(1000 / frame_hz), loop=0
+    return atomic_write(
+        path,
+        lambda tmp: images[0].save(
+            tmp,
+            format="GIF",
+            save_all=True,
+            append_images=images[1:],
+            duration=int(1000 / frame_hz),
+            loop=0,
+        ),
     )
-    os.replace(tmp, path)
-    return path

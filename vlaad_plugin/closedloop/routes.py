@@ -201,12 +201,9 @@ def make_routes(
 
 def save_routes(routes: Sequence[Route], path: str | os.PathLike) -> Path:
     """Write routes as JSON (atomically)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps([r.to_dict() for r in routes], indent=2) + "\n")
-    os.replace(tmp, path)
-    return path
+    from vlaad_plugin._io import atomic_write_json
+
+    return atomic_write_json(path, [r.to_dict() for r in routes], indent=2)
 
 
 def load_routes(path: str | os.PathLike) -> list[Route]:
