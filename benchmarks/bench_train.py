@@ -104,6 +104,8 @@ def main() -> None:
         "variant": args.variant,
         "cached_train_s": round(cached_s, 2),
         "cached_train_cpu_s": round(cached_cpu_s, 2),
+        "cached_s_per_epoch": round(cached_s / args.epochs, 3),
+        "cached_cpu_s_per_epoch": round(cached_cpu_s / args.epochs, 3),
         "load_average_1min": round(os.getloadavg()[0], 2),
         "backbone_s_per_window": round(per_window, 5),
         "recompute_train_s_extrapolated": round(recompute_s, 1),
@@ -115,7 +117,8 @@ def main() -> None:
     print(
         f"cached: {args.epochs} epochs on {n_train} train bags x {args.snippets} snippets "
         f"({args.variant}, {args.preset}, {args.threads} threads): {cached_s:.1f} s wall measured "
-        f"({cached_cpu_s:.1f} CPU-s; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)"
+        f"({cached_cpu_s:.1f} CPU-s, {cached_s / args.epochs:.2f} s/epoch; load average "
+        f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)"
     )
     print(
         f"recompute: {per_window * 1e3:.1f} ms per backbone window measured on "

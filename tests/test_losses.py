@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -177,3 +178,43 @@ def test_caption_id_dedup_equals_negative_mask(ids, t, seed):
     clip_mask = L.cosine_embedding_loss(v[:, 0], text, neg)
     clip_ids = L.cosine_embedding_loss(v[:, 0], text, caption_ids=ids_t)
     assert clip_ids.item() == pytest.approx(clip_mask.item(), abs=1e-10)
+
+
+def _reference_alignment(v, text, w, ids):
+    """The pre-optimisation formula: normalise everything, dense (B, B) negative mask."""
+    vn, c = F.normalize(v, dim=-1, eps=1e-8), F.normalize(text, dim=-1, eps=1e-8)
+    pos = (1 - (w * (vn * c[:, None]).sum(-1)).sum(-1)).mean()
+    neg_w = ((ids[:, None] != ids[None, :]) & ~torch.eye(len(ids), dtype=torch.bool)).double()
+    cos = torch.einsum("btd,ud->btu", vn, c).clamp_min(0)
+    return pos + (torch.einsum("bt,btu->bu", w, cos) * neg_w).sum() / neg_w.sum().clamp_min(1)
+
+
+def test_fast_mil_cosine_matches_reference_values_and_grads():
+    g = torch.Generator().manual_seed(0)
+    ids = torch.randint(0, 4, (12,), generator=g)
+    text = torch.randn(4, 6, generator=g, dtype=torch.float64)[ids]
+    v = torch.randn(12, 5, 6, generator=g, dtype=torch.float64, requires_grad=True)
+    v2 = v.detach().clone().requires_grad_(True)
+    z = torch.randn(12, 5, generator=g, dtype=torch.float64)
+    y = torch.randint(0, 2, (12,), generator=g)
+    got = L.mil_cosine_loss(v, text, z, y, caption_ids=ids)
+    w = torch.where(y.bool()[:, None], torch.softmax(10 * z, -1), torch.full_like(z, 0.2))
+    want = _reference_alignment(v2, text, w, ids)
+    torch.testing.assert_close(got, want)
+    got.backward(), want.backward()
+    torch.testing.assert_close(v.grad, v2.grad)
+
+
+def test_cosine_to_captions_gradcheck():
+    g = torch.Generator().manual_seed(1)
+    v = torch.randn(7, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    r = F.normalize(torch.randn(3, 5, generator=g, dtype=torch.float64), dim=-1).requires_grad_()
+    assert torch.autograd.gradcheck(lambda a, b: L._CosineToCaptions.apply(a, b, 1e-8), (v, r))
+
+
+def test_lse_pool_backward_has_no_subnormals():
+    z = torch.tensor([[0.0, -4.0, 5.0]], requires_grad=True)  # gamma 10: an e^-90 weight
+    L.lse_pool(z, 10.0).sum().backward()
+    tiny = torch.finfo(torch.float32).tiny
+    assert not ((z.grad != 0) & (z.grad.abs() < tiny)).any()
+    assert z.grad[0, 2].item() > 0.99

@@ -18,6 +18,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "vlaad_plugin.distributed.ddp",
         "train scorer heads data-parallel (torchrun; one process without it)",
     ),
+    "train-policy-ddp": (
+        "vlaad_plugin.distributed.ddp_policy",
+        "behaviour-clone the TF++-style policy data-parallel (torchrun; one process without it)",
+    ),
     "export": ("vlaad_plugin.export.cli", "export a scorer to ONNX"),
     "demo": ("vlaad_plugin.demo", "the main job: the closed-loop comparison end to end"),
 }

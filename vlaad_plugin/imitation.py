@@ -295,6 +295,7 @@ def train_bc(
     lr: float | None = None,
     risk: np.ndarray | None = None,
     log: Callable[[str], None] | None = print,
+    parallel=None,
 ) -> TrainResult:
     """Behaviour cloning (L1 waypoints + weighted CE speed classes) with AdamW, in place.
 
@@ -305,6 +306,11 @@ def train_bc(
         config: hyperparameters (default ``TrainConfig()``); ``lr`` overrides ``config.lr``.
         risk: (N,) risk per row for a risk-injected policy.
         log: called with one line per epoch (None: silent).
+        parallel: optional data-parallel hooks (None: one process, unchanged behaviour), e.g.
+            ``vlaad_plugin.distributed.ddp_policy.RowShardedDDP``: ``setup(policy)`` returns the
+            module to run forward (a DDP wrapper), ``rows(idx)`` this process's rows of the
+            global batch ``idx``, ``loss(policy, out, waypoints, speed_class, idx, rows)`` the
+            loss to back-propagate and the global batch's parts, ``teardown(policy)``.
 
     Returns:
         A :class:`TrainResult` with per-epoch mean loss / l1 / ce / seconds / steps.
@@ -354,6 +360,7 @@ def train_bc(
     result = TrainResult(expected_steps=epochs * batches_per_epoch, config=config.to_dict())
     gen = np.random.default_rng(config.seed)
     cls_targets = policy.speed_to_class(torch.from_numpy(data["target_speed"])).cpu()
+    model = parallel.setup(policy) if parallel is not None else policy
     policy.train()
     for epoch in range(epochs):
         t0 = time.perf_counter()
@@ -362,19 +369,22 @@ def train_bc(
         steps = 0
         for b in range(batches_per_epoch):
             idx = np.sort(order[b * config.batch_size : (b + 1) * config.batch_size])
-            image = torch.from_numpy(data["frames"][idx]).to(device)
-            speed = torch.from_numpy(data["speed"][idx]).to(device)
-            command = torch.from_numpy(data["command"][idx]).to(device)
+            rows = parallel.rows(idx) if parallel is not None else idx  # this process's rows
+            image = torch.from_numpy(data["frames"][rows]).to(device)
+            speed = torch.from_numpy(data["speed"][rows]).to(device)
+            command = torch.from_numpy(data["command"][rows]).to(device)
             tp = (
-                torch.from_numpy(data["target_point"][idx]).to(device)
+                torch.from_numpy(data["target_point"][rows]).to(device)
                 if pc.use_target_point
                 else None
             )
-            kwargs = {"risk": torch.from_numpy(risk[idx]).to(device)} if injected else {}
-            out = policy(image, speed, command, tp, **kwargs)
-            loss, parts = policy.loss(
-                out, torch.from_numpy(data["waypoints"][idx]), cls_targets[idx]
-            )
+            kwargs = {"risk": torch.from_numpy(risk[rows]).to(device)} if injected else {}
+            out = model(image, speed, command, tp, **kwargs)
+            waypoints = torch.from_numpy(data["waypoints"][rows])
+            if parallel is None:
+                loss, parts = policy.loss(out, waypoints, cls_targets[rows])
+            else:
+                loss, parts = parallel.loss(policy, out, waypoints, cls_targets, idx, rows)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if config.grad_clip > 0:
@@ -392,6 +402,8 @@ def train_bc(
                 f"epoch {epoch + 1}/{epochs}: loss {record['loss']:.4f} (l1 {record['l1']:.4f}, "
                 f"ce {record['ce']:.4f}) {steps} steps {record['seconds']:.2f}s"
             )
+    if parallel is not None:
+        parallel.teardown(policy)
     policy.eval()
     if result.steps != result.expected_steps or result.epochs != epochs:
         raise RuntimeError(
@@ -409,6 +421,7 @@ def pretrain(
     config: TrainConfig | None = None,
     seed: int = 0,
     log: Callable[[str], None] | None = print,
+    parallel=None,
 ):
     """Train a fresh ``TFPPStylePolicy`` by behaviour cloning -> the pretrained checkpoint.
 
@@ -427,7 +440,7 @@ def pretrain(
         )
     config = config or TrainConfig(seed=seed)
     policy = TFPPStylePolicy(policy_config, seed=seed)
-    result = train_bc(policy, data, epochs=epochs, config=config, log=log)
+    result = train_bc(policy, data, epochs=epochs, config=config, log=log, parallel=parallel)
     policy.metadata = {
         "train_config": config.to_dict(),
         "pretrain": {"epochs": epochs, "steps": result.steps, "rows": len(data), "seed": seed},
@@ -446,6 +459,7 @@ def finetune(
     config: TrainConfig | None = None,
     copy_policy: bool = True,
     log: Callable[[str], None] | None = print,
+    parallel=None,
 ):
     """Fine-tune a pretrained policy for ``epochs`` (5) at ``lr`` (1e-4), other settings unchanged.
 
@@ -462,6 +476,7 @@ def finetune(
             ``policy.metadata["train_config"]``, else ``TrainConfig()``.
         copy_policy: train a deep copy (default) so the pretrained policy stays untouched.
         log: per-epoch log line sink.
+        parallel: data-parallel hooks passed to :func:`train_bc` (None: one process).
 
     Returns:
         ``(policy, TrainResult)``; ``result.steps == epochs * ceil(N / batch_size)`` is checked.
@@ -488,7 +503,9 @@ def finetune(
         risk = compute_risk(data, token)
         if log is not None:
             log(f"risk computed causally for {len(data)} rows in {time.perf_counter() - t0:.2f}s")
-    result = train_bc(policy, data, epochs=epochs, config=config, lr=lr, risk=risk, log=log)
+    result = train_bc(
+        policy, data, epochs=epochs, config=config, lr=lr, risk=risk, log=log, parallel=parallel
+    )
     meta = dict(getattr(policy, "metadata", {}))
     meta["finetune"] = {
         "epochs": epochs,

@@ -404,7 +404,9 @@ def train_heads_ddp(scorer, data, splits, variant: str, seed: int, config, ctx: 
         groups = [{"params": params, "weight_decay": config.weight_decay}]
         if weighting is not None:
             groups.append({"params": list(weighting.parameters()), "weight_decay": 0.0})
-        opt = torch.optim.Adam(groups, lr=config.lr)
+        opt = T._adam(
+            groups, config.lr
+        )  # the same optimiser as train_heads (fused where available)
         train = torch.as_tensor(splits["train"])
         labels = data.labels
         pos_weight = L.pos_weight_from_labels(labels[train])

@@ -73,6 +73,52 @@ def _negative_weights(
     return neg.float()
 
 
+def _flush_tiny(weights: torch.Tensor) -> torch.Tensor:
+    """Zero the weights below ``eps**2`` of their dtype (~1.4e-14 in float32).
+
+    Softmax attention with ``gamma = 10`` routinely puts 1e-40-sized weights on the snippets far
+    below the bag's maximum; those flow as subnormal floats through the backward pass, where every
+    matmul and elementwise op that touches them runs 10-100x slower on x86 CPUs. Rows of the
+    attention sum to one (their largest entry is >= 1/T), so an entry below ``eps**2`` contributes
+    far less than one float rounding step to any sum it enters: dropping it is a no-op up to
+    rounding, but keeps the backward pass free of subnormals.
+    """
+    tiny = torch.finfo(weights.dtype).eps ** 2
+    return weights.masked_fill(weights < tiny, 0.0)
+
+
+class _CosineToCaptions(torch.autograd.Function):
+    """``cos[n, u] = (v_n . r_u) / max(|v_n|, eps)`` for rows ``v (N, D)`` and captions ``r (U, D)``.
+
+    The same value as ``normalize(v) @ r.T`` (captions already unit-norm), with a hand-written
+    backward that touches the ``(N, D)`` side twice instead of the ~6 elementwise passes autograd
+    takes through ``F.normalize``:
+    ``dv_n = s_n (G_n @ r) - s_n^2 (sum_u G_nu cos_nu) v_n`` with ``s_n = 1 / max(|v_n|, eps)``
+    (the second term vanishes where the norm is clamped to ``eps``).
+    """
+
+    @staticmethod
+    def forward(ctx, video, reps, eps):  # noqa: D102 (autograd protocol)
+        norm = torch.linalg.vector_norm(video, dim=-1)  # (N,)
+        inv = 1.0 / norm.clamp_min(eps)  # (N,)
+        cos = (video @ reps.T) * inv.unsqueeze(-1)  # (N, U)
+        ctx.save_for_backward(video, reps, inv, cos, norm > eps)
+        return cos
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):  # noqa: D102
+        video, reps, inv, cos, unclamped = ctx.saved_tensors
+        scaled = grad * inv.unsqueeze(-1)  # (N, U)
+        grad_video = grad_reps = None
+        if ctx.needs_input_grad[0]:
+            coef = -(scaled * cos).sum(-1) * inv * unclamped.to(inv.dtype)  # (N,)
+            grad_video = (scaled @ reps).addcmul_(video, coef.unsqueeze(-1))  # (N, D)
+        if ctx.needs_input_grad[1]:
+            grad_reps = scaled.T @ video  # (U, D)
+        return grad_video, grad_reps, None
+
+
 def _pooled_alignment(
     video: torch.Tensor,
     text: torch.Tensor,
@@ -88,19 +134,21 @@ def _pooled_alignment(
         caption_ids: ``(B,)`` ints, equal for equal captions: negatives are the pairs with
             different ids, computed once per distinct caption (same value as the mask
             ``ids[:, None] != ids[None, :]``, cheaper when captions repeat).
+
+    The video side is never normalised as a ``(B, T, D)`` tensor: ``cos = (v . c) / max(|v|,
+    eps)`` comes from one matmul against the (normalised) captions and a ``(B, T)`` norm
+    (:class:`_CosineToCaptions`), the same value as ``normalize(v) . c`` up to rounding with a
+    much cheaper backward; each bag's own-caption cosine is a column of that matrix.
     """
-    b = video.shape[0]
+    b, t = video.shape[0], video.shape[1]
     if video.shape[-1] != text.shape[-1]:
         raise ValueError(
             f"video and caption embeddings must share their last dimension; got video "
             f"{tuple(video.shape)} and text {tuple(text.shape)} (adapter output width != caption "
             "embedding width?)"
         )
-    v = F.normalize(video, dim=-1, eps=1e-8)  # (B, T, D)
     c = F.normalize(text, dim=-1, eps=1e-8)  # (B, D)
-    # Matching pairs: sum_t w_bt (1 - cos(v_bt, c_b)) = 1 - sum_t w_bt cos(v_bt, c_b).
-    own = (v * c.unsqueeze(1)).sum(-1)  # (B, T)
-    pos = (1.0 - (weights * own).sum(-1)).mean()
+    own_col = None  # (B,) column of cos holding each bag's own caption, when there is one
     if caption_ids is not None and negative_mask is None:
         if caption_ids.shape != (b,):
             raise ValueError(f"caption_ids must be ({b},), got {tuple(caption_ids.shape)}")
@@ -110,10 +158,21 @@ def _pooled_alignment(
         reps = c[first]  # (U, D) one embedding per distinct caption
         pair_w = counts.to(c.dtype).unsqueeze(0).expand(b, -1).clone()  # (B, U)
         pair_w[torch.arange(b), inverse] = 0.0  # same caption: not a negative
+        if torch.equal(reps[inverse], c):  # equal ids carry equal captions (the usual case)
+            own_col = inverse
     else:
         reps = c
         pair_w = _negative_weights(b, negative_mask, c.device)  # (B, B)
-    cos = torch.einsum("btd,ud->btu", v, reps)  # (B, T, U)
+        own_col = torch.arange(b, device=c.device)
+    d = video.shape[-1]
+    cos = _CosineToCaptions.apply(video.reshape(b * t, d), reps, 1e-8).view(b, t, -1)  # (B, T, U)
+    # Matching pairs: sum_t w_bt (1 - cos(v_bt, c_b)) = 1 - sum_t w_bt cos(v_bt, c_b).
+    if own_col is not None:
+        own = cos.gather(-1, own_col.view(b, 1, 1).expand(b, t, 1)).squeeze(-1)  # (B, T)
+    else:  # equal ids but different caption embeddings: compare each bag with its own
+        v = F.normalize(video, dim=-1, eps=1e-8)  # (B, T, D)
+        own = (v * c.unsqueeze(1)).sum(-1)  # (B, T)
+    pos = (1.0 - (weights * own).sum(-1)).mean()
     neg_terms = torch.einsum("bt,btu->bu", weights, cos.clamp_min(0.0))  # (B, U)
     neg = (neg_terms * pair_w).sum() / pair_w.sum().clamp_min(1.0)
     return pos + neg
@@ -218,10 +277,43 @@ def _check_mask(logits: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor
     return mask
 
 
+def _lse_value(
+    snippet_logits: torch.Tensor, gamma: float, mask: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(bag logits ``(B,)``, masked scaled logits ``(B, T)``) of LSE pooling."""
+    scaled = gamma * snippet_logits  # (B, T)
+    if mask is None:
+        count = torch.full_like(scaled[..., 0], float(snippet_logits.shape[-1]))
+    else:
+        scaled = scaled.masked_fill(~mask, float("-inf"))
+        count = mask.sum(dim=-1).to(scaled.dtype)
+    return (torch.logsumexp(scaled, dim=-1) - torch.log(count)) / gamma, scaled
+
+
+class _LSEPool(torch.autograd.Function):
+    """LSE pooling whose gradient is the attention ``softmax(gamma z)``, tiny entries zeroed."""
+
+    @staticmethod
+    def forward(ctx, snippet_logits, gamma, mask):  # noqa: D102 (autograd protocol)
+        pooled, scaled = _lse_value(snippet_logits, gamma, mask)
+        ctx.save_for_backward(_flush_tiny(torch.softmax(scaled, dim=-1)))  # (B, T)
+        return pooled
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):  # noqa: D102
+        (attn,) = ctx.saved_tensors
+        return grad.unsqueeze(-1) * attn, None, None  # d z_bag / d z_t = attn_t
+
+
 def lse_pool(
     snippet_logits: torch.Tensor, gamma: float = 10.0, mask: torch.Tensor | None = None
 ) -> torch.Tensor:
     """Temperature LSE pooling: ``(logsumexp(gamma z) - log T) / gamma`` over the last dim.
+
+    Its gradient is the attention ``softmax(gamma z)`` with entries below ``eps**2`` of the dtype
+    set to zero (see :func:`_flush_tiny`: the same value up to rounding, no subnormal floats in
+    the backward pass). First derivatives only (no double backward).
 
     Args:
         snippet_logits: ``(B, T)`` snippet logits ``z_t``.
@@ -233,13 +325,9 @@ def lse_pool(
     """
     _check_gamma(gamma)
     mask = _check_mask(snippet_logits, mask)
-    scaled = gamma * snippet_logits  # (B, T)
-    if mask is None:
-        count = torch.full_like(scaled[..., 0], float(snippet_logits.shape[-1]))
-    else:
-        scaled = scaled.masked_fill(~mask, float("-inf"))
-        count = mask.sum(dim=-1).to(scaled.dtype)
-    return (torch.logsumexp(scaled, dim=-1) - torch.log(count)) / gamma  # (B,)
+    if snippet_logits.requires_grad and torch.is_grad_enabled():
+        return _LSEPool.apply(snippet_logits, float(gamma), mask)
+    return _lse_value(snippet_logits, gamma, mask)[0]
 
 
 def lse_attention(
@@ -299,7 +387,7 @@ def mil_cosine_loss(
             f"(want ({b},)), text {tuple(text.shape)} (want ({b}, D))"
         )
     mask = _check_mask(snippet_logits, mask)
-    attn = lse_attention(snippet_logits, gamma, mask)  # (B, T)
+    attn = _flush_tiny(lse_attention(snippet_logits, gamma, mask))  # (B, T)
     if detach_attention:
         attn = attn.detach()
     if mask is None:

@@ -275,6 +275,28 @@ def _youden_probability(labels: np.ndarray, logits: np.ndarray) -> float:
     return float(M.youden_threshold(labels, M.sigmoid(logits))[0])
 
 
+def _adam(groups: list[dict], lr: float) -> torch.optim.Adam:
+    """Adam (the paper's optimiser); the fused kernel where torch has it (same update rule)."""
+    try:
+        return torch.optim.Adam(groups, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):  # e.g. a dtype/device without a fused kernel
+        return torch.optim.Adam(groups, lr=lr)
+
+
+def _batch_bags(data: _Data, lengths: torch.Tensor, b: torch.Tensor):
+    """Bags ``b`` cut to their longest valid length: ``(b, T, P)`` and a ``(b, T)`` mask.
+
+    The mask is None when every bag of the batch fills all ``T`` snippets (the usual case):
+    pooling with ``mask=None`` is the same computation without the masking passes.
+    """
+    n = lengths[b]  # (b,)
+    t_max = int(n.max())
+    bags = data.bags[b, :t_max] if t_max < data.bags.shape[1] else data.bags[b]
+    if bool((n == t_max).all()):
+        return bags, None
+    return bags, data.mask[b, :t_max]
+
+
 def train_heads(
     scorer,
     data: _Data,
@@ -298,23 +320,23 @@ def train_heads(
         groups = [{"params": params, "weight_decay": config.weight_decay}]
         if weighting is not None:
             groups.append({"params": list(weighting.parameters()), "weight_decay": 0.0})
-        opt = torch.optim.Adam(groups, lr=config.lr)
+        opt = _adam(groups, config.lr)
         train = torch.as_tensor(splits["train"])
         labels = data.labels
         pos_weight = L.pos_weight_from_labels(labels[train])
         gamma = head.config.mil_gamma
         gen = torch.Generator().manual_seed(seed)
         history: list[float] = []
+        lengths = data.mask.sum(-1) if mil else None  # (N,) valid snippets per bag, once
         for _ in range(config.epochs):
             order = train[torch.randperm(train.numel(), generator=gen)]
-            total, count = 0.0, 0
+            total = torch.zeros((), dtype=torch.float64)  # float64 running sum, as before
+            count = 0
             for s in range(0, order.numel(), config.batch_size):
                 b = order[s : s + config.batch_size]
                 y = labels[b]
                 if mil:
-                    bags, mask = data.bags[b], data.mask[b]
-                    t_max = int(mask.sum(-1).max())
-                    bags, mask = bags[:, :t_max], mask[:, :t_max]
+                    bags, mask = _batch_bags(data, lengths, b)  # (b, T, P), (b, T) or None
                     adapted, snippet = head.head(bags)  # (b, T, D), (b, T)
                     logit = L.lse_pool(snippet, gamma, mask)  # (b,)
                 else:
@@ -342,9 +364,9 @@ def train_heads(
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
-                total += float(loss.detach()) * b.numel()
+                total += loss.detach().double() * b.numel()
                 count += b.numel()
-            history.append(total / max(count, 1))
+            history.append(float(total) / max(count, 1))
             if bar is not None:
                 bar.update(1)
         head.eval()
