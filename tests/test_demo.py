@@ -119,5 +119,40 @@ def test_token_preset_still_runs(capsys):
 def test_unsupported_policy_is_a_clear_error(capsys):
     from vlaad_plugin.cli import main
 
-    assert main(["demo", "--preset", "smoke", "--policy", "sb3", "--out", "/nonexistent"]) == 2
-    assert "--policy sb3" in capsys.readouterr().err
+    # sb3 has a pipeline now (test_sb3_policy_smoke...); lerobot is still unsupported.
+    assert main(["demo", "--preset", "smoke", "--policy", "lerobot", "--out", "/nonexistent"]) == 2
+    assert "--policy lerobot" in capsys.readouterr().err
+
+
+def test_sb3_policy_smoke_reuses_scorers_and_writes_the_same_table(smoke_run, tmp_path):
+    import shutil
+
+    src, _ = smoke_run
+    out = tmp_path / "sb3"
+    shutil.copytree(src, out)
+    smoke = demo.PRESETS["smoke"]
+    with pytest.raises(ValueError, match="--policy tfpp"):  # the TF++ policy stages are cached
+        demo.run_pipeline(smoke, out, progress=False, log=[].append, policy="sb3")
+    lines: list[str] = []
+    demo.run_pipeline(smoke, out, progress=False, log=lines.append, redo="demos", policy="sb3")
+    assert any("[scorers] cached" in line for line in lines)
+    results = json.loads((out / "results.json").read_text())
+    R.validate_results(results)
+    assert results["policy"] == "sb3"
+    for row in R.ROWS:
+        assert len(results["rows"][row]) == smoke.n_routes * smoke.n_seeds
+    assert results["timings"]["per_tick_ms"]["finetune_vlaad_mil"]["token"] > 0.0
+    ft = json.loads((out / "stages.json").read_text())["finetune"]["info"]
+    assert {r["epochs"] for r in ft.values()} == {5} and {r["lr"] for r in ft.values()} == {1e-4}
+    assert 0.0 < ft["finetune_vlaad_mil"]["mean_risk"] < 1.0
+    from gymnasium import spaces
+
+    from vlaad_plugin.adapters.sb3 import load_risk_model
+
+    base = out / "policies-sb3"
+    assert not isinstance(
+        load_risk_model(base / "finetune_no_token").observation_space, spaces.Dict
+    )
+    assert isinstance(load_risk_model(base / "finetune_vlaad_mil").observation_space, spaces.Dict)
+    assert "sb3 policy" in (out / "results.md").read_text()
+    assert (out / "plots/risk_traces.png").stat().st_size > 0

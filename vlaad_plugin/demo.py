@@ -1,8 +1,11 @@
 """`vlaad demo`: the main job — the paper's closed-loop comparison, end to end, in highway-env.
 
 ```
-vlaad demo [--preset smoke|quick|full|token] [--out DIR] [--policy tfpp] [--workers N]
+vlaad demo [--preset smoke|quick|full|token] [--out DIR] [--policy tfpp|sb3] [--workers N]
 ```
+
+``--policy sb3``: the same stages and table for a Stable-Baselines3 PPO
+(`vlaad_plugin.closedloop.other_policies`); its run directory defaults to ``runs/demo-<preset>-sb3``.
 
 Stages (each cached in the run directory; a re-run skips the finished ones, ``--redo STAGE``
 re-runs one stage and everything after it):
@@ -70,6 +73,7 @@ ROWS = ("baseline", "finetune_no_token", "finetune_vlaad", "finetune_vlaad_mil")
 _EVALUATION_FIELDS = ("n_routes", "n_seeds", "route_seconds", "workers")
 _DEMO_SEED_BASE = 8_000_000  # policy demonstrations (disjoint from collect and route seeds)
 _FINETUNE_SEED_BASE = 8_500_000
+_PIPELINE_POLICIES = ("tfpp", "sb3")  # --policy values with a closed-loop pipeline
 
 
 @dataclass(frozen=True)
@@ -264,15 +268,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.preset == "token":
         return _run_token(args)
-    if args.policy != "tfpp":
+    if args.policy not in _PIPELINE_POLICIES:
         print(
             f"vlaad demo: error: --policy {args.policy}: the closed-loop pipeline is implemented for "
-            "the TF++-style policy; the SB3 / LeRobot adapters have their own fine-tuning "
-            "(vlaad_plugin.finetune_sb3, vlaad_plugin.finetune_lerobot) but no closed-loop table yet",
+            "the TF++-style policy and SB3 (PPO); the LeRobot adapter has its own fine-tuning "
+            "(vlaad_plugin.finetune_lerobot) but no closed-loop table yet",
             file=sys.stderr,
         )
         return 2
-    out = args.out or Path("runs") / f"demo-{args.preset}"
+    suffix = "" if args.policy == "tfpp" else f"-{args.policy}"
+    out = args.out or Path("runs") / f"demo-{args.preset}{suffix}"
     executor = None
     if getattr(args, "executor", "process") != "process" or getattr(args, "ray_address", None):
         from vlaad_plugin.distributed.ray_executor import executor_from_args
@@ -289,6 +294,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.quiet,
             seed=args.seed,
             executor=executor,
+            **({} if args.policy == "tfpp" else {"policy": args.policy}),
         )
     except (ValueError, FileNotFoundError) as err:
         print(f"vlaad demo: error: {err}", file=sys.stderr)
@@ -432,6 +438,7 @@ def run_pipeline(
     seed: int = 0,
     executor: Any = None,
     log=print,
+    policy: str = "tfpp",
 ) -> Path:
     """Run (or resume) the whole pipeline into ``out_dir``; returns the run directory.
 
@@ -447,6 +454,8 @@ def run_pipeline(
         executor: any ``executor(fn, items)`` (e.g. ``vlaad_plugin.distributed.RayExecutor``)
             for collection, demonstrations and closed-loop episodes; default: local processes.
         log: where stage lines go.
+        policy: ``"tfpp"`` (the TF++-style policy) or ``"sb3"`` (a Stable-Baselines3 PPO,
+            `vlaad_plugin.closedloop.other_policies`): the policy of the demos .. report stages.
     """
     import torch
 
@@ -460,7 +469,18 @@ def run_pipeline(
     if workers < 1:
         raise ValueError(f"workers: expected an int >= 1, got {workers}")
     root = Path(out_dir)
+    if policy not in _PIPELINE_POLICIES:
+        raise ValueError(f"policy: expected one of {_PIPELINE_POLICIES}, got {policy!r}")
     r = _Run(root, preset, redo, log)
+    if policy != "tfpp" or "_policy" in r.state:
+        previous = r.state.get("_policy", "tfpp")
+        if previous != policy and any(r.done(s) for s in STAGES[STAGES.index("demos") :]):
+            raise ValueError(
+                f"{root} holds policy stages of --policy {previous}; use another --out, or "
+                f"--redo demos to redo the policy stages with --policy {policy}"
+            )
+        r.state["_policy"] = policy
+        r._save()
     external = executor
     executor = external if external is not None else _executor(workers)
 
@@ -545,6 +565,25 @@ def run_pipeline(
         return {"open_loop": out}
 
     sinfo = r.stage("scorers", scorers_stage)
+    if policy != "tfpp":
+        return _run_other_policy(
+            policy,
+            r,
+            preset,
+            root,
+            train_configs=train_configs,
+            held_out=held_out,
+            frame_size=frame_size,
+            scorer_dirs=scorer_dirs,
+            sinfo=sinfo,
+            manifest_path=manifest_path,
+            workers=workers,
+            executor=executor,
+            progress=progress,
+            seed=seed,
+            log=log,
+            t_start=t_start,
+        )
     pcfg = _policy_config(preset, frame_size)
 
     # 3. demos -----------------------------------------------------------------------------
@@ -768,8 +807,179 @@ def _collision_episode(rows: dict[str, list[dict]]) -> tuple[str, dict] | None:
     return None
 
 
+def _run_other_policy(
+    policy,
+    r,
+    preset,
+    root,
+    *,
+    train_configs,
+    held_out,
+    frame_size,
+    scorer_dirs,
+    sinfo,
+    manifest_path,
+    workers,
+    executor,
+    progress,
+    seed,
+    log,
+    t_start,
+) -> Path:
+    """Stages demos .. report for ``--policy sb3`` (`vlaad_plugin.closedloop.other_policies`)."""
+    from vlaad_plugin.closedloop import other_policies as op
+
+    policy_dirs = {row: root / f"policies-{policy}" / row for row in ROWS}
+    policy_dirs["baseline"] = root / f"policies-{policy}" / "pretrained"
+    data_path = root / f"policy_data-{policy}" / "finetune.safetensors"
+    pretrain_epochs = op.PRETRAIN_EPOCH_FACTOR * preset.pretrain_epochs
+
+    r.stage(
+        "demos",
+        lambda: {
+            "note": "expert demonstrations are collected inside the pretrain stage "
+            "(finetune_sb3.collect_relabelled, beta 1: the expert drives)",
+            "episodes": preset.demo_episodes * len(train_configs),
+            "seconds": preset.demo_seconds,
+        },
+    )
+    r.stage(
+        "pretrain",
+        lambda: op.sb3_pretrain(
+            train_configs,
+            policy_dirs["baseline"],
+            episodes=preset.demo_episodes,
+            seconds=preset.demo_seconds,
+            epochs=preset.pretrain_epochs,
+            frame_size=frame_size,
+            seed=seed,
+            seed_base=_DEMO_SEED_BASE,
+        ),
+    )
+    finfo = r.stage(
+        "finetune_data",
+        lambda: op.sb3_finetune_data(
+            policy_dirs["baseline"],
+            train_configs,
+            data_path,
+            expert_episodes=preset.finetune_demo_episodes,
+            expert_seconds=preset.demo_seconds,
+            dagger_episodes=preset.dagger_episodes,
+            dagger_seconds=preset.dagger_seconds,
+            frame_size=frame_size,
+            seed=seed,
+            seed_base=_FINETUNE_SEED_BASE,
+        ),
+    )
+    r.stage(
+        "finetune",
+        lambda: op.sb3_finetune_rows(
+            policy_dirs["baseline"],
+            data_path,
+            policy_dirs,
+            scorer_dirs,
+            epochs=preset.finetune_epochs,
+            lr=preset.finetune_lr,
+            seed=seed,
+        ),
+    )
+
+    from vlaad_plugin.closedloop.rollout import RolloutConfig
+    from vlaad_plugin.closedloop.routes import make_routes
+
+    routes = make_routes(held_out, preset.n_routes, duration_s=preset.route_seconds)
+    seeds = list(range(preset.n_seeds))
+    rollout_cfg = RolloutConfig(frame_size=frame_size, control_hz=op.CONTROL_HZ)
+    factories = {
+        row: op.SB3AgentFactory(
+            str(policy_dirs[row].resolve()),
+            None if scorer is None else str(scorer_dirs[scorer].resolve()),
+        )
+        for row, scorer in (
+            ("baseline", None),
+            ("finetune_no_token", None),
+            ("finetune_vlaad", "vlaad"),
+            ("finetune_vlaad_mil", "vlaad_mil"),
+        )
+    }
+    eval_path = root / "eval" / "records.json"
+
+    def evaluate_stage():
+        from vlaad_plugin.closedloop.rollout import evaluate
+
+        rows = evaluate(factories, routes, seeds, rollout_cfg, executor=executor, progress=progress)
+        eval_path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(eval_path, rows)
+        return {"episodes": sum(len(v) for v in rows.values())}
+
+    r.stage("evaluate", evaluate_stage)
+    notes = [
+        f"{len(routes)} routes x {len(seeds)} seed(s): routes are (held-out scenario configuration, "
+        f"seed) pairs over {held_out} (the collected dataset's val split).",
+        "Policy: Stable-Baselines3 PPO (MlpPolicy 64-64, highway-env Kinematics observation, "
+        f"20 Hz), behaviour-cloned ({pretrain_epochs} epochs at lr {op.PRETRAIN_LR:g}) on the "
+        "privileged expert's demonstrations on the train-split configurations.",
+        f"Fine-tuning set shared by the three fine-tuned rows: {finfo.get('rows')} expert-labelled "
+        f"states ({finfo.get('policy_rows')} visited by the pretrained policy half of the time, "
+        "DAgger beta 0.5); token rows: adapters.sb3.inject_risk, risk of each token on the same "
+        "states (4 Hz frames).",
+        f"Fine-tuning: {preset.finetune_epochs} epochs at lr {preset.finetune_lr:g} for each row.",
+    ]
+
+    def report_stage():
+        return _report(
+            root,
+            preset,
+            json.loads(eval_path.read_text()),
+            routes,
+            seeds,
+            rollout_cfg,
+            factories,
+            scorer_dirs,
+            {
+                "manifest": str(manifest_path),
+                "train_configs": train_configs,
+                "held_out_configs": held_out,
+                "frame_size": frame_size,
+                "policy_config": {
+                    "policy": policy,
+                    "algorithm": "PPO",
+                    "net_arch": [64, 64],
+                    "observation": "Kinematics",
+                    "control_hz": op.CONTROL_HZ,
+                    "pretrain_epochs": pretrain_epochs,
+                    "pretrain_lr": op.PRETRAIN_LR,
+                },
+                "open_loop": sinfo.get("open_loop"),
+                "finetune_data": finfo,
+                "workers": workers,
+                "seed": seed,
+            },
+            r,
+            t_start,
+            policy=policy,
+            notes=notes,
+        )
+
+    r.stage("report", report_stage)
+    _finalise_timings(root, r)
+    return root
+
+
 def _report(
-    root, preset, rows, routes, seeds, rollout_cfg, factories, scorer_dirs, extra, r, t_start
+    root,
+    preset,
+    rows,
+    routes,
+    seeds,
+    rollout_cfg,
+    factories,
+    scorer_dirs,
+    extra,
+    r,
+    t_start,
+    policy="tfpp",
+    notes=None,
 ):
     from vlaad_plugin import RiskToken
     from vlaad_plugin.closedloop import report, stats
@@ -829,7 +1039,7 @@ def _report(
             "traces": traces,
         }
     )
-    notes = [
+    notes = notes or [
         f"{len(routes)} routes x {len(seeds)} seed(s): routes are (held-out scenario configuration, "
         f"seed) pairs over {extra['held_out_configs']} (the collected dataset's val split).",
         "Policy data: expert demonstrations (hindsight labels = the expert's plan) on the train-split "
@@ -854,7 +1064,7 @@ def _report(
             **extra,
         },
         versions=_versions(),
-        policy="tfpp",
+        policy=policy,
         preset=preset.name,
         timings={
             "per_tick_ms": per_tick,
