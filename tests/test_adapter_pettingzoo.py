@@ -8,30 +8,12 @@ import pytest
 pytest.importorskip("pettingzoo")
 pytest.importorskip("highway_env")
 
+from _backends import MeanBackend  # noqa: E402
 from pettingzoo.test import parallel_api_test  # noqa: E402
 
 from vlaad_plugin import RiskToken  # noqa: E402
 from vlaad_plugin.adapters.pettingzoo import parallel_env  # noqa: E402
 from vlaad_plugin.sim.env import render_frame  # noqa: E402
-
-
-class MeanBackend:
-    """A cheap RiskToken backend (the token's buffering and streams are the real code)."""
-
-    num_frames = 4
-
-    def prepare(self, frames):
-        return frames.reshape(len(frames), -1).mean(axis=1, keepdims=True) / 255.0  # (N, 1)
-
-    def score(self, windows):  # (M, K, 1)
-        weights = np.arange(1, self.num_frames + 1)[None, :]
-        return (windows[..., 0] * weights).sum(axis=1) - 2.0  # (M,)
-
-    def zeros(self, shape, like):
-        return np.zeros(shape, dtype=like.dtype)
-
-    def index(self, array):
-        return array
 
 
 def make(token=None, n_agents=3, **kwargs):

@@ -11,6 +11,7 @@ import pytest
 pytest.importorskip("stable_baselines3")
 import gymnasium as gym  # noqa: E402
 import torch  # noqa: E402
+from _backends import MeanBackend  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
@@ -67,25 +68,6 @@ class PixelEnv(gym.Env):
         frame[..., 0] = int(127 + 120 * self._state[0])
         frame[: 8 + self.t, :, 1] = 200
         return frame
-
-
-class MeanBackend:
-    """A cheap RiskToken backend (the token's buffering and streams are the real code)."""
-
-    num_frames = 4
-
-    def prepare(self, frames):
-        return frames.reshape(len(frames), -1).mean(axis=1, keepdims=True) / 255.0  # (N, 1)
-
-    def score(self, windows):  # (M, K, 1)
-        weights = np.arange(1, self.num_frames + 1)[None, :]
-        return (windows[..., 0] * weights).sum(axis=1) - 2.0  # (M,)
-
-    def zeros(self, shape, like):
-        return np.zeros(shape, dtype=like.dtype)
-
-    def index(self, array):
-        return array
 
 
 def mean_token(stride: int = 1) -> RiskToken:
