@@ -547,24 +547,11 @@ def train_scorer_ddp(
     t_train = time.perf_counter() - t_train
     if ctx.is_main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        main = next(r for r in results if r.variant == main_variant and r.seed == seed)
-        final = T._make_head(scorer, main.use_adapter, seed)
-        final.load_state_dict({**final.state_dict(), **main.state})
-        final.threshold = main.threshold
-        final.provenance = {
-            "manifest": str(Path(manifest).resolve()),
-            "manifest_hash": cache.path.name,
-            "variant": main_variant,
-            "mil": main.mil,
-            "seed": seed,
-            "epochs": tcfg.epochs,
-            "backbone": str(backbone_dir.resolve()) if backbone_dir else str(backbone),
-            "backbone_trained": False,
-            "world_size": ctx.world_size,
-        }
-        final.save_pretrained(run_dir)
-        for res in results:
-            T._save_head(run_dir, res)
+        final = T._save_final_scorer(
+            run_dir, scorer, results, main_variant, seed, manifest, cache, tcfg,
+            backbone=str(backbone_dir.resolve()) if backbone_dir else str(backbone),
+            backbone_trained=False, world_size=ctx.world_size,
+        )  # fmt: skip
         eval_split = "test" if splits["test"].size else "val"
         T._write_outputs(
             run_dir, final, results, data, splits[eval_split], eval_split, tcfg.eval_batch_size,

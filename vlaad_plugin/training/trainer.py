@@ -840,6 +840,43 @@ def _build_scorer(backbone: str | os.PathLike | None, config, seed: int):
     )
 
 
+def _save_final_scorer(
+    run_dir: Path,
+    scorer,
+    results,
+    main_variant: str,
+    seed: int,
+    manifest,
+    cache,
+    tcfg,
+    *,
+    backbone: str | None,
+    backbone_trained: bool,
+    **extra_provenance: Any,
+):
+    """The run's scorer (the main variant's heads at `seed`) with its provenance, saved at
+    `run_dir`, plus every trained head under `run_dir/heads`. Returns the scorer."""
+    main = next(r for r in results if r.variant == main_variant and r.seed == seed)
+    final = _make_head(scorer, main.use_adapter, seed)
+    final.load_state_dict({**final.state_dict(), **main.state})
+    final.threshold = main.threshold
+    final.provenance = {
+        "manifest": str(Path(manifest).resolve()),
+        "manifest_hash": cache.path.name,
+        "variant": main_variant,
+        "mil": main.mil,
+        "seed": seed,
+        "epochs": tcfg.epochs,
+        "backbone": backbone,
+        "backbone_trained": backbone_trained,
+        **extra_provenance,
+    }
+    final.save_pretrained(run_dir)
+    for res in results:
+        _save_head(run_dir, res)
+    return final
+
+
 def train_scorer(
     manifest: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -968,23 +1005,11 @@ def train_scorer(
         if bar is not None:
             bar.close()
 
-    main = next(r for r in results if r.variant == main_variant and r.seed == seed)
-    final = _make_head(scorer, main.use_adapter, seed)
-    final.load_state_dict({**final.state_dict(), **main.state})
-    final.threshold = main.threshold
-    final.provenance = {
-        "manifest": str(Path(manifest).resolve()),
-        "manifest_hash": cache.path.name,
-        "variant": main_variant,
-        "mil": main.mil,
-        "seed": seed,
-        "epochs": tcfg.epochs,
-        "backbone": str(backbone_dir.resolve()) if backbone_dir else None,
-        "backbone_trained": bool(backbone_info.get("trained")),
-    }
-    final.save_pretrained(run_dir)
-    for res in results:
-        _save_head(run_dir, res)
+    final = _save_final_scorer(
+        run_dir, scorer, results, main_variant, seed, manifest, cache, tcfg,
+        backbone=str(backbone_dir.resolve()) if backbone_dir else None,
+        backbone_trained=bool(backbone_info.get("trained")),
+    )  # fmt: skip
     counterpart = "no_mil" if mil else "full"
     if export_counterpart and counterpart in variants:
         export_variant(run_dir, counterpart, run_dir / counterpart, seed)
