@@ -272,7 +272,9 @@ class TFPPAgent:
     def act_env(self, env, command: int | None = None, target_point=None) -> np.ndarray:
         """Render the env's frame (``vlaad_plugin.sim.render_frame``) and act on it.
 
-        ``command`` defaults to ``vlaad_plugin.imitation.navigation_command(env)``, as in training.
+        ``command`` defaults to ``vlaad_plugin.imitation.navigation_command(env)`` and, for a policy
+        with ``use_target_point``, ``target_point`` to the route's target point
+        (``vlaad_plugin.closedloop.demos.route_target_point``), as in training.
         """
         from vlaad_plugin.sim.env import render_frame
 
@@ -280,6 +282,10 @@ class TFPPAgent:
             from vlaad_plugin.imitation import navigation_command
 
             command = navigation_command(env)
+        if target_point is None and self.policy.config.use_target_point:
+            from vlaad_plugin.closedloop.demos import route_target_point
+
+            target_point = route_target_point(env)
         frame = render_frame(env)
         speed = float(env.unwrapped.vehicle.speed)
         return self.act(frame, speed, command, target_point)

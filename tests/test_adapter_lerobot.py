@@ -428,3 +428,17 @@ def test_finetune_moves_risk_weights_and_loss_falls(demo_dataset, tmp_path):
     assert adapter.risk_info(control.policy) is None and control.steps == with_risk.steps
     with pytest.raises(ValueError, match="epochs must be an int >= 1"):
         ft.FinetuneConfig(epochs=0)
+
+
+def test_sample_every_trains_on_the_query_frames_only(demo_dataset):
+    from vlaad_plugin import finetune_lerobot as ft
+
+    ds, _ = demo_dataset  # 2 episodes x 10 frames: frames 0 and 5 of each are query frames
+    base = _tiny("act", n_state=5)
+    train = ft.open_dataset(ds, base.config)
+    pre, post = ft.make_processors(base, train)
+    cfg = ft.FinetuneConfig(epochs=2, lr=1e-4, batch_size=1, sample_every=5)
+    result = ft.train_policy(base, pre, post, train, cfg, drop_risk=True)
+    assert result.steps == 2 * 4
+    with pytest.raises(ValueError, match="sample_every must be an int >= 1"):
+        ft.FinetuneConfig(sample_every=0)

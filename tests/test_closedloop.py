@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from vlaad_plugin.closedloop import metrics as M
 from vlaad_plugin.closedloop import report as R
 from vlaad_plugin.closedloop import stats as S
-from vlaad_plugin.closedloop.routes import Route, episode_seed, make_routes
+from vlaad_plugin.closedloop.routes import Route, episode_seed, interleave_scenarios, make_routes
 
 
 def _inf(*types):
@@ -172,6 +172,22 @@ def test_routes_cycle_configs_with_distinct_seeds():
         make_routes(["merge"], 1)
     with pytest.raises(ValueError, match="variant"):
         Route("merge", 9, 0, 10.0, 100.0)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.sampled_from(["highway", "merge", "roundabout", "x-y"]), st.integers(0, 5)),
+        max_size=15,
+    )
+)
+def test_interleave_scenarios_covers_every_scenario_first(pairs):
+    configs = [f"{s}/v{v}" for s, v in pairs]
+    out = interleave_scenarios(configs)
+    assert sorted(out) == sorted(set(configs))  # a permutation of the distinct configurations
+    scenarios = {c.rpartition("/v")[0] for c in configs}
+    for k in range(len(out) + 1):
+        assert len({c.rpartition("/v")[0] for c in out[:k]}) == min(k, len(scenarios))
 
 
 def test_rollout_constant_agent_on_a_real_route():

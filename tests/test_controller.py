@@ -125,6 +125,10 @@ def test_agent_act_env_on_highway_env():
         if terminated or truncated:
             break
     assert agent.last["waypoints"].shape == (4, 2) and np.all(np.abs(agent.last["action"]) <= 1)
+    # A target-point policy gets the route's target point from the env, as in training.
+    agent = TFPPAgent(TFPPStylePolicy(TFPPConfig.tiny(use_target_point=True), seed=0))
+    agent.reset()
+    assert agent.act_env(env).shape == (2,)
     env.close()
 
 

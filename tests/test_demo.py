@@ -116,14 +116,6 @@ def test_token_preset_still_runs(capsys):
     assert "backbone_calls=" in printed and "RiskToken on highway-fast-v0" in printed
 
 
-def test_unsupported_policy_is_a_clear_error(capsys):
-    from vlaad_plugin.cli import main
-
-    # sb3 has a pipeline now (test_sb3_policy_smoke...); lerobot is still unsupported.
-    assert main(["demo", "--preset", "smoke", "--policy", "lerobot", "--out", "/nonexistent"]) == 2
-    assert "--policy lerobot" in capsys.readouterr().err
-
-
 def test_sb3_policy_smoke_reuses_scorers_and_writes_the_same_table(smoke_run, tmp_path):
     import shutil
 
@@ -156,3 +148,47 @@ def test_sb3_policy_smoke_reuses_scorers_and_writes_the_same_table(smoke_run, tm
     assert isinstance(load_risk_model(base / "finetune_vlaad_mil").observation_space, spaces.Dict)
     assert "sb3 policy" in (out / "results.md").read_text()
     assert (out / "plots/risk_traces.png").stat().st_size > 0
+
+
+def test_lerobot_policy_smoke_trains_act_and_writes_the_same_table(smoke_run, tmp_path):
+    import shutil
+
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    from vlaad_plugin.adapters import lerobot as adapter
+    from vlaad_plugin.closedloop import lerobot_policy as lp
+
+    src, _ = smoke_run
+    out = tmp_path / "lerobot"
+    shutil.copytree(src, out)
+    smoke = demo.PRESETS["smoke"]
+    lines: list[str] = []
+    demo.run_pipeline(smoke, out, progress=False, log=lines.append, redo="demos", policy="lerobot")
+    assert any("[scorers] cached" in line for line in lines)
+    results = json.loads((out / "results.json").read_text())
+    R.validate_results(results)
+    assert results["policy"] == "lerobot"
+    for row in R.ROWS:
+        assert len(results["rows"][row]) == smoke.n_routes * smoke.n_seeds
+    assert results["timings"]["per_tick_ms"]["finetune_vlaad_mil"]["token"] > 0.0
+    stages = json.loads((out / "stages.json").read_text())
+    ft = stages["finetune"]["info"]
+    assert {r["epochs"] for r in ft.values()} == {5} and {r["lr"] for r in ft.values()} == {1e-4}
+    assert len({r["steps"] for r in ft.values()}) == 1  # same states, same number of steps
+    # The real LeRobot classes read what the pipeline wrote.
+    base = out / "policies-lerobot"
+    assert isinstance(ACTPolicy.from_pretrained(str(base / "pretrained")), ACTPolicy)
+    assert adapter.risk_info(adapter.from_pretrained(base / "finetune_vlaad_mil")) is not None
+    assert not (base / "finetune_no_token" / adapter.RISK_MARKER_FILE).exists()
+    data = out / "policy_data-lerobot"
+    a = LeRobotDataset("local", root=data / "finetune_vlaad")
+    b = LeRobotDataset("local", root=data / "finetune_vlaad_mil")
+    sa, sb = (np.asarray(d.hf_dataset["observation.state"]) for d in (a, b))
+    assert sa.shape[1] == len(lp.STATE_NAMES) + 1
+    np.testing.assert_array_equal(sa[:, :-1], sb[:, :-1])  # same states, each token's own risk
+    assert not np.array_equal(sa[:, -1], sb[:, -1])
+    assert "lerobot policy" in (out / "results.md").read_text()
+    with pytest.raises(ValueError, match="risk-injected"):
+        lp.ACTAgentFactory(str(base / "finetune_vlaad_mil")).build()

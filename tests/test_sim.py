@@ -107,6 +107,7 @@ def test_infraction_log_fields(kind):
         if log:
             break
     assert log, "no collision happened"
+    assert len(log) == 1, log  # one contact, one infraction
     first = log[0]
     assert first["type"] == kind
     assert first["tick"] == env.tick and first["frame"] == -(-env.tick // 5)
@@ -120,6 +121,18 @@ def test_infraction_log_fields(kind):
     assert not term
     _, _, term, _, _ = env.step(ZERO)
     assert not term and u.vehicle.crashed
+
+
+def test_a_contact_logged_from_both_sides_is_one_infraction():
+    env = make_env("highway", seed=2, observation="none")
+    env.reset()
+    u = env.unwrapped
+    ego, other = u.vehicle, next(v for v in u.road.vehicles if v is not u.vehicle)
+    # Both vehicles of a predicted overlap crash in their own sub-step: (ego, other), (other, ego).
+    u.road.contacts = [(1, ego, other), (1, other, ego), (1, ego, None), (1, ego, None)]
+    new = env._collect_infractions()
+    assert [i["type"] for i in new] == ["vehicle", "layout"]
+    assert new[0]["other_id"] is not None and new[1]["other_class"] == "static.unknown"
 
 
 def test_offroad_is_an_infraction():

@@ -1,11 +1,12 @@
 """`vlaad demo`: the main job — the paper's closed-loop comparison, end to end, in highway-env.
 
 ```
-vlaad demo [--preset smoke|quick|full|token] [--out DIR] [--policy tfpp|sb3] [--workers N]
+vlaad demo [--preset smoke|quick|full|token] [--out DIR] [--policy tfpp|sb3|lerobot] [--workers N]
 ```
 
-``--policy sb3``: the same stages and table for a Stable-Baselines3 PPO
-(`vlaad_plugin.closedloop.other_policies`); its run directory defaults to ``runs/demo-<preset>-sb3``.
+``--policy sb3`` / ``--policy lerobot``: the same stages and table for a Stable-Baselines3 PPO
+(`vlaad_plugin.closedloop.other_policies`) or LeRobot's ACT (`vlaad_plugin.closedloop.lerobot_policy`);
+their run directories default to ``runs/demo-<preset>-sb3`` / ``runs/demo-<preset>-lerobot``.
 
 Stages (each cached in the run directory; a re-run skips the finished ones, ``--redo STAGE``
 re-runs one stage and everything after it):
@@ -46,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from vlaad_plugin._io import atomic_write_json, atomic_write_text
+from vlaad_plugin.closedloop.routes import interleave_scenarios
 
 __all__ = [
     "DemoPreset",
@@ -73,7 +75,7 @@ ROWS = ("baseline", "finetune_no_token", "finetune_vlaad", "finetune_vlaad_mil")
 _EVALUATION_FIELDS = ("n_routes", "n_seeds", "route_seconds", "workers")
 _DEMO_SEED_BASE = 8_000_000  # policy demonstrations (disjoint from collect and route seeds)
 _FINETUNE_SEED_BASE = 8_500_000
-_PIPELINE_POLICIES = ("tfpp", "sb3")  # --policy values with a closed-loop pipeline
+_PIPELINE_POLICIES = ("tfpp", "sb3", "lerobot")  # --policy values with a closed-loop pipeline
 
 
 @dataclass(frozen=True)
@@ -268,14 +270,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.preset == "token":
         return _run_token(args)
-    if args.policy not in _PIPELINE_POLICIES:
-        print(
-            f"vlaad demo: error: --policy {args.policy}: the closed-loop pipeline is implemented for "
-            "the TF++-style policy and SB3 (PPO); the LeRobot adapter has its own fine-tuning "
-            "(vlaad_plugin.finetune_lerobot) but no closed-loop table yet",
-            file=sys.stderr,
-        )
-        return 2
     suffix = "" if args.policy == "tfpp" else f"-{args.policy}"
     out = args.out or Path("runs") / f"demo-{args.preset}{suffix}"
     executor = None
@@ -411,6 +405,8 @@ def _versions() -> dict[str, str]:
         "gymnasium",
         "highway-env",
         "scipy",
+        "stable-baselines3",
+        "lerobot",
     ):
         try:
             out[pkg] = metadata.version(pkg)
@@ -454,8 +450,9 @@ def run_pipeline(
         executor: any ``executor(fn, items)`` (e.g. ``vlaad_plugin.distributed.RayExecutor``)
             for collection, demonstrations and closed-loop episodes; default: local processes.
         log: where stage lines go.
-        policy: ``"tfpp"`` (the TF++-style policy) or ``"sb3"`` (a Stable-Baselines3 PPO,
-            `vlaad_plugin.closedloop.other_policies`): the policy of the demos .. report stages.
+        policy: ``"tfpp"`` (the TF++-style policy), ``"sb3"`` (a Stable-Baselines3 PPO,
+            `vlaad_plugin.closedloop.other_policies`) or ``"lerobot"`` (LeRobot's ACT,
+            `vlaad_plugin.closedloop.lerobot_policy`): the policy of the demos .. report stages.
     """
     import torch
 
@@ -517,6 +514,8 @@ def run_pipeline(
             f"{manifest_path}: expected clips with scenario configurations in both the train and "
             f"the val split (scenario-based splits), got train {train_configs}, val {held_out}"
         )
+    # The fine-tuning sets draw their episodes from the front of this order: every scenario first.
+    mixed = interleave_scenarios(train_configs)
     frame_size = int(cinfo.get("collect_config", {}).get("frame_size", 0))
     if not frame_size:
         from vlaad_plugin.data.video import load_clip
@@ -648,9 +647,7 @@ def run_pipeline(
 
         parts, info = [], {}
         if preset.finetune_demo_episodes:
-            configs = [
-                train_configs[e % len(train_configs)] for e in range(preset.finetune_demo_episodes)
-            ]
+            configs = [mixed[e % len(mixed)] for e in range(preset.finetune_demo_episodes)]
             tasks = []
             for e, c in enumerate(configs):
                 scenario, variant = _parse(c)
@@ -674,7 +671,7 @@ def run_pipeline(
 
             dagger_tasks = []
             for e in range(preset.dagger_episodes):
-                scenario, variant = _parse(train_configs[e % len(train_configs)])
+                scenario, variant = _parse(mixed[e % len(mixed)])
                 demo_task = DemoTask(
                     scenario,
                     variant,
@@ -826,14 +823,115 @@ def _run_other_policy(
     log,
     t_start,
 ) -> Path:
-    """Stages demos .. report for ``--policy sb3`` (`vlaad_plugin.closedloop.other_policies`)."""
-    from vlaad_plugin.closedloop import other_policies as op
-
+    """Stages demos .. report for ``--policy sb3`` (`closedloop.other_policies`) and ``--policy
+    lerobot`` (`closedloop.lerobot_policy`)."""
     policy_dirs = {row: root / f"policies-{policy}" / row for row in ROWS}
     policy_dirs["baseline"] = root / f"policies-{policy}" / "pretrained"
-    data_path = root / f"policy_data-{policy}" / "finetune.safetensors"
-    pretrain_epochs = op.PRETRAIN_EPOCH_FACTOR * preset.pretrain_epochs
+    data_dir = root / f"policy_data-{policy}"
+    stages = _sb3_stages if policy == "sb3" else _lerobot_stages
+    factory, control_hz, policy_config, notes = stages(
+        r,
+        preset,
+        policy_dirs,
+        data_dir,
+        train_configs=train_configs,
+        frame_size=frame_size,
+        scorer_dirs=scorer_dirs,
+        executor=executor,
+        progress=progress,
+        seed=seed,
+        log=log,
+    )
+    from vlaad_plugin.closedloop.rollout import RolloutConfig
+    from vlaad_plugin.closedloop.routes import make_routes
 
+    routes = make_routes(held_out, preset.n_routes, duration_s=preset.route_seconds)
+    seeds = list(range(preset.n_seeds))
+    rollout_cfg = RolloutConfig(frame_size=frame_size, control_hz=control_hz)
+    factories = {
+        row: factory(
+            str(policy_dirs[row].resolve()),
+            None if scorer is None else str(scorer_dirs[scorer].resolve()),
+        )
+        for row, scorer in (
+            ("baseline", None),
+            ("finetune_no_token", None),
+            ("finetune_vlaad", "vlaad"),
+            ("finetune_vlaad_mil", "vlaad_mil"),
+        )
+    }
+    eval_path = root / "eval" / "records.json"
+
+    def evaluate_stage():
+        from vlaad_plugin.closedloop.rollout import evaluate
+
+        rows = evaluate(factories, routes, seeds, rollout_cfg, executor=executor, progress=progress)
+        eval_path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(eval_path, rows)
+        return {"episodes": sum(len(v) for v in rows.values())}
+
+    r.stage("evaluate", evaluate_stage)
+    notes = [
+        f"{len(routes)} routes x {len(seeds)} seed(s): routes are (held-out scenario configuration, "
+        f"seed) pairs over {held_out} (the collected dataset's val split).",
+        *notes,
+        f"Fine-tuning: {preset.finetune_epochs} epochs at lr {preset.finetune_lr:g} for each row.",
+    ]
+
+    def report_stage():
+        return _report(
+            root,
+            preset,
+            json.loads(eval_path.read_text()),
+            routes,
+            seeds,
+            rollout_cfg,
+            factories,
+            scorer_dirs,
+            {
+                "manifest": str(manifest_path),
+                "train_configs": train_configs,
+                "held_out_configs": held_out,
+                "frame_size": frame_size,
+                "policy_config": {"policy": policy, **policy_config},
+                "open_loop": sinfo.get("open_loop"),
+                "finetune_data": r.info("finetune_data"),
+                "workers": workers,
+                "seed": seed,
+            },
+            r,
+            t_start,
+            policy=policy,
+            notes=notes,
+        )
+
+    r.stage("report", report_stage)
+    _finalise_timings(root, r)
+    return root
+
+
+def _finetune_set_sizes(preset, frame_size, seed) -> dict[str, Any]:
+    """The fine-tuning set's sizes and seeds, shared by the SB3 and LeRobot stages."""
+    return {
+        "expert_episodes": preset.finetune_demo_episodes,
+        "expert_seconds": preset.demo_seconds,
+        "dagger_episodes": preset.dagger_episodes,
+        "dagger_seconds": preset.dagger_seconds,
+        "frame_size": frame_size,
+        "seed": seed,
+        "seed_base": _FINETUNE_SEED_BASE,
+    }
+
+
+def _sb3_stages(
+    r, preset, policy_dirs, data_dir, *, train_configs, frame_size, scorer_dirs, seed, **_
+):
+    """demos .. finetune for a Stable-Baselines3 PPO; returns (factory, control Hz, policy
+    config, notes)."""
+    from vlaad_plugin.closedloop import other_policies as op
+
+    data_path = data_dir / "finetune.safetensors"
+    pretrain_epochs = op.PRETRAIN_EPOCH_FACTOR * preset.pretrain_epochs
     r.stage(
         "demos",
         lambda: {
@@ -860,15 +958,9 @@ def _run_other_policy(
         "finetune_data",
         lambda: op.sb3_finetune_data(
             policy_dirs["baseline"],
-            train_configs,
+            interleave_scenarios(train_configs),
             data_path,
-            expert_episodes=preset.finetune_demo_episodes,
-            expert_seconds=preset.demo_seconds,
-            dagger_episodes=preset.dagger_episodes,
-            dagger_seconds=preset.dagger_seconds,
-            frame_size=frame_size,
-            seed=seed,
-            seed_base=_FINETUNE_SEED_BASE,
+            **_finetune_set_sizes(preset, frame_size, seed),
         ),
     )
     r.stage(
@@ -883,39 +975,7 @@ def _run_other_policy(
             seed=seed,
         ),
     )
-
-    from vlaad_plugin.closedloop.rollout import RolloutConfig
-    from vlaad_plugin.closedloop.routes import make_routes
-
-    routes = make_routes(held_out, preset.n_routes, duration_s=preset.route_seconds)
-    seeds = list(range(preset.n_seeds))
-    rollout_cfg = RolloutConfig(frame_size=frame_size, control_hz=op.CONTROL_HZ)
-    factories = {
-        row: op.SB3AgentFactory(
-            str(policy_dirs[row].resolve()),
-            None if scorer is None else str(scorer_dirs[scorer].resolve()),
-        )
-        for row, scorer in (
-            ("baseline", None),
-            ("finetune_no_token", None),
-            ("finetune_vlaad", "vlaad"),
-            ("finetune_vlaad_mil", "vlaad_mil"),
-        )
-    }
-    eval_path = root / "eval" / "records.json"
-
-    def evaluate_stage():
-        from vlaad_plugin.closedloop.rollout import evaluate
-
-        rows = evaluate(factories, routes, seeds, rollout_cfg, executor=executor, progress=progress)
-        eval_path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(eval_path, rows)
-        return {"episodes": sum(len(v) for v in rows.values())}
-
-    r.stage("evaluate", evaluate_stage)
     notes = [
-        f"{len(routes)} routes x {len(seeds)} seed(s): routes are (held-out scenario configuration, "
-        f"seed) pairs over {held_out} (the collected dataset's val split).",
         "Policy: Stable-Baselines3 PPO (MlpPolicy 64-64, highway-env Kinematics observation, "
         f"20 Hz), behaviour-cloned ({pretrain_epochs} epochs at lr {op.PRETRAIN_LR:g}) on the "
         "privileged expert's demonstrations on the train-split configurations.",
@@ -923,47 +983,128 @@ def _run_other_policy(
         f"states ({finfo.get('policy_rows')} visited by the pretrained policy half of the time, "
         "DAgger beta 0.5); token rows: adapters.sb3.inject_risk, risk of each token on the same "
         "states (4 Hz frames).",
-        f"Fine-tuning: {preset.finetune_epochs} epochs at lr {preset.finetune_lr:g} for each row.",
     ]
+    config = {
+        "algorithm": "PPO",
+        "net_arch": [64, 64],
+        "observation": "Kinematics",
+        "control_hz": op.CONTROL_HZ,
+        "pretrain_epochs": pretrain_epochs,
+        "pretrain_lr": op.PRETRAIN_LR,
+    }
+    return op.SB3AgentFactory, op.CONTROL_HZ, config, notes
 
-    def report_stage():
-        return _report(
-            root,
-            preset,
-            json.loads(eval_path.read_text()),
-            routes,
-            seeds,
-            rollout_cfg,
-            factories,
+
+def _lerobot_stages(
+    r,
+    preset,
+    policy_dirs,
+    data_dir,
+    *,
+    train_configs,
+    frame_size,
+    scorer_dirs,
+    executor,
+    progress,
+    seed,
+    log,
+):
+    """demos .. finetune for LeRobot's ACT; returns (factory, control Hz, policy config, notes)."""
+    from vlaad_plugin.closedloop import lerobot_policy as lp
+
+    demos_root = data_dir / "demos"
+    roots = {name: data_dir / f"finetune_{name}" for name in ("vlaad", "vlaad_mil")}
+    epoch_log = log if progress else None
+    dinfo = r.stage(
+        "demos",
+        lambda: lp.act_demos(
+            train_configs,
+            demos_root,
+            episodes=preset.demo_episodes,
+            seconds=preset.demo_seconds,
+            frame_size=frame_size,
+            seed=seed,
+            seed_base=_DEMO_SEED_BASE,
+            executor=executor,
+            progress=progress,
+        ),
+    )
+    pinfo = r.stage(
+        "pretrain",
+        lambda: lp.act_pretrain(
+            demos_root,
+            policy_dirs["baseline"],
+            epochs=preset.pretrain_epochs,
+            seed=seed,
+            tiny=preset.policy == "tiny",
+            log=epoch_log,
+        ),
+    )
+    finfo = r.stage(
+        "finetune_data",
+        lambda: lp.act_finetune_data(
+            policy_dirs["baseline"],
+            interleave_scenarios(train_configs),
+            roots,
             scorer_dirs,
-            {
-                "manifest": str(manifest_path),
-                "train_configs": train_configs,
-                "held_out_configs": held_out,
-                "frame_size": frame_size,
-                "policy_config": {
-                    "policy": policy,
-                    "algorithm": "PPO",
-                    "net_arch": [64, 64],
-                    "observation": "Kinematics",
-                    "control_hz": op.CONTROL_HZ,
-                    "pretrain_epochs": pretrain_epochs,
-                    "pretrain_lr": op.PRETRAIN_LR,
-                },
-                "open_loop": sinfo.get("open_loop"),
-                "finetune_data": finfo,
-                "workers": workers,
-                "seed": seed,
-            },
-            r,
-            t_start,
-            policy=policy,
-            notes=notes,
-        )
+            **_finetune_set_sizes(preset, frame_size, seed),
+            executor=executor,
+            progress=progress,
+        ),
+    )
+    r.stage(
+        "finetune",
+        lambda: lp.act_finetune_rows(
+            policy_dirs["baseline"],
+            roots,
+            policy_dirs,
+            epochs=preset.finetune_epochs,
+            lr=preset.finetune_lr,
+            seed=seed,
+            log=epoch_log,
+        ),
+    )
+    from lerobot.policies.act.configuration_act import ACTConfig
 
-    r.stage("report", report_stage)
-    _finalise_timings(root, r)
-    return root
+    side = min(frame_size, lp.MAX_IMAGE)
+    act = lp.act_config(side, tiny=preset.policy == "tiny")
+    notes = [
+        f"Policy: LeRobot ACTPolicy (dim {act.dim_model}, ResNet-18 from scratch, {side} px image "
+        f"+ state {list(lp.STATE_NAMES)}), queried at 4 Hz for chunks of {lp.CHUNK_SIZE} actions "
+        f"at 20 Hz ({lp.FRAME_STRIDE} executed); behaviour-cloned {pinfo.get('epochs')} epochs at "
+        f"lr {lp.PRETRAIN_LR:g} on {dinfo.get('query_states')} query states of the privileged "
+        "expert's demonstrations on the train-split configurations.",
+        f"Fine-tuning set shared by the three fine-tuned rows: {finfo.get('query_states')} "
+        f"expert-labelled query states ({finfo.get('episodes')} episodes; "
+        f"{finfo.get('policy_ticks')} of {finfo.get('ticks')} ticks driven by the pretrained "
+        "policy, DAgger beta 0.5 per 4 Hz chunk); token rows: adapters.lerobot.inject_risk, each "
+        "token's causal risk on the same states as the last observation.state entry.",
+    ]
+    config = {
+        "class": f"{ACTConfig.__module__}.ACTConfig",
+        "act": {
+            k: getattr(act, k)
+            for k in (
+                "chunk_size",
+                "n_action_steps",
+                "dim_model",
+                "n_heads",
+                "dim_feedforward",
+                "n_encoder_layers",
+                "n_decoder_layers",
+                "latent_dim",
+                "vision_backbone",
+                "pretrained_backbone_weights",
+            )
+        },
+        "image_side": side,
+        "state_names": list(lp.STATE_NAMES),
+        "control_hz": lp.CONTROL_HZ,
+        "pretrain_epochs": pinfo.get("epochs"),
+        "pretrain_lr": lp.PRETRAIN_LR,
+        "batch_size": lp.BATCH_SIZE,
+    }
+    return lp.ACTAgentFactory, lp.CONTROL_HZ, config, notes
 
 
 def _report(

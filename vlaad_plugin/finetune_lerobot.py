@@ -50,6 +50,9 @@ class FinetuneConfig:
         seed: seeds the data order and the policy's stochastic parts.
         max_steps_per_epoch: cap on batches per epoch (``None``: the whole dataset) — for smoke
             runs only.
+        sample_every: train on the frames whose index in their episode is a multiple of this
+            (1: every frame). A policy queried every k ticks (ACT with ``n_action_steps`` k) learns
+            from exactly its query states, while its action chunks keep the dataset's full rate.
         device: torch device string.
     """
 
@@ -60,10 +63,11 @@ class FinetuneConfig:
     grad_clip_norm: float = 10.0
     seed: int = 0
     max_steps_per_epoch: int | None = None
+    sample_every: int = 1
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "seed"):
+        for name in ("epochs", "batch_size", "seed", "sample_every"):
             value = getattr(self, name)
             low = 0 if name == "seed" else 1
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
@@ -199,6 +203,10 @@ def train_policy(
     device = torch.device(cfg.device)
     policy.to(device)
     policy.train()
+    if cfg.sample_every > 1:
+        frame_index = np.asarray(dataset.hf_dataset["frame_index"]).reshape(-1)  # (N,)
+        keep = np.flatnonzero(frame_index % cfg.sample_every == 0)
+        dataset = torch.utils.data.Subset(dataset, keep.tolist())
     loader = torch.utils.data.DataLoader(
         dataset,
         batch_size=cfg.batch_size,

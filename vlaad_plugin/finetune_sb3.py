@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -371,6 +372,13 @@ def rl_finetune(
     if model.get_env() is None:
         raise ValueError("rl_finetune needs the model's env: pass env= to inject_risk / set_env")
     _prepare_rl(model, learning_rate, exploration_eps)
+    if not getattr(model, "_custom_logger", False):
+        # SB3's default logger makes an empty /tmp/SB3-<time> folder per learn() call; log to
+        # stdout only (as verbose asks) and create nothing on disk.
+        from stable_baselines3.common.logger import HumanOutputFormat, Logger
+
+        formats = [HumanOutputFormat(sys.stdout)] if model.verbose >= 1 else []
+        model.set_logger(Logger(folder=None, output_formats=formats))
     rewards, seconds = [], []
     for _ in range(epochs):
         start, before = time.perf_counter(), model.num_timesteps

@@ -22,7 +22,7 @@ import math
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -307,9 +307,11 @@ def collect_episodes(
         env.close()
 
 
-def dataset_features(frame_size: int, *, with_risk: bool) -> dict[str, dict[str, Any]]:
+def dataset_features(
+    frame_size: int, *, with_risk: bool, state_names: Sequence[str] = STATE_NAMES
+) -> dict[str, dict[str, Any]]:
     """The ``LeRobotDataset.create`` feature spec of these demonstrations."""
-    names = [*STATE_NAMES, "risk"] if with_risk else list(STATE_NAMES)
+    names = [*state_names, "risk"] if with_risk else list(state_names)
     return {
         "observation.image": {
             "dtype": "image",
@@ -330,6 +332,7 @@ def write_lerobot_dataset(
     repo_id: str = "vlaad/highway-demos",
     task: str = "drive on the highway without collisions",
     overwrite: bool = False,
+    state_names: Sequence[str] = STATE_NAMES,
 ) -> Any:
     """Write episodes (from :func:`collect_episodes`) as a local ``LeRobotDataset``.
 
@@ -344,6 +347,8 @@ def write_lerobot_dataset(
         repo_id: the dataset name stored in the metadata (nothing is uploaded).
         task: the language task stored with every frame.
         overwrite: replace an existing ``root``.
+        state_names: the names of each episode's ``state`` columns (default :data:`STATE_NAMES`;
+            the closed-loop pipeline appends the route's target point).
 
     Returns:
         The dataset re-opened read-only from ``root``.
@@ -371,9 +376,9 @@ def write_lerobot_dataset(
             state = np.asarray(episode["state"], dtype=np.float32)
             action = np.asarray(episode["action"], dtype=np.float32)
             length = len(image)
-            if state.shape != (length, len(STATE_NAMES)) or action.shape != (length, 2):
+            if state.shape != (length, len(state_names)) or action.shape != (length, 2):
                 raise ValueError(
-                    f"expected state ({length}, {len(STATE_NAMES)}) and action ({length}, 2), got "
+                    f"expected state ({length}, {len(state_names)}) and action ({length}, 2), got "
                     f"{state.shape} and {action.shape}"
                 )
             if with_risk:
@@ -385,7 +390,9 @@ def write_lerobot_dataset(
                 ds = LeRobotDataset.create(
                     repo_id,
                     fps=fps,
-                    features=dataset_features(image.shape[1], with_risk=with_risk),
+                    features=dataset_features(
+                        image.shape[1], with_risk=with_risk, state_names=state_names
+                    ),
                     root=tmp,
                     use_videos=False,
                     video_backend="pyav",  # no videos; skips probing a broken torchcodec

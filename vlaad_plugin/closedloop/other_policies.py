@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from vlaad_plugin.closedloop.rollout import CheckpointAgentFactory
+
 __all__ = [
     "CONTROL_HZ",
     "FRAME_STRIDE",
@@ -370,33 +372,21 @@ class _SB3Agent:
 
 
 @dataclass(frozen=True)
-class SB3AgentFactory:
-    """Builds a closed-loop SB3 agent from a `save_risk_model` directory.
+class SB3AgentFactory(CheckpointAgentFactory):
+    """Builds a closed-loop SB3 agent; ``policy_dir`` is a `save_risk_model` directory."""
 
-    Attributes:
-        model_dir: the checkpoint (risk-injected for token rows).
-        scorer_dir: ``VLAADScorer`` directory for the risk token (None: no token).
-        frame_stride: ticks per token frame (5: 4 Hz frames at 20 Hz ticks).
-    """
-
-    model_dir: str
-    scorer_dir: str | None = None
     frame_stride: int = FRAME_STRIDE
 
     def build(self) -> Any:
-        from vlaad_plugin.adapters.sb3 import load_risk_model
-
-        model = load_risk_model(self.model_dir)
-        token = None
-        if self.scorer_dir is not None:
-            from vlaad_plugin import RiskToken
-
-            token = RiskToken.from_pretrained(self.scorer_dir, frame_stride=self.frame_stride)
         from gymnasium import spaces
 
+        from vlaad_plugin.adapters.sb3 import load_risk_model
+
+        model = load_risk_model(self.policy_dir)
+        token = self.token()
         if isinstance(model.observation_space, spaces.Dict) != (token is not None):
             raise ValueError(
-                f"{self.model_dir}: expected a risk-injected model with scorer_dir and a plain one "
+                f"{self.policy_dir}: expected a risk-injected model with scorer_dir and a plain one "
                 f"without, got observation space {model.observation_space} with scorer_dir "
                 f"{self.scorer_dir!r}"
             )

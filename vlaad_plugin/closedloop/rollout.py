@@ -37,6 +37,7 @@ __all__ = [
     "run_episode",
     "run_task",
     "evaluate",
+    "CheckpointAgentFactory",
     "TFPPAgentFactory",
     "ConstantAgentFactory",
     "ExpertAgentFactory",
@@ -342,11 +343,11 @@ class _TFPPRouteAgent:
 
 
 @dataclass(frozen=True)
-class TFPPAgentFactory:
-    """Builds a closed-loop TF++-style agent from checkpoint directories.
+class CheckpointAgentFactory:
+    """Base of the factories that build an agent from checkpoint directories (safetensors + JSON).
 
     Attributes:
-        policy_dir: ``TFPPStylePolicy.save_pretrained`` directory (risk-injected for token rows).
+        policy_dir: the policy checkpoint (risk-injected for token rows).
         scorer_dir: ``VLAADScorer`` directory for the risk token (None: no token).
         frame_stride: ticks per token frame (5: 4 Hz frames at 20 Hz ticks).
     """
@@ -355,18 +356,30 @@ class TFPPAgentFactory:
     scorer_dir: str | None = None
     frame_stride: int = 5
 
+    def token(self) -> Any:
+        """A fresh ``RiskToken`` over ``scorer_dir``, or None for a row without the token."""
+        if self.scorer_dir is None:
+            return None
+        from vlaad_plugin import RiskToken
+
+        return RiskToken.from_pretrained(self.scorer_dir, frame_stride=self.frame_stride)
+
+    def build(self) -> Any:
+        raise NotImplementedError(f"{type(self).__name__} must implement build()")
+
+
+@dataclass(frozen=True)
+class TFPPAgentFactory(CheckpointAgentFactory):
+    """Builds a closed-loop TF++-style agent; ``policy_dir`` is a
+    ``TFPPStylePolicy.save_pretrained`` directory."""
+
     def build(self) -> Any:
         from vlaad_plugin.policies.controller import TFPPAgent
         from vlaad_plugin.policies.tfpp import TFPPStylePolicy
 
-        token = None
-        if self.scorer_dir is not None:
-            from vlaad_plugin import RiskToken
-
-            token = RiskToken.from_pretrained(self.scorer_dir, frame_stride=self.frame_stride)
         # from_pretrained re-applies inject_risk for a risk-injected checkpoint (its config says so).
         policy = TFPPStylePolicy.from_pretrained(self.policy_dir)
-        return _TFPPRouteAgent(TFPPAgent(policy, token=token))
+        return _TFPPRouteAgent(TFPPAgent(policy, token=self.token()))
 
 
 class _ConstantAgent:

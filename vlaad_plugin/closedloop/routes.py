@@ -35,6 +35,7 @@ __all__ = [
     "Route",
     "episode_seed",
     "held_out_configs",
+    "interleave_scenarios",
     "make_routes",
     "save_routes",
     "load_routes",
@@ -159,6 +160,17 @@ def held_out_configs(
     for c in configs:
         _parse_config(c)
     return sorted(configs)
+
+
+def interleave_scenarios(configs: Iterable[str]) -> list[str]:
+    """The configurations reordered round-robin over their scenarios (``highway/v0, merge/v0,
+    ..., highway/v1, merge/v1, ...``), so the first ``n`` of them cover as many scenarios as
+    possible: a small fine-tuning set drawn from the front must not be all one scenario."""
+    groups: dict[str, list[str]] = {}
+    for c in sorted(set(configs), key=_parse_config):
+        groups.setdefault(_parse_config(c)[0], []).append(c)
+    rounds = max((len(g) for g in groups.values()), default=0)
+    return [g[i] for i in range(rounds) for g in groups.values() if i < len(g)]
 
 
 def make_routes(

@@ -414,12 +414,18 @@ class CollideEnv(gym.Wrapper, RecordConstructorArgs):
         controlled = list(u.controlled_vehicles)
         new: list[dict] = []
         contacts = getattr(road, "contacts", [])
+        # One infraction per (agent, partner) per step: both vehicles of a predicted overlap
+        # (`impact`) crash in their own sub-step, so one contact can be logged as (a, b) and (b, a).
+        seen: set[tuple[int, int | None]] = set()
         for _step, a, b in contacts:
             for agent, ego in enumerate(controlled):
                 if (a is ego or b is ego) and b is not None:
                     other = b if a is ego else a
-                    new.append(self._infraction(agent, ego, other))
-                elif a is ego:  # crashed with an unattributed partner
+                    if (agent, id(other)) not in seen:
+                        seen.add((agent, id(other)))
+                        new.append(self._infraction(agent, ego, other))
+                elif a is ego and (agent, None) not in seen:  # an unattributed partner
+                    seen.add((agent, None))
                     new.append(self._infraction(agent, ego, None, unknown=True))
         road.contacts = []
         for agent, ego in enumerate(controlled):
