@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from vlaad_plugin.closedloop.rollout import CheckpointAgentFactory
+from vlaad_plugin.lerobot_data import STATE_NAMES as _EGO_STATE_NAMES
 
 __all__ = [
     "CHUNK_SIZE",
@@ -68,15 +69,7 @@ CHUNK_SIZE = 10  # predicted actions per query (0.5 s); FRAME_STRIDE of them are
 MAX_IMAGE = 64  # policy image side at most (pixels)
 BATCH_SIZE = 16
 PRETRAIN_LR = 3e-4  # from scratch; the fine-tune uses the paper's 1e-4
-STATE_NAMES: tuple[str, ...] = (
-    "speed",
-    "heading",
-    "lane_offset",
-    "front_gap",
-    "front_rel_speed",
-    "target_x",
-    "target_y",
-)
+STATE_NAMES: tuple[str, ...] = (*_EGO_STATE_NAMES, "target_x", "target_y")
 _ROWS = (
     ("finetune_no_token", None),
     ("finetune_vlaad", "vlaad"),
