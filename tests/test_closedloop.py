@@ -287,3 +287,33 @@ def test_plots_and_gif_are_written(tmp_path):
     with Image.open(gif) as im:
         assert im.n_frames == 3
     assert not math.isnan(results["summary"]["baseline"]["ds"])
+
+
+def test_cached_agent_rebuilds_after_the_checkpoint_is_replaced(tmp_path):
+    import dataclasses
+    import shutil
+
+    from vlaad_plugin.closedloop.rollout import CheckpointAgentFactory, cached_agent
+
+    builds = []
+
+    @dataclasses.dataclass(frozen=True)
+    class Counting(CheckpointAgentFactory):
+        def build(self):
+            builds.append(self.policy_dir)
+            return object()
+
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    factory, cache = Counting(str(ckpt)), {}
+    first = cached_agent(factory, cache)
+    assert cached_agent(factory, cache) is first and len(builds) == 1
+    # A re-trained checkpoint is written as a new directory put in place of the old one.
+    new = tmp_path / "new"
+    new.mkdir()
+    (new / "model.safetensors").write_bytes(b"x")
+    shutil.rmtree(ckpt)
+    new.rename(ckpt)
+    assert cached_agent(factory, cache) is not first and len(builds) == 2
+    assert len(cache) == 1  # the stale agent is dropped
+    assert factory != CheckpointAgentFactory(str(ckpt))  # factories of other classes differ

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from vlaad_plugin.closedloop.rollout import CheckpointAgentFactory
+from vlaad_plugin.closedloop.rollout import CheckpointAgentFactory, cached_agent
 from vlaad_plugin.lerobot_data import STATE_NAMES as _EGO_STATE_NAMES
 
 __all__ = [
@@ -245,7 +245,7 @@ class ACTEpisodeTask:
             raise ValueError("ACTEpisodeTask: beta < 1 needs policy_dir (the policy that drives)")
 
 
-_DRIVERS: dict[str, Any] = {}
+_DRIVERS: dict[Any, Any] = {}  # the DAgger drivers of this process (`cached_agent`)
 
 
 def collect_episode(task: ACTEpisodeTask) -> dict[str, np.ndarray]:
@@ -261,9 +261,7 @@ def collect_episode(task: ACTEpisodeTask) -> dict[str, np.ndarray]:
 
     driver = None
     if task.beta < 1.0:
-        driver = _DRIVERS.get(task.policy_dir)
-        if driver is None:
-            driver = _DRIVERS[task.policy_dir] = ACTAgentFactory(task.policy_dir).build()
+        driver = cached_agent(ACTAgentFactory(task.policy_dir), _DRIVERS)
     scenario, variant = _parse(task.config_name)
     env = make_env(
         scenario,

@@ -21,6 +21,7 @@ items are picklable `EpisodeTask`s.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ __all__ = [
     "EpisodeTask",
     "run_episode",
     "run_task",
+    "cached_agent",
     "evaluate",
     "CheckpointAgentFactory",
     "TFPPAgentFactory",
@@ -440,11 +442,31 @@ class EpisodeTask:
 _AGENTS: dict[Any, Any] = {}
 
 
-def run_task(task: EpisodeTask) -> tuple[str, dict[str, Any]]:
-    """Run one task (agents are built once per factory per process). Returns ``(row, record)``."""
-    agent = _AGENTS.get(task.factory)
+def cached_agent(factory: Any, cache: dict[Any, Any] | None = None) -> Any:
+    """``factory.build()``, built once per process and reused. A factory with a ``policy_dir`` is
+    rebuilt when that directory has been replaced since (checkpoints are written atomically as a
+    new directory), so a long-lived process never drives a stale checkpoint."""
+    cache = _AGENTS if cache is None else cache
+    key: tuple[Any, ...] = (factory,)
+    policy_dir = getattr(factory, "policy_dir", None)
+    if policy_dir is not None:
+        try:
+            st = os.stat(policy_dir)
+            key = (factory, st.st_ino, st.st_mtime_ns)
+        except OSError:
+            pass  # build() reports the missing checkpoint
+    agent = cache.get(key)
     if agent is None:
-        agent = _AGENTS[task.factory] = task.factory.build()
+        for old in [k for k in cache if k[0] == factory]:
+            del cache[old]
+        agent = cache[key] = factory.build()
+    return agent
+
+
+def run_task(task: EpisodeTask) -> tuple[str, dict[str, Any]]:
+    """Run one task (agents are built once per factory per process, `cached_agent`). Returns
+    ``(row, record)``."""
+    agent = cached_agent(task.factory)
     record = run_episode(agent, task.route, task.eval_seed, task.config)
     return task.row, record
 
