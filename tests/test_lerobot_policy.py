@@ -110,3 +110,15 @@ def test_episode_task_validation():
         lp.ACTEpisodeTask("highway/v0", 0, 1.0, 64, beta=0.5)
     with pytest.raises(ValueError, match="beta"):
         lp.ACTEpisodeTask("highway/v0", 0, 1.0, 64, beta=1.5)
+
+
+def test_agent_rejects_temporal_ensembling():
+    import dataclasses
+
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    cfg = dataclasses.replace(
+        lp.act_config(32, tiny=True), temporal_ensemble_coeff=0.01, n_action_steps=1
+    )
+    with pytest.raises(ValueError, match="temporal ensembling"):
+        lp._ACTAgent(ACTPolicy(cfg), None, None)

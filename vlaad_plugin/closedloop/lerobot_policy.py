@@ -142,6 +142,11 @@ class _ACTAgent:
     """
 
     def __init__(self, policy: Any, pre: Any, post: Any, token: Any = None) -> None:
+        if getattr(policy.config, "temporal_ensemble_coeff", None) is not None:
+            raise ValueError(
+                "expected an ACT without temporal ensembling (it reads an observation every tick); "
+                "this agent queries the policy every n_action_steps ticks"
+            )
         self.policy, self.pre, self.post, self.token = policy, pre, post, token
         self.every = int(policy.config.n_action_steps)
         self.image_side = int(policy.config.input_features["observation.image"].shape[-1])
