@@ -376,102 +376,40 @@ def _split_forward(model, heads: _Heads, x: torch.Tensor, mine: torch.Tensor, wo
 def train_heads_ddp(scorer, data, splits, variant: str, seed: int, config, ctx: DistContext):
     """`vlaad_plugin.training.trainer.train_heads`, data-parallel over the ranks of ``ctx``.
 
-    Same arguments and result (`HeadResult`) as ``train_heads``; with one process it runs the
-    same computation in the same order.
+    Same arguments and result (`HeadResult`) as ``train_heads``, which runs the loop: each rank
+    forwards the whole batch but keeps gradients only for its own rows (`_split_forward`); DDP
+    averages them. With one process it is the same computation in the same order.
     """
-    from vlaad_plugin.training import losses as L
     from vlaad_plugin.training import trainer as T
 
-    if variant not in T.VARIANTS:
-        raise ValueError(f"variant: expected one of {list(T.VARIANTS)}, got {variant!r}")
-    mil, use_text, use_adapter = T.VARIANTS[variant]
-    if use_text and data.captions is None:
-        raise ValueError(f"variant {variant!r} needs caption embeddings (use_text)")
     world, rank = ctx.world_size, ctx.rank
-    start = time.perf_counter()
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        head = T._make_head(scorer, use_adapter, seed)
-        head.train()
-        weighting = L.UncertaintyWeighting() if use_text else None
+
+    def parallel(head, weighting):
         heads = _Heads(head)
         model: nn.Module = heads
         if ctx.distributed:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
             model = DDP(heads)  # broadcasts rank 0's initial weights (already equal: same seed)
-        params = [p for n, p in head.named_parameters() if n.startswith(("adapter.", "detector."))]
-        groups = [{"params": params, "weight_decay": config.weight_decay}]
-        if weighting is not None:
-            groups.append({"params": list(weighting.parameters()), "weight_decay": 0.0})
-        opt = T._adam(
-            groups, config.lr
-        )  # the same optimiser as train_heads (fused where available)
-        train = torch.as_tensor(splits["train"])
-        labels = data.labels
-        pos_weight = L.pos_weight_from_labels(labels[train])
-        gamma = head.config.mil_gamma
-        gen = torch.Generator().manual_seed(seed)
-        history: list[float] = []
-        for _ in range(config.epochs):
-            order = train[torch.randperm(train.numel(), generator=gen)]
-            total, count = 0.0, 0
-            for s in range(0, order.numel(), config.batch_size):
-                b = order[s : s + config.batch_size]
-                mine = torch.arange(b.numel()) % world == rank  # this rank's rows of the batch
-                y = labels[b]
-                if mil:
-                    bags, mask = data.bags[b], data.mask[b]
-                    t_max = int(mask.sum(-1).max())
-                    bags, mask = bags[:, :t_max], mask[:, :t_max]
-                    adapted, snippet = _split_forward(model, heads, bags, mine, world)
-                    logit = L.lse_pool(snippet, gamma, mask)  # (b,)
-                else:
-                    x = data.cache.clip_embeds[b]  # (b, P)
-                    adapted, logit = _split_forward(model, heads, x, mine, world)
-                cls = L.weighted_bce(logit, y, pos_weight)
-                if weighting is not None:
-                    cap = data.captions[b]
-                    ids = data.caption_ids[b]
-                    neg = ids[:, None] != ids[None, :]
-                    if mil:
-                        sim = L.mil_cosine_loss(
-                            adapted, cap, snippet, y, gamma, mask, neg, config.detach_attention
-                        )
-                    else:
-                        sim = L.cosine_embedding_loss(adapted, cap, neg)
-                    loss = weighting(sim=sim, cls=cls)
-                else:
-                    loss = cls
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if weighting is not None and ctx.distributed:
-                    # Replicated, not in DDP: every rank has the full-batch gradient already;
-                    # averaging keeps the copies bit-identical despite rounding differences.
-                    import torch.distributed as dist
 
-                    for p in weighting.parameters():
-                        dist.all_reduce(p.grad)
-                        p.grad /= world
-                opt.step()
-                total += float(loss.detach()) * b.numel()
-                count += b.numel()
-            history.append(total / max(count, 1))
-        head.eval()
-        val = splits["val"]
-        val_logits, _ = T._logits(head, data, val, mil, config.eval_batch_size)
-        threshold = T._youden_probability(data.labels[val].numpy().astype(int), val_logits)
-    return T.HeadResult(
-        variant=variant,
-        seed=seed,
-        mil=mil,
-        use_adapter=use_adapter,
-        threshold=threshold,
-        state=T._head_state(head),
-        losses=history,
-        loss_weights=weighting.weights() if weighting is not None else {},
-        seconds=time.perf_counter() - start,
-    )
+        def forward(x: torch.Tensor):
+            mine = torch.arange(x.shape[0]) % world == rank  # this rank's rows of the batch
+            return _split_forward(model, heads, x, mine, world)
+
+        def after_backward() -> None:
+            if weighting is None or not ctx.distributed:
+                return
+            # Replicated, not in DDP: every rank has the full-batch gradient already; averaging
+            # keeps the copies bit-identical despite rounding differences.
+            import torch.distributed as dist
+
+            for p in weighting.parameters():
+                dist.all_reduce(p.grad)
+                p.grad /= world
+
+        return forward, after_backward
+
+    return T.train_heads(scorer, data, splits, variant, seed, config, parallel=parallel)
 
 
 # ---------------------------------------------------------------------------------- entry point

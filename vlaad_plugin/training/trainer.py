@@ -305,8 +305,20 @@ def train_heads(
     seed: int,
     config: TrainConfig,
     bar=None,
+    *,
+    parallel=None,
 ) -> HeadResult:
-    """Train one variant's heads on cached embeddings; pick its threshold on validation."""
+    """Train one variant's heads on cached embeddings; pick its threshold on validation.
+
+    Args:
+        parallel: for data-parallel training (`vlaad_plugin.distributed.ddp.train_heads_ddp`):
+            ``parallel(head, weighting) -> (forward, after_backward)``, called once the head is
+            built. ``forward(x)`` replaces ``head.head(x)`` on each batch's inputs and
+            ``after_backward()`` runs between ``backward`` and the optimiser step. None: one
+            process.
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"variant: expected one of {list(VARIANTS)}, got {variant!r}")
     mil, use_text, use_adapter = VARIANTS[variant]
     if use_text and data.captions is None:
         raise ValueError(f"variant {variant!r} needs caption embeddings (use_text)")
@@ -316,6 +328,9 @@ def train_heads(
         head = _make_head(scorer, use_adapter, seed)
         head.train()
         weighting = L.UncertaintyWeighting() if use_text else None
+        forward, after_backward = (
+            (head.head, None) if parallel is None else parallel(head, weighting)
+        )
         params = [p for n, p in head.named_parameters() if n.startswith(("adapter.", "detector."))]
         groups = [{"params": params, "weight_decay": config.weight_decay}]
         if weighting is not None:
@@ -337,10 +352,10 @@ def train_heads(
                 y = labels[b]
                 if mil:
                     bags, mask = _batch_bags(data, lengths, b)  # (b, T, P), (b, T) or None
-                    adapted, snippet = head.head(bags)  # (b, T, D), (b, T)
+                    adapted, snippet = forward(bags)  # (b, T, D), (b, T)
                     logit = L.lse_pool(snippet, gamma, mask)  # (b,)
                 else:
-                    adapted, logit = head.head(data.cache.clip_embeds[b])  # (b, D), (b,)
+                    adapted, logit = forward(data.cache.clip_embeds[b])  # (b, D), (b,)
                 cls = L.weighted_bce(logit, y, pos_weight)
                 if weighting is not None:
                     cap = data.captions[b]
@@ -363,6 +378,8 @@ def train_heads(
                     loss = cls
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
+                if after_backward is not None:
+                    after_backward()
                 opt.step()
                 total += loss.detach().double() * b.numel()
                 count += b.numel()
