@@ -261,6 +261,15 @@ class _Loaded:
         self.provenance = json.loads(self.metadata.get(META["provenance"], "{}"))
         self.quantization = self.metadata.get(META["quantization"], "none")
 
+    def describe(self, obj: Any) -> None:
+        """Give ``obj`` (a scorer or backend over this file) the model's public facts."""
+        obj._info = self
+        for name in (
+            "path", "metadata", "threshold", "num_frames", "frame_size", "image_size", "config",
+            "provenance", "quantization",
+        ):  # fmt: skip
+            setattr(obj, name, getattr(self, name))
+
     def check_frames(self, frames: np.ndarray, what: str, layout: str) -> None:
         if tuple(frames.shape[-3:-1]) != self.frame_size:
             h, w = self.frame_size
@@ -293,14 +302,7 @@ class OnnxScorer:
     ) -> None:
         info = _Loaded(path, load_external_data=False)
         del info.model  # the session reads the file itself
-        self._info = info
-        self.path, self.metadata, self.threshold = info.path, info.metadata, info.threshold
-        self.num_frames, self.frame_size, self.config = (
-            info.num_frames,
-            info.frame_size,
-            info.config,
-        )
-        self.quantization, self.provenance = info.quantization, info.provenance
+        info.describe(self)
         self.session = _session(
             str(info.path),
             providers or ["CPUExecutionProvider"],
@@ -350,15 +352,7 @@ class OnnxTokenBackend:
         session_options: Any = None,
     ) -> None:
         info = _Loaded(path, load_external_data=True)
-        self._info = info
-        self.path, self.metadata, self.threshold = info.path, info.metadata, info.threshold
-        self.num_frames, self.frame_size, self.config = (
-            info.num_frames,
-            info.frame_size,
-            info.config,
-        )
-        self.quantization = info.quantization
-        self.image_size = info.image_size
+        info.describe(self)
         h, w = info.frame_size
         s, k = info.image_size, info.num_frames
         frames_info = _value_info(FRAMES_FLAT, _UINT8, ["n", h, w, 3])
