@@ -3,11 +3,29 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
+from golden.regenerate import golden_rows
 from vlaad_plugin import demo
 from vlaad_plugin.closedloop import report as R
+
+GOLDEN = Path(__file__).resolve().parent / "golden"
+
+
+def assert_matches_golden(results: dict, policy: str) -> None:
+    """Every per-episode record equals the committed golden smoke run of ``policy``.
+
+    Regenerate with ``./run python tests/golden/regenerate.py`` when a change is meant to alter
+    the smoke results, and say why in the commit.
+    """
+    golden = json.loads((GOLDEN / f"smoke-{policy}.json").read_text())
+    assert golden["policy"] == policy
+    got = json.loads(json.dumps(golden_rows(results), sort_keys=True))
+    assert got.keys() == golden["rows"].keys()
+    for row, records in golden["rows"].items():
+        assert got[row] == records, f"{policy} row {row}: per-episode records differ from golden"
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +79,7 @@ def test_smoke_writes_every_output_with_the_right_schema(smoke_run):
     per_tick = results["timings"]["per_tick_ms"]
     assert per_tick["baseline"]["token"] == 0.0 < per_tick["finetune_vlaad_mil"]["token"]
     assert set(results["timings"]["stages_s"]) == set(demo.STAGES)
+    assert_matches_golden(results, "tfpp")
     md = (out / "results.md").read_text()
     assert "Col/km" in md and f"{preset.n_routes} held-out routes" in md
     assert "fine-tuned 5 ep, w/ VLAAD-MIL" in md
@@ -131,6 +150,7 @@ def test_sb3_policy_smoke_reuses_scorers_and_writes_the_same_table(smoke_run, tm
     results = json.loads((out / "results.json").read_text())
     R.validate_results(results)
     assert results["policy"] == "sb3"
+    assert_matches_golden(results, "sb3")
     for row in R.ROWS:
         assert len(results["rows"][row]) == smoke.n_routes * smoke.n_seeds
     assert results["timings"]["per_tick_ms"]["finetune_vlaad_mil"]["token"] > 0.0
@@ -170,6 +190,7 @@ def test_lerobot_policy_smoke_trains_act_and_writes_the_same_table(smoke_run, tm
     results = json.loads((out / "results.json").read_text())
     R.validate_results(results)
     assert results["policy"] == "lerobot"
+    assert_matches_golden(results, "lerobot")
     for row in R.ROWS:
         assert len(results["rows"][row]) == smoke.n_routes * smoke.n_seeds
     assert results["timings"]["per_tick_ms"]["finetune_vlaad_mil"]["token"] > 0.0
