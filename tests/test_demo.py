@@ -6,8 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
-
 from golden.regenerate import golden_rows
+
 from vlaad_plugin import demo
 from vlaad_plugin.closedloop import report as R
 

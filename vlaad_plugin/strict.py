@@ -141,9 +141,7 @@ class StrictConfig:
         known = cls.field_names()
         unknown = sorted(set(keys) - set(known))
         if unknown:
-            raise ValueError(
-                f"{cls.__name__}: unknown keys {unknown}; valid keys: {sorted(known)}"
-            )
+            raise ValueError(f"{cls.__name__}: unknown keys {unknown}; valid keys: {sorted(known)}")
 
     def to_dict(self) -> dict[str, Any]:
         """Every field as plain JSON types (tuples as lists)."""
