@@ -282,16 +282,17 @@ def test_kill_minus_9_then_resume_matches_uninterrupted_run(tmp_path):
         if manifest.exists() and manifest.stat().st_size > 0:
             break
         time.sleep(0.02)
-    was_running = proc.poll() is None
-    if was_running:
-        os.kill(proc.pid, signal.SIGKILL)
+    assert proc.poll() is None, "the collection finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
+    assert proc.returncode == -signal.SIGKILL  # it died of the kill, not of its own accord
     partial = read_manifest(manifest) if manifest.exists() else []
     with pytest.raises(FileExistsError, match="--resume"):
         collect(cfg, killed, progress=False)
     summary = collect(cfg, killed, resume=True, progress=False)
     # everything the killed run finished is kept; only the rest is written now
     assert summary.clips_written == summary.clips_total - len(partial)
+    assert summary.clips_written > 0  # the kill interrupted the collection mid-way
     a = (full / "manifest.jsonl").read_text()
     b = manifest.read_text()
     assert a == b  # no duplicates, nothing lost, same order: identical manifest
