@@ -29,6 +29,11 @@ float or a ``(B,)`` / ``(B, 1)`` tensor / array of probabilities in ``[0, 1]`` �
 called as before. New parameters live under ``risk_encoder`` (``risk_*``). The patched module's
 class is a generated subclass, so ``isinstance`` checks against the original class still hold;
 ``risk_injection_settings`` records the settings for ``save_pretrained``.
+
+The adapter verbs (see :mod:`vlaad_plugin.adapters`): :func:`inject_risk`, :func:`is_risk_injected`,
+:func:`risk_parameters`, :func:`save_pretrained` and :func:`from_pretrained` — the last is the route
+for risk-injected ``TFPPStylePolicy`` checkpoints (``TFPPStylePolicy.from_pretrained`` loads plain
+ones only).
 """
 
 from __future__ import annotations
@@ -36,12 +41,29 @@ from __future__ import annotations
 import copy
 import inspect
 import math
+import os
+from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
-__all__ = ["inject_risk", "is_risk_injected", "RISK_PREFIX", "LOG_HALF"]
+from vlaad_plugin.policies.tfpp import (
+    TFPPConfig,
+    TFPPStylePolicy,
+    load_state_dict_allowing_risk,
+    read_checkpoint,
+)
+
+__all__ = [
+    "LOG_HALF",
+    "RISK_PREFIX",
+    "from_pretrained",
+    "inject_risk",
+    "is_risk_injected",
+    "risk_parameters",
+    "save_pretrained",
+]
 
 RISK_PREFIX = "risk_"
 LOG_HALF = -math.log(2.0)
@@ -50,9 +72,51 @@ _POLICY_CLASSES: dict[type, type] = {}
 _DECODER_CLASSES: dict[type, type] = {}
 
 
-def is_risk_injected(module: nn.Module) -> bool:
-    """True when ``module`` was returned by :func:`inject_risk`."""
-    return isinstance(module, _RiskPolicyMixin)
+def is_risk_injected(policy: nn.Module) -> bool:
+    """True when ``policy`` was returned by :func:`inject_risk`."""
+    return isinstance(policy, _RiskPolicyMixin)
+
+
+def risk_parameters(policy: nn.Module) -> dict[str, nn.Parameter]:
+    """The parameters :func:`inject_risk` added, by state-dict key (``risk_encoder.*``)."""
+    return {n: p for n, p in policy.named_parameters() if n.startswith(RISK_PREFIX)}
+
+
+def save_pretrained(
+    policy: TFPPStylePolicy, directory: str | os.PathLike, *, metadata: dict[str, Any] | None = None
+) -> Path:
+    """Save a (plain or risk-injected) ``TFPPStylePolicy``: ``policy.save_pretrained(directory)``,
+    which records the injection settings so :func:`from_pretrained` rebuilds the same module."""
+    if not isinstance(policy, TFPPStylePolicy):
+        raise TypeError(f"expected a TFPPStylePolicy, got {type(policy).__name__}")
+    return policy.save_pretrained(directory, metadata=metadata)
+
+
+def from_pretrained(
+    directory: str | os.PathLike,
+    *,
+    map_location: str | torch.device = "cpu",
+    with_risk: bool = False,
+) -> TFPPStylePolicy:
+    """Load a ``TFPPStylePolicy`` directory, re-applying :func:`inject_risk` when it was saved
+    patched (strict keys; safetensors only); returned in eval mode.
+
+    ``with_risk=True`` returns a risk-injected policy also from an unpatched checkpoint: the fresh
+    ``risk_*`` parameters are then the only keys allowed to be missing (listed in
+    ``policy.missing_risk_keys``) — the pretrained-checkpoint -> fine-tune path.
+    """
+    meta, state = read_checkpoint(directory, map_location=map_location)
+    policy = TFPPStylePolicy(TFPPConfig.from_dict(meta["config"]))
+    if "risk_injection" in meta:
+        policy = inject_risk(policy, **meta["risk_injection"])
+    policy.missing_risk_keys = []
+    if with_risk and "risk_injection" not in meta:
+        policy = inject_risk(policy, inplace=True)
+        policy.missing_risk_keys = load_state_dict_allowing_risk(policy, state)
+    else:
+        policy.load_state_dict(state, strict=True)
+    policy.metadata = dict(meta.get("metadata", {}))
+    return policy.to(map_location).eval()
 
 
 def inject_risk(

@@ -27,6 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="write the results as JSON here")
     args = p.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # Imported after OMP_NUM_THREADS is set: torch reads it once, when it is first imported.
     from vlaad_plugin._version import __version__
     from vlaad_plugin.collect import collect, preset
 

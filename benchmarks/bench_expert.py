@@ -27,6 +27,7 @@ def run_episodes(
     duration_s: float | None,
     simulation_hz: int | None = None,
 ) -> dict:
+    # Imported here, not at the top: `main` sets OMP_NUM_THREADS first (numpy reads it on import).
     import numpy as np
 
     from vlaad_plugin.policies.expert import DegradedExpert, PrivilegedExpert

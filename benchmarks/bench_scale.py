@@ -34,10 +34,13 @@ import tempfile
 import time
 from pathlib import Path
 
+# The parts import the project inside their functions on purpose: `main` sets OMP_NUM_THREADS
+# first, and numpy / torch read it once, when they are first imported.
+
 
 def _ray_part(tasks: int, iterations: int) -> dict:
-    from vlaad_plugin.distributed.ray_executor import RayExecutor
     from vlaad_plugin.distributed.smoke import busy_shard
+    from vlaad_plugin.executors import RayExecutor
 
     t0 = time.perf_counter()
     owner = RayExecutor(None, num_cpus=2)
@@ -67,8 +70,8 @@ def _ray_part(tasks: int, iterations: int) -> dict:
 
 def _collect_part(episodes: int) -> dict:
     from vlaad_plugin.collect import CollectConfig, collect, make_shards
-    from vlaad_plugin.distributed.ray_executor import RayExecutor
     from vlaad_plugin.distributed.smoke import warm_worker
+    from vlaad_plugin.executors import RayExecutor
 
     cfg = CollectConfig(
         name="bench-scale", scenarios=("highway-blocked",), train_variants=(0,), val_variants=(3,),
@@ -98,9 +101,9 @@ def _collect_part(episodes: int) -> dict:
 
 
 def _ddp_part(clips: int, frames: int, epochs: int) -> dict:
+    from vlaad_plugin.collect.runner import run_shards
     from vlaad_plugin.config import ScorerConfig
     from vlaad_plugin.data import read_manifest
-    from vlaad_plugin.distributed.ray_executor import run_shards
     from vlaad_plugin.distributed.smoke import hashed_caption_embeddings, synthetic_shard
     from vlaad_plugin.scorer import VLAADScorer
     from vlaad_plugin.training.cache import caption_cache

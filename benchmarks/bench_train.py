@@ -21,11 +21,13 @@ import time
 import numpy as np
 import torch
 
+from vlaad_plugin.config import ScorerConfig
+from vlaad_plugin.scorer import VLAADScorer
+from vlaad_plugin.training.cache import CachedEmbeddings
+from vlaad_plugin.training.heads import HeadData, TrainConfig, train_heads
 
-def _data(n_bags: int, snippets: int, video_dim: int, text_dim: int, seed: int):
-    from vlaad_plugin.training.cache import CachedEmbeddings
-    from vlaad_plugin.training.trainer import _Data
 
+def _data(n_bags: int, snippets: int, video_dim: int, text_dim: int, seed: int) -> HeadData:
     g = torch.Generator().manual_seed(seed)
     labels = (torch.rand(n_bags, generator=g) < 0.3).float()  # (N,) ~30 % collisions
     bags = torch.randn(n_bags, snippets, video_dim, generator=g)  # (N, T, P)
@@ -47,7 +49,7 @@ def _data(n_bags: int, snippets: int, video_dim: int, text_dim: int, seed: int):
         path=None,
     )
     mask = torch.ones(n_bags, snippets, dtype=torch.bool)
-    return _Data(cache, labels, caption_table[caption_ids], caption_ids, [], bags, mask)
+    return HeadData(cache, labels, caption_table[caption_ids], caption_ids, [], bags, mask)
 
 
 def main() -> None:
@@ -63,11 +65,6 @@ def main() -> None:
     parser.add_argument("--json", default=None, help="also write the results to this file")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-
-    from vlaad_plugin.config import ScorerConfig
-    from vlaad_plugin.scorer import VLAADScorer
-    from vlaad_plugin.training.trainer import TrainConfig, train_heads
-
     cfg = getattr(ScorerConfig, args.preset)()
     if args.preset == "tiny":
         cfg = ScorerConfig.tiny(text_encoder="minilm")

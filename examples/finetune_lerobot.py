@@ -124,9 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
     from vlaad_plugin import RiskToken, ScorerConfig, VLAADScorer
-    from vlaad_plugin import finetune_lerobot as ft
     from vlaad_plugin.adapters import lerobot as adapter
-    from vlaad_plugin.lerobot_data import (
+    from vlaad_plugin.recipes.lerobot import finetune as ft
+    from vlaad_plugin.recipes.lerobot.data import (
         STATE_NAMES,
         DemoConfig,
         collect_episodes,

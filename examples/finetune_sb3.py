@@ -38,7 +38,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--modes", default="bc,rl", help="comma list of fine-tuning modes: bc, rl")
     p.add_argument("--scorer", default=None, help="scorer directory (VLAADScorer.save_pretrained)")
     p.add_argument(
-        "--pretrained", default=None, help="pretrained model dir (save_risk_model format)"
+        "--pretrained", default=None, help="pretrained model dir (save_pretrained format)"
     )
     p.add_argument(
         "--pretrain-states", type=int, default=400, help="expert states for pre-training"
@@ -132,12 +132,12 @@ def main(argv: list[str] | None = None) -> int:
 
     from vlaad_plugin import RiskToken
     from vlaad_plugin.adapters.sb3 import (
+        from_pretrained,
         init_discrepancy,
         inject_risk,
-        load_risk_model,
-        save_risk_model,
+        save_pretrained,
     )
-    from vlaad_plugin.finetune_sb3 import (
+    from vlaad_plugin.recipes.sb3.finetune import (
         SB3FinetuneConfig,
         behaviour_clone,
         collect_relabelled,
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     # (1) the pretrained policy
     start = time.perf_counter()
     if args.pretrained:
-        model = load_risk_model(args.pretrained, env=env)
+        model = from_pretrained(args.pretrained, env=env)
         print(f"loaded pretrained {type(model).__name__} from {args.pretrained}")
     else:
         model = new_model(args.algo, env, args.seed, net_arch=[64, 64])
@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
             learning_rate=args.pretrain_lr,
             seed=args.seed,
         )
-        save_risk_model(model, out / "pretrained")
+        save_pretrained(model, out / "pretrained")
         print(
             f"pretrained {args.algo} by BC on {args.pretrain_states} expert states: loss "
             f"{losses[0]:.3f} -> {losses[-1]:.3f}, {sum(secs) / len(secs):.3f} s/epoch"
@@ -207,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
             result = finetune(model, env, token=arm_token, expert=expert, config=config)
             total = time.perf_counter() - start
             name = f"{mode}_{arm}"
-            save_risk_model(result.model, out / name)
+            save_pretrained(result.model, out / name)
             per_epoch = sum(result.epoch_seconds) / len(result.epoch_seconds)
             what = "loss" if mode == "bc" else "mean episode reward"
             print(

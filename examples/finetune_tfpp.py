@@ -27,16 +27,14 @@ import numpy as np
 import torch
 
 from vlaad_plugin.adapters.tfpp import inject_risk
-from vlaad_plugin.imitation import (
-    CollectConfig,
-    DrivingDataset,
-    TrainConfig,
+from vlaad_plugin.policies import TFPPConfig
+from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
+from vlaad_plugin.recipes.tfpp.episodes import (
+    EpisodeConfig,
     collect_demonstrations,
     collect_policy_states,
-    finetune,
-    pretrain,
 )
-from vlaad_plugin.policies import TFPPConfig
+from vlaad_plugin.recipes.tfpp.training import BCConfig, finetune, pretrain
 
 
 def _max_init_diff(base, patched, data: DrivingDataset, rng: np.random.Generator) -> float:
@@ -119,12 +117,12 @@ def main(argv: list[str] | None = None) -> int:
     print("== 1. expert demonstrations")
     base = dict(scenario=args.scenario, num_waypoints=8, max_ticks=args.ticks, frame_size=frame)
     demos = collect_demonstrations(
-        CollectConfig(episodes=args.episodes, seed=1000 + args.seed, **base), workers=args.workers
+        EpisodeConfig(episodes=args.episodes, seed=1000 + args.seed, **base), workers=args.workers
     )
     demos.save(args.out / "data" / "demos.safetensors")
 
     print("== 2. pre-training (behaviour cloning)")
-    train_cfg = TrainConfig(seed=args.seed)
+    train_cfg = BCConfig(seed=args.seed)
     policy, res = pretrain(
         demos, policy_cfg, epochs=args.pretrain_epochs, config=train_cfg, seed=args.seed
     )
@@ -133,11 +131,11 @@ def main(argv: list[str] | None = None) -> int:
     print("== 3. fine-tuning data: policy states (expert-labelled) + expert demonstrations")
     visited = collect_policy_states(
         policy,
-        CollectConfig(episodes=args.dagger_episodes, seed=2000 + args.seed, **base),
+        EpisodeConfig(episodes=args.dagger_episodes, seed=2000 + args.seed, **base),
         workers=args.workers,
     )
     extra = collect_demonstrations(
-        CollectConfig(episodes=args.dagger_episodes, seed=3000 + args.seed, **base),
+        EpisodeConfig(episodes=args.dagger_episodes, seed=3000 + args.seed, **base),
         workers=args.workers,
     )
     ft_data = DrivingDataset.concat([visited, extra])

@@ -15,7 +15,6 @@ when drawn) turns the car to the *right* — hence ``steering_sign = -1`` by def
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -24,15 +23,18 @@ from typing import Any
 import numpy as np
 import torch
 
+from vlaad_plugin.rates import DEFAULT_RATES
+from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
+
 __all__ = ["ControllerConfig", "WindowedPID", "WaypointController", "TFPPAgent"]
 
 
 @dataclass(frozen=True)
-class ControllerConfig:
+class ControllerConfig(StrictConfig):
     """Gains and limits of :class:`WaypointController`.
 
     Attributes:
-        control_hz: tick rate the controller is called at (20 in TF++ and our sim).
+        control_hz: tick rate the controller is called at (`DEFAULT_RATES`: 20, as TF++).
         wheelbase: bicycle-model length; highway-env's heading rate is
             ``v sin(beta) / (LENGTH / 2)`` with ``tan(beta) = tan(delta) / 2`` and LENGTH 5 m.
         lookahead_min: minimum pure-pursuit look-ahead distance (m).
@@ -49,7 +51,7 @@ class ControllerConfig:
         steering_sign: multiplies the steering angle (y-left waypoints -> highway-env steering).
     """
 
-    control_hz: float = 20.0
+    control_hz: float = DEFAULT_RATES.control_hz
     wheelbase: float = 5.0
     lookahead_min: float = 4.0
     lookahead_time: float = 0.4
@@ -77,9 +79,7 @@ class ControllerConfig:
             "max_acceleration",
             "max_steering",
         ):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ValueError(f"ControllerConfig.{name} must be a finite number > 0, got {v!r}")
+            check_float(self, name, minimum=0.0, inclusive=False)
         for name in (
             "lookahead_time",
             "steer_kp",
@@ -90,29 +90,11 @@ class ControllerConfig:
             "speed_kd",
             "brake_speed",
         ):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"ControllerConfig.{name} must be a finite number >= 0, got {v!r}")
+            check_float(self, name, minimum=0.0)
         for name in ("steer_window", "speed_window"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"ControllerConfig.{name} must be an int >= 1, got {v!r}")
-        if not self.brake_ratio > 1.0:
-            raise ValueError(f"ControllerConfig.brake_ratio must be > 1, got {self.brake_ratio}")
-        if self.steering_sign not in (-1.0, 1.0):
-            raise ValueError(
-                f"ControllerConfig.steering_sign must be -1 or 1, got {self.steering_sign}"
-            )
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ControllerConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(
-                f"ControllerConfig got unknown keys {unknown}; valid keys: {sorted(known)}"
-            )
-        return cls(**data)
+            check_int(self, name, minimum=1)
+        check_float(self, "brake_ratio", minimum=1.0, inclusive=False)
+        check_choice(self, "steering_sign", (-1.0, 1.0))
 
 
 class WindowedPID:
@@ -272,19 +254,17 @@ class TFPPAgent:
     def act_env(self, env, command: int | None = None, target_point=None) -> np.ndarray:
         """Render the env's frame (``vlaad_plugin.sim.render_frame``) and act on it.
 
-        ``command`` defaults to ``vlaad_plugin.imitation.navigation_command(env)`` and, for a policy
-        with ``use_target_point``, ``target_point`` to the route's target point
-        (``vlaad_plugin.closedloop.demos.route_target_point``), as in training.
+        ``command`` defaults to ``vlaad_plugin.sim.navigation.navigation_command(env)`` and, for a
+        policy with ``use_target_point``, ``target_point`` to the route's target point
+        (``vlaad_plugin.sim.navigation.route_target_point``), as in training.
         """
+        # The simulator needs the [highway] extra; the policy itself does not.
         from vlaad_plugin.sim.env import render_frame
+        from vlaad_plugin.sim.navigation import navigation_command, route_target_point
 
         if command is None:
-            from vlaad_plugin.imitation import navigation_command
-
             command = navigation_command(env)
         if target_point is None and self.policy.config.use_target_point:
-            from vlaad_plugin.closedloop.demos import route_target_point
-
             target_point = route_target_point(env)
         frame = render_frame(env)
         speed = float(env.unwrapped.vehicle.speed)

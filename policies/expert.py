@@ -32,6 +32,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vlaad_plugin.sim.actors import Pedestrian
+from vlaad_plugin.sim.env import NullObservation, ego_frame
+from vlaad_plugin.strict import StrictConfig, check_bool, check_float
+
 __all__ = ["PrivilegedExpert", "DegradedExpert", "DegradedConfig", "URBAN_SCENARIOS"]
 
 URBAN_SCENARIOS = ("intersection", "roundabout")
@@ -168,8 +172,6 @@ class PrivilegedExpert:
                 speeds.append(float(ego.speed))
         if horizon_ticks < target_tick:
             target_speed = speeds[-1] if speeds else float(ego0.speed)
-        from vlaad_plugin.sim.env import ego_frame
-
         wps = ego_frame(origin, heading, np.asarray(points)).astype(np.float32)
         return {
             "waypoints": wps.reshape(-1, 2),
@@ -199,6 +201,7 @@ class PrivilegedExpert:
         return state
 
     def _make_shadow(self, ego):
+        # highway-env imports pygame: `vlaad_plugin.sim.env` must set SDL's variables first.
         from highway_env.vehicle.behavior import IDMVehicle
 
         sh = IDMVehicle(ego.road, ego.position.copy(), heading=ego.heading, speed=ego.speed)
@@ -281,8 +284,6 @@ class PrivilegedExpert:
         return _along_route(u.road.network, lane_index, sh.route, ego.position, np.asarray(dists))
 
     def _predict_others(self, u, ego, times):
-        from vlaad_plugin.sim.actors import Pedestrian
-
         out = []
         reach = 15.0 + (float(ego.speed) + 15.0) * float(times[-1])
         for obj in list(u.road.vehicles) + list(u.road.objects):
@@ -359,13 +360,11 @@ def _first_conflict(pts, heads, ego, others, times, margin_long=2.0, margin_lat=
 
 
 def _silence_observation(u) -> None:
-    from vlaad_plugin.sim.env import _NullObservation
-
-    u.observation_type = _NullObservation(u)
+    u.observation_type = NullObservation(u)
 
 
 @dataclass(frozen=True)
-class DegradedConfig:
+class DegradedConfig(StrictConfig):
     """How a `DegradedExpert` fails.
 
     Attributes:
@@ -401,26 +400,22 @@ class DegradedConfig:
     lookahead: bool = False
 
     def __post_init__(self) -> None:
-        checks = (
-            ("reaction_delay_s", self.reaction_delay_s, 0.0, 10.0),
-            ("grace_s", self.grace_s, 0.0, 3600.0),
-            ("distraction_rate_hz", self.distraction_rate_hz, 0.0, 10.0),
-            ("drift_share", self.drift_share, 0.0, 1.0),
-            ("steer_noise", self.steer_noise, 0.0, 1.0),
-            ("accel_noise", self.accel_noise, 0.0, 1.0),
-            ("time_wanted", self.time_wanted, 0.0, 10.0),
-            ("distance_wanted", self.distance_wanted, 0.0, 50.0),
-            ("lane_change_politeness", self.lane_change_politeness, 0.0, 100.0),
+        bounds = (
+            ("reaction_delay_s", 10.0),
+            ("grace_s", 3600.0),
+            ("distraction_rate_hz", 10.0),
+            ("drift_share", 1.0),
+            ("steer_noise", 1.0),
+            ("accel_noise", 1.0),
+            ("time_wanted", 10.0),
+            ("distance_wanted", 50.0),
+            ("lane_change_politeness", 100.0),
         )
-        for name, value, lo, hi in checks:
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, int | float)
-                or not lo <= value <= hi
-            ):
-                raise ValueError(
-                    f"DegradedConfig.{name}: expected a number in [{lo}, {hi}], got {value!r}"
-                )
+        for name, hi in bounds:
+            check_float(self, name, minimum=0.0, maximum=hi)
+        check_bool(self, "lookahead")
+        if isinstance(self.distraction_s, list):
+            object.__setattr__(self, "distraction_s", tuple(self.distraction_s))
         lo, hi = self.distraction_s
         if not 0 < lo <= hi:
             raise ValueError(

@@ -13,12 +13,13 @@ Structure kept from TF++ (``LidarCenterNet`` with the transformer-decoder head):
 * L1 (waypoints) + class-weighted cross-entropy (speed) losses, trained with AdamW (amsgrad).
 
 The forward follows the "decoder pattern" documented in :mod:`vlaad_plugin.adapters.tfpp`, so the
-risk token can be injected exactly with :func:`vlaad_plugin.adapters.tfpp.inject_risk`.
+risk token can be injected exactly with :func:`vlaad_plugin.adapters.tfpp.inject_risk`; risk-injected
+checkpoints load with :func:`vlaad_plugin.adapters.tfpp.from_pretrained` (policies sit below
+adapters and never import them).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -27,16 +28,21 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import torch
+from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.nn import functional as F
 
 from vlaad_plugin._io import atomic_write
+from vlaad_plugin.strict import StrictConfig, check_bool, check_float, check_int
 
 __all__ = [
+    "CONFIG_NAME",
+    "WEIGHTS_NAME",
     "TFPPConfig",
     "TFPPOutput",
     "TFPPStylePolicy",
     "load_state_dict_allowing_risk",
+    "read_checkpoint",
     "sine_position_encoding",
 ]
 
@@ -44,13 +50,8 @@ CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 
 
-def _check_positive_int(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"TFPPConfig.{name} must be an int >= 1, got {value!r}")
-
-
 @dataclass(frozen=True)
-class TFPPConfig:
+class TFPPConfig(StrictConfig):
     """Architecture and loss configuration of :class:`TFPPStylePolicy`.
 
     Attributes:
@@ -116,11 +117,15 @@ class TFPPConfig:
             "state_hidden",
             "gru_hidden",
         ):
-            _check_positive_int(name, getattr(self, name))
+            check_int(self, name, minimum=1)
         if not self.encoder_channels:
             raise ValueError("TFPPConfig.encoder_channels must be non-empty, got ()")
-        for c in self.encoder_channels:
-            _check_positive_int("encoder_channels[*]", c)
+        if any(
+            isinstance(c, bool) or not isinstance(c, int) or c < 1 for c in self.encoder_channels
+        ):
+            raise ValueError(
+                f"TFPPConfig.encoder_channels: expected ints >= 1, got {self.encoder_channels!r}"
+            )
         stride = 2 ** len(self.encoder_channels)
         if self.image_size % stride:
             raise ValueError(
@@ -135,7 +140,8 @@ class TFPPConfig:
             raise ValueError(
                 f"TFPPConfig.d_model must be a multiple of 4 (2-D sine encoding), got {self.d_model}"
             )
-        if not 0.0 <= self.dropout < 1.0:
+        check_float(self, "dropout", minimum=0.0)
+        if not self.dropout < 1.0:
             raise ValueError(f"TFPPConfig.dropout must be in [0, 1), got {self.dropout}")
         if len(self.speed_classes) < 2:
             raise ValueError(
@@ -154,13 +160,12 @@ class TFPPConfig:
             raise ValueError(
                 f"TFPPConfig.speed_class_weights must be >= 0, got {self.speed_class_weights}"
             )
-        if not self.speed_std > 0:
-            raise ValueError(f"TFPPConfig.speed_std must be > 0, got {self.speed_std}")
-        if not self.waypoint_scale > 0:
-            raise ValueError(f"TFPPConfig.waypoint_scale must be > 0, got {self.waypoint_scale}")
-        for name in ("waypoint_loss_weight", "speed_loss_weight"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"TFPPConfig.{name} must be >= 0, got {getattr(self, name)}")
+        check_float(self, "speed_mean")
+        check_float(self, "speed_std", minimum=0.0, inclusive=False)
+        check_float(self, "waypoint_scale", minimum=0.0, inclusive=False)
+        check_float(self, "waypoint_loss_weight", minimum=0.0)
+        check_float(self, "speed_loss_weight", minimum=0.0)
+        check_bool(self, "use_target_point")
 
     @classmethod
     def tiny(cls, **overrides: Any) -> TFPPConfig:
@@ -203,23 +208,6 @@ class TFPPConfig:
     def token_grid(self) -> int:
         """Side of the image-token grid."""
         return self.image_size // 2 ** len(self.encoder_channels)
-
-    def to_dict(self) -> dict[str, Any]:
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TFPPConfig:
-        """Build from a dict; unknown keys are an error (never silently dropped)."""
-        if not isinstance(data, dict):
-            raise TypeError(f"TFPPConfig.from_dict expected a dict, got {type(data).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = {k: v for k, v in data.items() if k not in known}
-        if unknown:
-            raise ValueError(
-                f"TFPPConfig got unknown keys {sorted(unknown)}; valid keys: {sorted(known)}"
-            )
-        return cls(**data)
 
 
 class TFPPOutput(NamedTuple):
@@ -460,8 +448,6 @@ class TFPPStylePolicy(nn.Module):
         training hyperparameters, provenance) is stored under ``"metadata"`` and comes back as
         ``policy.metadata``; by default the policy's own ``metadata`` attribute is written.
         """
-        from safetensors.torch import save_file
-
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         meta: dict[str, Any] = {
@@ -485,48 +471,42 @@ class TFPPStylePolicy(nn.Module):
 
     @classmethod
     def from_pretrained(
-        cls,
-        directory: str | os.PathLike,
-        *,
-        map_location: str | torch.device = "cpu",
-        with_risk: bool = False,
+        cls, directory: str | os.PathLike, *, map_location: str | torch.device = "cpu"
     ) -> TFPPStylePolicy:
-        """Load a directory written by :meth:`save_pretrained` (strict keys; safetensors only).
+        """Load a plain (not risk-injected) directory written by :meth:`save_pretrained`.
 
-        ``with_risk=True`` returns a risk-injected policy; from an unpatched checkpoint the fresh
-        ``risk_*`` parameters are the only keys allowed to be missing (listed in
-        ``policy.missing_risk_keys``) — the pretrained-checkpoint -> fine-tune path.
+        Strict keys, safetensors only. A risk-injected checkpoint (or loading a plain one *into* a
+        risk-injected policy) is :func:`vlaad_plugin.adapters.tfpp.from_pretrained`'s job.
         """
-        from safetensors.torch import load_file
-
-        directory = Path(directory)
-        cfg_path = directory / CONFIG_NAME
-        if not cfg_path.is_file():
-            raise FileNotFoundError(f"expected {cfg_path} (written by save_pretrained), not found")
-        meta = json.loads(cfg_path.read_text())
-        if meta.get("class") != "TFPPStylePolicy":
-            raise ValueError(
-                f"expected a TFPPStylePolicy checkpoint, got class {meta.get('class')!r}"
-            )
-        unknown = set(meta) - {"class", "config", "risk_injection", "metadata"}
-        if unknown:
-            raise ValueError(f"unknown keys in {cfg_path}: {sorted(unknown)}")
-        policy = cls(TFPPConfig.from_dict(meta["config"]))
+        meta, state = read_checkpoint(directory, map_location=map_location)
         if "risk_injection" in meta:
-            from vlaad_plugin.adapters.tfpp import inject_risk
-
-            policy = inject_risk(policy, **meta["risk_injection"])
-        state = load_file(str(directory / WEIGHTS_NAME), device=str(map_location))
+            raise ValueError(
+                f"{directory} holds a risk-injected policy; load it with "
+                "vlaad_plugin.adapters.tfpp.from_pretrained(directory)"
+            )
+        policy = cls(TFPPConfig.from_dict(meta["config"]))
+        policy.load_state_dict(state, strict=True)
         policy.missing_risk_keys = []
-        if with_risk and "risk_injection" not in meta:
-            from vlaad_plugin.adapters.tfpp import inject_risk
-
-            policy = inject_risk(policy, inplace=True)
-            policy.missing_risk_keys = load_state_dict_allowing_risk(policy, state)
-        else:
-            policy.load_state_dict(state, strict=True)
         policy.metadata = dict(meta.get("metadata", {}))
         return policy.to(map_location).eval()
+
+
+def read_checkpoint(
+    directory: str | os.PathLike, *, map_location: str | torch.device = "cpu"
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """The validated ``config.json`` and the weights of a :meth:`TFPPStylePolicy.save_pretrained`
+    directory (safetensors only): ``(meta, state_dict)``."""
+    directory = Path(directory)
+    cfg_path = directory / CONFIG_NAME
+    if not cfg_path.is_file():
+        raise FileNotFoundError(f"expected {cfg_path} (written by save_pretrained), not found")
+    meta = json.loads(cfg_path.read_text())
+    if meta.get("class") != "TFPPStylePolicy":
+        raise ValueError(f"expected a TFPPStylePolicy checkpoint, got class {meta.get('class')!r}")
+    unknown = set(meta) - {"class", "config", "risk_injection", "metadata"}
+    if unknown:
+        raise ValueError(f"unknown keys in {cfg_path}: {sorted(unknown)}")
+    return meta, load_file(str(directory / WEIGHTS_NAME), device=str(map_location))
 
 
 def load_state_dict_allowing_risk(

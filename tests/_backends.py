@@ -1,8 +1,8 @@
-"""Test-only RiskToken backends shared by the adapter tests."""
+"""Test-only RiskToken backends and tiny policies shared by the adapter tests."""
 
 import numpy as np
 
-__all__ = ["MeanBackend"]
+__all__ = ["MeanBackend", "tiny_lerobot_policy"]
 
 
 class MeanBackend:
@@ -22,3 +22,37 @@ class MeanBackend:
 
     def index(self, array):
         return array
+
+
+def tiny_lerobot_policy(kind: str, n_state: int = 4, image_size: int = 32):
+    """A tiny real LeRobot ACT / Diffusion policy (eval mode; seeded): image + state -> 2-D action."""
+    import torch
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    common = {
+        "input_features": {
+            "observation.image": PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (n_state,)),
+        },
+        "output_features": {"action": PolicyFeature(FeatureType.ACTION, (2,))},
+        "pretrained_backbone_weights": None,
+        "device": "cpu",
+    }
+    torch.manual_seed(0)
+    if kind == "act":
+        cfg = ACTConfig(
+            **common, dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1,
+            n_vae_encoder_layers=1, chunk_size=4, n_action_steps=2, latent_dim=8,
+        )  # fmt: skip
+        return ACTPolicy(cfg).eval()
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    cfg = DiffusionConfig(
+        **common, down_dims=(16, 32), horizon=8, n_action_steps=2, n_obs_steps=2,
+        diffusion_step_embed_dim=16, spatial_softmax_num_keypoints=4, num_inference_steps=2,
+        crop_shape=None, use_group_norm=True, n_groups=4,
+    )  # fmt: skip
+    return DiffusionPolicy(cfg).eval()

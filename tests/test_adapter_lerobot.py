@@ -13,11 +13,7 @@ from hypothesis import strategies as st
 pytest.importorskip("lerobot")
 pytest.importorskip("diffusers")
 
-from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
-from lerobot.policies.act.configuration_act import ACTConfig  # noqa: E402
-from lerobot.policies.act.modeling_act import ACTPolicy  # noqa: E402
-from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig  # noqa: E402
-from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy  # noqa: E402
+from _backends import tiny_lerobot_policy  # noqa: E402
 from lerobot.processor import make_default_pre_post_processors  # noqa: E402
 
 from vlaad_plugin.adapters import lerobot as adapter  # noqa: E402
@@ -27,35 +23,8 @@ N_STATE, IMG = 4, 32
 TOL = 1e-5
 
 
-def _features(n_state=N_STATE):
-    inputs = {
-        "observation.image": PolicyFeature(FeatureType.VISUAL, (3, IMG, IMG)),
-        "observation.state": PolicyFeature(FeatureType.STATE, (n_state,)),
-    }
-    return inputs, {"action": PolicyFeature(FeatureType.ACTION, (2,))}
-
-
 def _tiny(kind: str, n_state: int = N_STATE):
-    inputs, outputs = _features(n_state)
-    common = {
-        "input_features": inputs,
-        "output_features": outputs,
-        "pretrained_backbone_weights": None,
-        "device": "cpu",
-    }
-    torch.manual_seed(0)
-    if kind == "act":
-        cfg = ACTConfig(
-            **common, dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1,
-            n_vae_encoder_layers=1, chunk_size=4, n_action_steps=2, latent_dim=8,
-        )  # fmt: skip
-        return ACTPolicy(cfg).eval()
-    cfg = DiffusionConfig(
-        **common, down_dims=(16, 32), horizon=8, n_action_steps=2, n_obs_steps=2,
-        diffusion_step_embed_dim=16, spatial_softmax_num_keypoints=4, num_inference_steps=2,
-        crop_shape=None, use_group_norm=True, n_groups=4,
-    )  # fmt: skip
-    return DiffusionPolicy(cfg).eval()
+    return tiny_lerobot_policy(kind, n_state, IMG)
 
 
 STATS = {
@@ -223,7 +192,7 @@ def test_gradients_reach_risk_parameters(policies, kind):
 
 def test_risk_linear_fold_matches():
     base = torch.nn.Linear(3, 5)
-    layer = adapter.RiskLinear(base, [1], 4)
+    layer = adapter.GatheredRiskLinear(base, [1], 4)
     with torch.no_grad():
         layer.risk_weight.normal_()
     x = torch.randn(7, 4)
@@ -349,7 +318,7 @@ def _episodes(n_ep=2, length=10, seed=0):
 
 @pytest.fixture(scope="module")
 def demo_dataset(tmp_path_factory):
-    from vlaad_plugin.lerobot_data import write_lerobot_dataset
+    from vlaad_plugin.recipes.lerobot.data import write_lerobot_dataset
 
     root = tmp_path_factory.mktemp("demos") / "ds"
     episodes = _episodes()
@@ -375,8 +344,8 @@ def test_use_policy_stats_for_lerobot_train(tmp_path):
     """lerobot-train builds its normaliser from meta/stats.json: the policy's stats must win."""
     from lerobot.datasets.io_utils import load_stats
 
-    from vlaad_plugin import finetune_lerobot as ft
-    from vlaad_plugin.lerobot_data import use_policy_stats, write_lerobot_dataset
+    from vlaad_plugin.recipes.lerobot import finetune as ft
+    from vlaad_plugin.recipes.lerobot.data import use_policy_stats, write_lerobot_dataset
 
     ds = write_lerobot_dataset(tmp_path / "ds", _episodes(1, 4, seed=3), fps=4, with_risk=True)
     base = _tiny("act", n_state=5)
@@ -394,7 +363,7 @@ def test_use_policy_stats_for_lerobot_train(tmp_path):
 
 
 def test_highway_expert_episode():
-    from vlaad_plugin.lerobot_data import DemoConfig, collect_episodes
+    from vlaad_plugin.recipes.lerobot.data import DemoConfig, collect_episodes
 
     (episode,) = collect_episodes(
         DemoConfig(episodes=1, max_steps=4, frame_size=IMG), token=ConstToken(0.25)
@@ -410,7 +379,7 @@ def test_highway_expert_episode():
 
 
 def test_finetune_moves_risk_weights_and_loss_falls(demo_dataset, tmp_path):
-    from vlaad_plugin import finetune_lerobot as ft
+    from vlaad_plugin.recipes.lerobot import finetune as ft
 
     ds, _ = demo_dataset
     base = _tiny("act", n_state=5)  # the dataset's STATE_NAMES
@@ -426,12 +395,12 @@ def test_finetune_moves_risk_weights_and_loss_falls(demo_dataset, tmp_path):
     torch.testing.assert_close(reloaded.state_dict()[w], with_risk.policy.state_dict()[w])
     control = ft.finetune(base, pre, post, ds, cfg, with_risk=False)
     assert adapter.risk_info(control.policy) is None and control.steps == with_risk.steps
-    with pytest.raises(ValueError, match="epochs must be an int >= 1"):
+    with pytest.raises(ValueError, match="epochs: expected an int >= 1"):
         ft.FinetuneConfig(epochs=0)
 
 
 def test_sample_every_trains_on_the_query_frames_only(demo_dataset):
-    from vlaad_plugin import finetune_lerobot as ft
+    from vlaad_plugin.recipes.lerobot import finetune as ft
 
     ds, _ = demo_dataset  # 2 episodes x 10 frames: frames 0 and 5 of each are query frames
     base = _tiny("act", n_state=5)
@@ -440,5 +409,166 @@ def test_sample_every_trains_on_the_query_frames_only(demo_dataset):
     cfg = ft.FinetuneConfig(epochs=2, lr=1e-4, batch_size=1, sample_every=5)
     result = ft.train_policy(base, pre, post, train, cfg, drop_risk=True)
     assert result.steps == 2 * 4
-    with pytest.raises(ValueError, match="sample_every must be an int >= 1"):
+    with pytest.raises(ValueError, match="sample_every: expected an int >= 1"):
         ft.FinetuneConfig(sample_every=0)
+
+
+# ------------------------------------------------------------------------------------- observation.risk
+
+
+def _feature_batch(policy, kind, image, state, risk):
+    """``_chunk``'s batch with the risk as its own ``observation.risk`` feature."""
+    if kind == "act":
+        return {"observation.image": image, "observation.state": state, "observation.risk": risk}
+    reps = policy.config.n_obs_steps
+    return {
+        "observation.image": image[:, None].expand(-1, reps, -1, -1, -1),
+        "observation.state": state[:, None].expand(-1, reps, -1),
+        "observation.risk": risk[:, None].expand(-1, reps, -1),
+    }
+
+
+def _chunk_of(policy, kind, batch, noise_seed):
+    if kind == "act":
+        return policy.predict_action_chunk(batch)
+    gen = torch.Generator().manual_seed(noise_seed)
+    noise = torch.randn(
+        batch["observation.state"].shape[0], policy.config.horizon, 2, generator=gen
+    )
+    torch.manual_seed(noise_seed)
+    return policy.predict_action_chunk(batch, noise=noise)
+
+
+@pytest.fixture(scope="module")
+def feature_policies(policies):
+    return {k: adapter.inject_risk(v[0], feature="observation.risk") for k, v in policies.items()}
+
+
+@pytest.mark.parametrize("kind", ["act", "diffusion"])
+@settings(max_examples=6, deadline=None)
+@given(
+    seed=st.integers(0, 2**16),
+    batch=st.integers(1, 3),
+    risk=st.floats(0.0, 1.0, allow_nan=False),
+)
+def test_risk_feature_outputs_identical_at_init(
+    policies, feature_policies, kind, seed, batch, risk
+):
+    """Exact (measured 0.0) and bitwise equal to the widened-state option."""
+    base, patched_state, _, _ = policies[kind]
+    patched = feature_policies[kind]
+    for p in (base, patched_state, patched):
+        p.reset()  # offline mode: empty Diffusion observation queues (other tests fill them)
+    g = torch.Generator().manual_seed(seed)
+    image = torch.randn(batch, 3, IMG, IMG, generator=g)
+    state = torch.randn(batch, N_STATE, generator=g) * 3
+    risk_col = torch.full((batch, 1), risk)
+    want = _chunk(base, kind, image, state, seed)
+    got = _chunk_of(patched, kind, _feature_batch(patched, kind, image, state, risk_col), seed)
+    assert (got - want).abs().max().item() == 0.0
+    assert torch.equal(
+        got, _chunk(patched_state, kind, image, torch.cat([state, risk_col], -1), seed)
+    )
+
+
+def test_risk_feature_config_and_record(policies, feature_policies):
+    base = policies["act"][0]
+    patched = feature_policies["act"]
+    feats = patched.config.input_features
+    assert tuple(feats["observation.state"].shape) == (N_STATE,)
+    assert tuple(feats["observation.risk"].shape) == (1,)
+    assert feats["observation.risk"].type.name == "STATE"  # as dataset_to_policy_features says
+    assert adapter.risk_info(patched)["feature"] == "observation.risk"
+    assert "observation.risk" not in base.config.input_features  # the original is untouched
+    assert isinstance(patched, type(base)) and adapter.is_risk_injected(patched)
+    with pytest.raises(ValueError, match="feature: expected one of"):
+        adapter.inject_risk(base, feature="observation.environment_state")
+    with pytest.raises(ValueError, match=r"expected batch\['observation.risk'\]"):
+        patched.predict_action_chunk(
+            {
+                "observation.image": torch.rand(1, 3, IMG, IMG),
+                "observation.state": torch.zeros(1, 4),
+            }
+        )
+
+
+@pytest.mark.parametrize("kind", ["act", "diffusion"])
+@settings(max_examples=3, deadline=None)
+@given(risk=st.floats(0.0, 1.0, allow_nan=False), seed=st.integers(0, 1000))
+def test_risk_feature_pipeline_select_action_identical(
+    policies, feature_policies, kind, risk, seed
+):
+    base, _, pre, post = policies[kind]
+    patched = feature_policies[kind]
+    stats = adapter.risk_stats([0.1, 0.4, 0.9])
+    pre_r, post_r = adapter.inject_risk_processors(
+        pre,
+        post,
+        state_dim=N_STATE,
+        stats=stats,
+        token=ConstToken(risk),
+        feature="observation.risk",
+    )
+    pre_s, _ = adapter.inject_risk_processors(
+        pre, post, state_dim=N_STATE, stats=stats, token=ConstToken(risk)
+    )
+    norm = pre_r.steps[-1]
+    assert norm.features["observation.state"].shape == (N_STATE,)
+    assert norm.features["observation.risk"].shape == (1,)
+    assert np.asarray(norm.stats["observation.risk"]["std"]).shape == (1,)
+    g = torch.Generator().manual_seed(seed)
+    base.reset()
+    patched.reset()
+    for _ in range(3):  # crosses an action-queue refill (n_action_steps = 2)
+        obs = {
+            "observation.image": torch.rand(3, IMG, IMG, generator=g),
+            "observation.state": torch.randn(N_STATE, generator=g),
+        }
+        torch.manual_seed(seed)
+        want = post(base.select_action(pre(dict(obs))))
+        torch.manual_seed(seed)
+        batch = pre_r(dict(obs))
+        assert batch["observation.state"].shape == (1, N_STATE)
+        assert batch["observation.risk"].shape == (1, 1)
+        widened = pre_s(dict(obs))["observation.state"]  # same stats, the default option
+        assert torch.equal(batch["observation.risk"][:, 0], widened[:, -1])
+        got = post_r(patched.select_action(batch))
+        assert torch.equal(got, want)
+
+
+def test_risk_feature_gradients_and_save_load(policies, feature_policies, tmp_path):
+    import copy
+
+    _, _, pre, post = policies["act"]
+    model = copy.deepcopy(feature_policies["act"]).train()
+    cfg = model.config
+    batch = {
+        "observation.image": torch.randn(2, 3, IMG, IMG),
+        "observation.state": torch.randn(2, N_STATE),
+        "observation.risk": torch.ones(2, 1),
+        "action": torch.randn(2, cfg.chunk_size, 2),
+        "action_is_pad": torch.zeros(2, cfg.chunk_size, dtype=torch.bool),
+    }
+    model.forward(batch)[0].backward()
+    risk = adapter.risk_parameters(model)
+    assert risk and all(p.grad is not None and p.grad.abs().sum() > 0 for p in risk.values())
+    with torch.no_grad():
+        for p in risk.values():
+            p.normal_()
+    model.eval()
+    pre_r, post_r = adapter.inject_risk_processors(
+        pre, post, state_dim=N_STATE, token=ConstToken(0.3), feature="observation.risk"
+    )
+    out = adapter.save_pretrained(model, tmp_path / "f", preprocessor=pre_r, postprocessor=post_r)
+    loaded = adapter.from_pretrained(out)
+    assert (
+        type(loaded) is type(model) and adapter.risk_info(loaded)["feature"] == "observation.risk"
+    )
+    assert all(torch.equal(loaded.state_dict()[k], v) for k, v in model.state_dict().items())
+    pre_l, _ = adapter.load_processors(out, token=ConstToken(0.3))
+    obs = {"observation.image": torch.rand(3, IMG, IMG), "observation.state": torch.randn(N_STATE)}
+    b1, b2 = pre_r(dict(obs)), pre_l(dict(obs))
+    assert torch.equal(b1["observation.risk"], b2["observation.risk"])
+    assert torch.equal(model.predict_action_chunk(b1), loaded.predict_action_chunk(b2))
+    with pytest.raises(ValueError, match="says feature 'observation.risk'"):
+        adapter.from_pretrained(out, feature="observation.state")

@@ -1,4 +1,4 @@
-"""Tests for vlaad_plugin.adapters.pettingzoo: the PettingZoo API test and per-agent batched tokens."""
+"""Multi-agent env (`sim.multiagent`, via `adapters.pettingzoo`): PettingZoo API, batched risk."""
 
 from __future__ import annotations
 
@@ -75,3 +75,12 @@ def test_without_token_risk_is_zero_and_bad_arguments_raise():
         parallel_env("highway", n_agents=0)
     with pytest.raises(TypeError, match="expected a RiskToken"):
         parallel_env("highway", n_agents=2, token=object())
+
+
+def test_parallel_env_lives_in_the_simulator_and_keeps_its_import_path():
+    from vlaad_plugin.adapters import pettingzoo as entry
+    from vlaad_plugin.sim import multiagent
+
+    assert entry.parallel_env is multiagent.parallel_env
+    assert entry.HighwayParallelEnv is multiagent.HighwayParallelEnv
+    assert "vlaad_plugin.sim.multiagent" in entry.__doc__

@@ -175,7 +175,7 @@ def test_outputs_identical_at_init_for_any_risk(algo, kind, seed, risk):
 @pytest.mark.parametrize(("algo", "kind"), CASES)
 def test_new_parameters_are_risk_and_zero_and_receive_gradients(algo, kind):
     model, patched = pair(algo, kind)
-    names = ad.risk_parameter_names(patched.policy)
+    names = ad.risk_parameters(patched.policy)
     assert names and set(patched.policy.state_dict()) - set(model.policy.state_dict()) == set(names)
     params = dict(patched.policy.named_parameters())
     assert all(float(params[n].abs().max()) == 0.0 for n in names)
@@ -196,7 +196,7 @@ def test_loading_original_checkpoint_reports_only_risk_missing():
     model, patched = pair("SAC", "Mlp")
     result = patched.policy.load_state_dict(model.policy.state_dict(), strict=False)
     assert result.unexpected_keys == []
-    assert sorted(result.missing_keys) == sorted(ad.risk_parameter_names(patched.policy))
+    assert sorted(result.missing_keys) == sorted(ad.risk_parameters(patched.policy))
     bad = dict(model.policy.state_dict())
     bad["actor.bogus"] = torch.zeros(1)
     with pytest.raises(ValueError, match="differ only by risk_"):
@@ -296,17 +296,17 @@ def test_learn_moves_risk_weights_and_checkpoints_round_trip(algo, tmp_path):
         PixelEnv(image=kind == "Cnn", continuous=CONTINUOUS[algo]), mean_token()
     )
     patched = ad.inject_risk(model, env=env)
-    names = ad.risk_parameter_names(patched.policy)
+    names = ad.risk_parameters(patched.policy)
     before = {n: p.detach().clone() for n, p in patched.policy.named_parameters() if n in names}
     patched.learn(16)
     after = dict(patched.policy.named_parameters())
     assert max(float((after[n] - before[n]).abs().max()) for n in before) > 0.0
-    ad.save_risk_model(patched, tmp_path / "ckpt")
+    ad.save_pretrained(patched, tmp_path / "ckpt")
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [
         "config.json",
         "policy.safetensors",
     ]
-    loaded = ad.load_risk_model(tmp_path / "ckpt", env=env)
+    loaded = ad.from_pretrained(tmp_path / "ckpt", env=env)
     ref_sd, got_sd = patched.policy.state_dict(), loaded.policy.state_dict()
     assert ref_sd.keys() == got_sd.keys()
     assert all(torch.equal(ref_sd[k], got_sd[k]) for k in ref_sd)
@@ -315,7 +315,7 @@ def test_learn_moves_risk_weights_and_checkpoints_round_trip(algo, tmp_path):
         patched.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0]
     )
     with pytest.raises(TypeError, match="unknown"):
-        ad.load_risk_model(tmp_path / "ckpt", not_an_arg=1)
+        ad.from_pretrained(tmp_path / "ckpt", not_an_arg=1)
 
 
 def test_sb3_native_zip_round_trip(tmp_path):
@@ -350,7 +350,7 @@ def _expert(algo):
     ("algo", "mode"), [("PPO", "bc"), ("DQN", "bc"), ("SAC", "bc"), ("TD3", "rl")]
 )
 def test_finetune_moves_risk_weights_and_bc_loss_falls(algo, mode):
-    from vlaad_plugin.finetune_sb3 import SB3FinetuneConfig, finetune
+    from vlaad_plugin.recipes.sb3.finetune import SB3FinetuneConfig, finetune
 
     config = SB3FinetuneConfig(mode=mode, bc_states=48, batch_size=16, rl_timesteps_per_epoch=12)
     env = PixelEnv(continuous=CONTINUOUS[algo])
@@ -365,7 +365,7 @@ def test_finetune_moves_risk_weights_and_bc_loss_falls(algo, mode):
     )
     assert len(with_token.epoch_seconds) == len(control.epoch_seconds) == 5
     assert with_token.risk_weight_change > 0.0 and control.risk_weight_change == 0.0
-    assert ad.risk_parameter_names(control.model.policy) == []
+    assert list(ad.risk_parameters(control.model.policy)) == []
     assert isinstance(with_token.model.observation_space, spaces.Dict)
     if mode == "bc":
         assert with_token.epoch_losses[-1] < with_token.epoch_losses[0]
@@ -374,14 +374,14 @@ def test_finetune_moves_risk_weights_and_bc_loss_falls(algo, mode):
 
 
 def test_finetune_config_is_validated():
-    from vlaad_plugin.finetune_sb3 import SB3FinetuneConfig
+    from vlaad_plugin.recipes.sb3.finetune import SB3FinetuneConfig
 
     assert SB3FinetuneConfig().epochs == 5 and SB3FinetuneConfig().learning_rate == 1e-4
     with pytest.raises(ValueError, match="mode: expected one of"):
         SB3FinetuneConfig(mode="dagger")
     with pytest.raises(ValueError, match=r"epochs: expected an int >= 1, got 0"):
         SB3FinetuneConfig(epochs=0)
-    with pytest.raises(ValueError, match="unknown SB3FinetuneConfig keys"):
+    with pytest.raises(ValueError, match="SB3FinetuneConfig: unknown keys"):
         SB3FinetuneConfig.from_dict({"epoch": 5})
 
 

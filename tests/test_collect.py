@@ -225,12 +225,15 @@ def test_ollama_fallback_warns_once():
 def test_config_validation():
     with pytest.raises(ValueError, match="must be disjoint"):
         CollectConfig(train_variants=(0, 1), val_variants=(1,))
-    with pytest.raises(ValueError, match=r"unknown key\(s\) \['episodes'\]"):
+    with pytest.raises(ValueError, match=r"CollectConfig: unknown keys \['episodes'\]"):
         CollectConfig.from_dict({"episodes": 3})
     with pytest.raises(ValueError, match="CollectConfig.scenarios"):
         CollectConfig(scenarios=("highway", "moon"))
+    with pytest.raises(ValueError, match="frame_hz must divide control_hz"):
+        CollectConfig(**{**TINY, "control_hz": 6, "simulation_hz": 6})
     cfg = CollectConfig(**TINY)
     assert CollectConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    assert cfg.rates.frame_stride == int(cfg.control_hz / cfg.frame_hz)
     shards = make_shards(cfg)
     train_seeds = {s.seed for s in shards if s.split == "train"}
     val_seeds = {s.seed for s in shards if s.split == "val"}

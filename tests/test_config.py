@@ -33,12 +33,21 @@ def test_config_is_frozen_and_owns_its_dict():
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"adapter_hidden": 0}, "adapter_hidden must be an int >= 1, got 0"),
-        ({"text_encoder": "bert"}, "text_encoder must be one of ('xclip', 'minilm'), got 'bert'"),
-        ({"mil_gamma": 0.0}, "mil_gamma must be > 0, got 0.0"),
-        ({"image_std": (0.2, 0.0, 0.2)}, "image_std must be > 0 per channel, got (0.2, 0.0, 0.2)"),
-        ({"image_mean": (0.5, 0.5)}, "image_mean must be 3 finite floats, got (0.5, 0.5)"),
-        ({"snippet_stride": 0}, "snippet_stride must be an int >= 1, got 0"),
+        ({"adapter_hidden": 0}, "ScorerConfig.adapter_hidden: expected an int >= 1, got 0"),
+        (
+            {"text_encoder": "bert"},
+            "ScorerConfig.text_encoder: expected one of ('xclip', 'minilm'), got 'bert'",
+        ),
+        ({"mil_gamma": 0.0}, "ScorerConfig.mil_gamma: expected a number > 0.0, got 0.0"),
+        (
+            {"image_std": (0.2, 0.0, 0.2)},
+            "ScorerConfig.image_std: expected > 0 per channel, got (0.2, 0.0, 0.2)",
+        ),
+        (
+            {"image_mean": (0.5, 0.5)},
+            "ScorerConfig.image_mean: expected 3 finite floats, got (0.5, 0.5)",
+        ),
+        ({"snippet_stride": 0}, "ScorerConfig.snippet_stride: expected an int >= 1, got 0"),
     ],
 )
 def test_invalid_values_are_named(kwargs, message):
@@ -50,7 +59,7 @@ def test_invalid_values_are_named(kwargs, message):
 def test_unknown_keys_are_an_error():
     data = ScorerConfig.tiny().to_dict()
     data["adaptor_hidden"] = 128
-    with pytest.raises(ValueError, match=r"unknown scorer config keys \['adaptor_hidden'\]"):
+    with pytest.raises(ValueError, match=r"ScorerConfig: unknown keys \['adaptor_hidden'\]"):
         ScorerConfig.from_dict(data)
 
 
@@ -65,3 +74,9 @@ def test_from_xclip_dir_reads_the_checkpoints_own_normalisation(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({"model_type": "clip"}))
     with pytest.raises(ValueError, match="expected model_type 'xclip', got 'clip'"):
         ScorerConfig.from_xclip_dir(tmp_path)
+
+
+def test_an_int_mil_gamma_keeps_its_type_in_the_stored_config():
+    # config.json is stored as given: validation must not turn 10 into 10.0.
+    assert ScorerConfig.tiny(mil_gamma=10).to_dict()["mil_gamma"] == 10
+    assert isinstance(ScorerConfig.tiny(mil_gamma=10).to_dict()["mil_gamma"], int)

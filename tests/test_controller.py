@@ -21,12 +21,18 @@ def _straight(n: int = 8, spacing: float = 2.5, y: float = 0.0) -> np.ndarray:
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="steer_window must be an int >= 1, got 0"):
+    with pytest.raises(
+        ValueError, match="ControllerConfig.steer_window: expected an int >= 1, got 0"
+    ):
         ControllerConfig(steer_window=0)
-    with pytest.raises(ValueError, match="brake_ratio must be > 1, got 1.0"):
+    with pytest.raises(
+        ValueError, match="ControllerConfig.brake_ratio: expected a number > 1.0, got 1.0"
+    ):
         ControllerConfig(brake_ratio=1.0)
     with pytest.raises(ValueError, match="unknown keys \\['kp'\\]"):
         ControllerConfig.from_dict({"kp": 1.0})
+    with pytest.raises(ValueError, match="steering_sign: expected one of"):
+        ControllerConfig(steering_sign=0.5)
     with pytest.raises(ValueError, match="waypoints must be \\(W, 2\\)"):
         WaypointController()(np.zeros(4), 10.0, 10.0)
 

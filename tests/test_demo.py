@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from golden.regenerate import golden_rows
 
-from vlaad_plugin import demo
+from vlaad_plugin import pipeline
 from vlaad_plugin.closedloop import report as R
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
@@ -32,7 +32,7 @@ def assert_matches_golden(results: dict, policy: str) -> None:
 def smoke_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo-smoke")
     lines: list[str] = []
-    demo.run_pipeline(demo.PRESETS["smoke"], out, progress=False, log=lines.append)
+    pipeline.run_pipeline(pipeline.PRESETS["smoke"], out, progress=False, log=lines.append)
     return out, lines
 
 
@@ -57,7 +57,7 @@ def test_smoke_writes_every_output_with_the_right_schema(smoke_run):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     results = json.loads((out / "results.json").read_text())
     R.validate_results(results)
-    preset = demo.PRESETS["smoke"]
+    preset = pipeline.PRESETS["smoke"]
     for row in R.ROWS:
         records = results["rows"][row]
         assert len(records) == preset.n_routes * preset.n_seeds
@@ -78,7 +78,7 @@ def test_smoke_writes_every_output_with_the_right_schema(smoke_run):
     assert results["config"]["preset"]["name"] == "smoke"
     per_tick = results["timings"]["per_tick_ms"]
     assert per_tick["baseline"]["token"] == 0.0 < per_tick["finetune_vlaad_mil"]["token"]
-    assert set(results["timings"]["stages_s"]) == set(demo.STAGES)
+    assert set(results["timings"]["stages_s"]) == set(pipeline.STAGES)
     assert_matches_golden(results, "tfpp")
     md = (out / "results.md").read_text()
     assert "Col/km" in md and f"{preset.n_routes} held-out routes" in md
@@ -92,22 +92,21 @@ def test_smoke_finetunes_every_row_for_five_epochs(smoke_run):
     assert set(ft) == {"finetune_no_token", "finetune_vlaad", "finetune_vlaad_mil"}
     for row in ft.values():
         assert row["epochs"] == 5 and row["steps"] == row["expected_steps"] > 0
-    from vlaad_plugin.adapters.tfpp import is_risk_injected
-    from vlaad_plugin.policies.tfpp import TFPPStylePolicy
+    from vlaad_plugin.adapters.tfpp import from_pretrained, is_risk_injected
 
-    assert not is_risk_injected(TFPPStylePolicy.from_pretrained(out / "policies/finetune_no_token"))
-    assert is_risk_injected(TFPPStylePolicy.from_pretrained(out / "policies/finetune_vlaad_mil"))
+    assert not is_risk_injected(from_pretrained(out / "policies/finetune_no_token"))
+    assert is_risk_injected(from_pretrained(out / "policies/finetune_vlaad_mil"))
 
 
 def test_rerun_skips_finished_stages(smoke_run):
     out, _ = smoke_run
     before = (out / "eval/records.json").read_text()
     lines: list[str] = []
-    demo.run_pipeline(demo.PRESETS["smoke"], out, progress=False, log=lines.append)
-    assert all(any(f"[{s}] cached" in line for line in lines) for s in demo.STAGES)
+    pipeline.run_pipeline(pipeline.PRESETS["smoke"], out, progress=False, log=lines.append)
+    assert all(any(f"[{s}] cached" in line for line in lines) for s in pipeline.STAGES)
     assert (out / "eval/records.json").read_text() == before
     with pytest.raises(ValueError, match="another preset"):
-        demo.run_pipeline(demo.PRESETS["quick"], out, progress=False, log=lines.append)
+        pipeline.run_pipeline(pipeline.PRESETS["quick"], out, progress=False, log=lines.append)
 
 
 def test_changing_only_the_evaluation_reruns_evaluate_and_report(smoke_run, tmp_path):
@@ -118,8 +117,8 @@ def test_changing_only_the_evaluation_reruns_evaluate_and_report(smoke_run, tmp_
     out = tmp_path / "copy"
     shutil.copytree(src, out)
     lines: list[str] = []
-    more_seeds = dataclasses.replace(demo.PRESETS["smoke"], n_seeds=2)
-    demo.run_pipeline(more_seeds, out, progress=False, log=lines.append)
+    more_seeds = dataclasses.replace(pipeline.PRESETS["smoke"], n_seeds=2)
+    pipeline.run_pipeline(more_seeds, out, progress=False, log=lines.append)
     assert any("[finetune] cached" in line for line in lines)
     assert any("[evaluate] running" in line for line in lines)
     results = json.loads((out / "results.json").read_text())
@@ -141,11 +140,11 @@ def test_sb3_policy_smoke_reuses_scorers_and_writes_the_same_table(smoke_run, tm
     src, _ = smoke_run
     out = tmp_path / "sb3"
     shutil.copytree(src, out)
-    smoke = demo.PRESETS["smoke"]
+    smoke = pipeline.PRESETS["smoke"]
     with pytest.raises(ValueError, match="--policy tfpp"):  # the TF++ policy stages are cached
-        demo.run_pipeline(smoke, out, progress=False, log=[].append, policy="sb3")
+        pipeline.run_pipeline(smoke, out, progress=False, log=[].append, policy="sb3")
     lines: list[str] = []
-    demo.run_pipeline(smoke, out, progress=False, log=lines.append, redo="demos", policy="sb3")
+    pipeline.run_pipeline(smoke, out, progress=False, log=lines.append, redo="demos", policy="sb3")
     assert any("[scorers] cached" in line for line in lines)
     results = json.loads((out / "results.json").read_text())
     R.validate_results(results)
@@ -159,13 +158,13 @@ def test_sb3_policy_smoke_reuses_scorers_and_writes_the_same_table(smoke_run, tm
     assert 0.0 < ft["finetune_vlaad_mil"]["mean_risk"] < 1.0
     from gymnasium import spaces
 
-    from vlaad_plugin.adapters.sb3 import load_risk_model
+    from vlaad_plugin.adapters.sb3 import from_pretrained
 
     base = out / "policies-sb3"
     assert not isinstance(
-        load_risk_model(base / "finetune_no_token").observation_space, spaces.Dict
+        from_pretrained(base / "finetune_no_token").observation_space, spaces.Dict
     )
-    assert isinstance(load_risk_model(base / "finetune_vlaad_mil").observation_space, spaces.Dict)
+    assert isinstance(from_pretrained(base / "finetune_vlaad_mil").observation_space, spaces.Dict)
     assert "sb3 policy" in (out / "results.md").read_text()
     assert (out / "plots/risk_traces.png").stat().st_size > 0
 
@@ -178,14 +177,16 @@ def test_lerobot_policy_smoke_trains_act_and_writes_the_same_table(smoke_run, tm
     from lerobot.policies.act.modeling_act import ACTPolicy
 
     from vlaad_plugin.adapters import lerobot as adapter
-    from vlaad_plugin.closedloop import lerobot_policy as lp
+    from vlaad_plugin.recipes.lerobot.agent import STATE_NAMES, ACTAgentFactory
 
     src, _ = smoke_run
     out = tmp_path / "lerobot"
     shutil.copytree(src, out)
-    smoke = demo.PRESETS["smoke"]
+    smoke = pipeline.PRESETS["smoke"]
     lines: list[str] = []
-    demo.run_pipeline(smoke, out, progress=False, log=lines.append, redo="demos", policy="lerobot")
+    pipeline.run_pipeline(
+        smoke, out, progress=False, log=lines.append, redo="demos", policy="lerobot"
+    )
     assert any("[scorers] cached" in line for line in lines)
     results = json.loads((out / "results.json").read_text())
     R.validate_results(results)
@@ -201,15 +202,15 @@ def test_lerobot_policy_smoke_trains_act_and_writes_the_same_table(smoke_run, tm
     # The real LeRobot classes read what the pipeline wrote.
     base = out / "policies-lerobot"
     assert isinstance(ACTPolicy.from_pretrained(str(base / "pretrained")), ACTPolicy)
-    assert adapter.risk_info(adapter.from_pretrained(base / "finetune_vlaad_mil")) is not None
+    assert adapter.is_risk_injected(adapter.from_pretrained(base / "finetune_vlaad_mil"))
     assert not (base / "finetune_no_token" / adapter.RISK_MARKER_FILE).exists()
     data = out / "policy_data-lerobot"
     a = LeRobotDataset("local", root=data / "finetune_vlaad")
     b = LeRobotDataset("local", root=data / "finetune_vlaad_mil")
     sa, sb = (np.asarray(d.hf_dataset["observation.state"]) for d in (a, b))
-    assert sa.shape[1] == len(lp.STATE_NAMES) + 1
+    assert sa.shape[1] == len(STATE_NAMES) + 1
     np.testing.assert_array_equal(sa[:, :-1], sb[:, :-1])  # same states, each token's own risk
     assert not np.array_equal(sa[:, -1], sb[:, -1])
     assert "lerobot policy" in (out / "results.md").read_text()
     with pytest.raises(ValueError, match="risk-injected"):
-        lp.ACTAgentFactory(str(base / "finetune_vlaad_mil")).build()
+        ACTAgentFactory(str(base / "finetune_vlaad_mil")).build()

@@ -19,9 +19,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from vlaad_plugin import executors as EX
+from vlaad_plugin.collect.runner import run_shards
 from vlaad_plugin.data import read_frames, read_manifest
 from vlaad_plugin.distributed import ddp
-from vlaad_plugin.distributed import ray_executor as RE
 from vlaad_plugin.distributed.smoke import KillOnce, hashed_caption_embeddings, synthetic_shard
 
 SHARDS = [("highway", 0), ("merge", 0), ("highway", 1), ("roundabout", 2)]
@@ -30,7 +31,7 @@ SHARDS = [("highway", 0), ("merge", 0), ("highway", 1), ("roundabout", 2)]
 @pytest.fixture(scope="module")
 def ray_exec():
     pytest.importorskip("ray")
-    ex = RE.RayExecutor(None, num_cpus=2, max_retries=2)
+    ex = EX.RayExecutor(None, num_cpus=2, max_retries=2)
     yield ex
     ex.shutdown()
 
@@ -44,23 +45,23 @@ def ray_exec():
 )
 def test_bad_ray_address_is_explained(address):
     with pytest.raises(ValueError, match="ray address: expected"):
-        RE._check_address(address)
+        EX._check_address(address)
 
 
 @pytest.mark.parametrize("address", [None, "local", "auto", "10.0.0.1:6379", "ray://head:10001"])
 def test_good_ray_addresses(address):
-    assert RE._check_address(address) == (None if address in (None, "local") else address)
+    assert EX._check_address(address) == (None if address in (None, "local") else address)
 
 
 def test_executor_arguments_parse():
     p = argparse.ArgumentParser()
-    RE.add_executor_arguments(p)
+    EX.add_executor_arguments(p)
     a = p.parse_args(["--ray-address", "auto", "--max-retries", "5"])
     assert (a.executor, a.ray_address, a.max_retries) == ("process", "auto", 5)
     assert p.parse_args(["--executor", "ray"]).executor == "ray"
-    assert RE.executor_from_args(p.parse_args([])) is None  # the caller's local default
+    assert EX.executor_from_args(p.parse_args([])) is None  # the caller's local default
     with pytest.raises(ValueError, match=r"--executor: expected one of \('process', 'ray'\)"):
-        RE.executor_from_args(argparse.Namespace(executor="dask"))
+        EX.executor_from_args(argparse.Namespace(executor="dask"))
 
 
 def test_run_shards_in_process_reports_failed_shards_and_keeps_the_rest(tmp_path):
@@ -71,13 +72,13 @@ def test_run_shards_in_process_reports_failed_shards_and_keeps_the_rest(tmp_path
 
     man = tmp_path / "manifest.jsonl"
     with pytest.raises(RuntimeError, match=r"1 of 4 shards failed: \('merge', 0\)") as info:
-        RE.run_shards(fn, SHARDS, manifest=man, progress=False)
+        run_shards(fn, SHARDS, manifest=man, progress=False)
     assert isinstance(info.value.__cause__, OSError)
     ids = [r.clip_id for r in read_manifest(man)]
     assert ids == ["highway_s0_c0", "highway_s0_c1", "highway_s1_c0", "highway_s1_c1",
                    "roundabout_s2_c0", "roundabout_s2_c1"]  # fmt: skip
     # resume fills in only the missing shard
-    RE.run_shards(functools.partial(synthetic_shard, out_dir=tmp_path), SHARDS, manifest=man,
+    run_shards(functools.partial(synthetic_shard, out_dir=tmp_path), SHARDS, manifest=man,
                   progress=False)  # fmt: skip
     assert len(read_manifest(man)) == 8
 
@@ -115,7 +116,7 @@ RAY_COLLECT = dict(
 
 def test_ray_smoke_collection_with_a_killed_worker_equals_one_process(tmp_path, ray_exec):
     collect_mod = pytest.importorskip("vlaad_plugin.collect")
-    from vlaad_plugin.collect.runner import SerialExecutor
+    from vlaad_plugin.executors import SerialExecutor
 
     cfg = collect_mod.CollectConfig(**RAY_COLLECT)
     one, ray = tmp_path / "one", tmp_path / "ray"
@@ -136,7 +137,7 @@ def test_ray_smoke_collection_with_a_killed_worker_equals_one_process(tmp_path, 
 def test_ray_closed_loop_evaluation_with_a_killed_worker_equals_one_process(tmp_path, ray_exec):
     rollout = pytest.importorskip("vlaad_plugin.closedloop.rollout")
     from vlaad_plugin.closedloop.routes import make_routes
-    from vlaad_plugin.collect.runner import SerialExecutor
+    from vlaad_plugin.executors import SerialExecutor
 
     routes = make_routes(["highway-blocked/v3"], 2, duration_s=3.0)
     cfg = rollout.RolloutConfig(control_hz=4, frame_size=32, frame_stride=1, record_risk=False)
@@ -158,7 +159,7 @@ def test_ray_closed_loop_evaluation_with_a_killed_worker_equals_one_process(tmp_
 
 def test_ray_max_workers_bounds_in_flight_tasks(ray_exec):
     ns = argparse.Namespace(executor="ray", ray_address=None, max_retries=1)
-    ex = RE.executor_from_args(ns, workers=1)  # joins the running instance
+    ex = EX.executor_from_args(ns, workers=1)  # joins the running instance
     assert not ex._owns_ray
     futs = [ex.submit(pow, i, 2) for i in range(3)]
     assert ex._inflight <= 1
@@ -171,7 +172,7 @@ def test_ray_max_workers_bounds_in_flight_tasks(ray_exec):
 
 def test_tqdm_progress_and_completion_order(tmp_path, ray_exec):
     man = tmp_path / "m.jsonl"
-    out = RE.run_shards(functools.partial(synthetic_shard, out_dir=tmp_path), SHARDS[:2],
+    out = run_shards(functools.partial(synthetic_shard, out_dir=tmp_path), SHARDS[:2],
                         executor=ray_exec, manifest=man, order="completion")  # fmt: skip
     assert [len(r) for r in out] == [2, 2]
     assert sorted(r.clip_id for r in read_manifest(man)) == sorted(
@@ -191,12 +192,12 @@ def ddp_data(tmp_path_factory):
     """A 12-clip synthetic manifest, a tiny frozen backbone, caption caches, a reference run."""
     from vlaad_plugin.config import ScorerConfig
     from vlaad_plugin.scorer import VLAADScorer
+    from vlaad_plugin.training import TrainConfig, train_scorer
     from vlaad_plugin.training.cache import caption_cache
-    from vlaad_plugin.training.trainer import TrainConfig, train_scorer
 
     root = tmp_path_factory.mktemp("ddp")
     man = root / "data" / "manifest.jsonl"
-    RE.run_shards(functools.partial(synthetic_shard, out_dir=root / "data", frames=12, size=32),
+    run_shards(functools.partial(synthetic_shard, out_dir=root / "data", frames=12, size=32),
                   DDP_SHARDS, manifest=man, progress=False)  # fmt: skip
     VLAADScorer(ScorerConfig.tiny(text_encoder="minilm"), seed=0).save_pretrained(root / "bb")
     caps = [r.caption for r in read_manifest(man)]
@@ -308,3 +309,11 @@ def test_torchrun_two_gloo_processes_match_one(ddp_data):
 
 def torch_allclose(a, b, atol):
     return a.shape == b.shape and bool((a.float() - b.float()).abs().max() <= atol)
+
+
+def test_all_gather_bytes_and_dist_context_without_a_process_group():
+    assert ddp.all_gather_bytes(ddp.DistContext(), b"payload") == [b"payload"]
+    with pytest.raises(ValueError, match=r"DistContext.rank: expected an int >= 0 and <= 1"):
+        ddp.DistContext(rank=2, world_size=2)
+    hooks = ddp.parallel_hooks(ddp.DistContext())
+    assert hooks.is_main and hooks.provenance == {"world_size": 1}

@@ -11,15 +11,17 @@ import numpy as np
 import pytest
 import torch
 
+from vlaad_plugin.adapters import tfpp as tfpp_adapter
 from vlaad_plugin.distributed import ddp
 from vlaad_plugin.distributed import ddp_policy as DP
-from vlaad_plugin.imitation import DrivingDataset, TrainConfig, finetune, pretrain
 from vlaad_plugin.policies import TFPPConfig, TFPPStylePolicy
+from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
+from vlaad_plugin.recipes.tfpp.training import BCConfig, finetune, pretrain
 
 torch.set_num_threads(1)
 # dropout 0: the DDP run is then equal to one process up to float rounding (see ddp_policy).
 CFG = TFPPConfig.tiny(dropout=0.0)
-TRAIN = TrainConfig(batch_size=8, seed=0)
+TRAIN = BCConfig(batch_size=8, seed=0)
 EPOCHS = 2
 
 
@@ -93,7 +95,7 @@ def test_one_process_entry_point_is_pretrain_and_finetune(data_and_ref, tmp_path
     assert _max_diff(ref, loaded) == 0.0
     info = json.loads((tmp_path / "pre" / "ddp_policy.json").read_text())
     assert (info["world_size"], info["steps"]) == (1, EPOCHS * 4)
-    # fine-tune 1 epoch with the risk token, against imitation.finetune with the same token
+    # fine-tune 1 epoch with the risk token, against recipes.tfpp.training.finetune with the same token
     VLAADScorer(ScorerConfig.tiny(), seed=0).save_pretrained(tmp_path / "scorer")
     ft, res = DP.train_policy_ddp(data, tmp_path / "ft", mode="finetune", policy_dir=tmp_path / "pre",
                                   token_run=tmp_path / "scorer", epochs=1, log=None)  # fmt: skip
@@ -101,7 +103,7 @@ def test_one_process_entry_point_is_pretrain_and_finetune(data_and_ref, tmp_path
     torch.manual_seed(0)  # as train_policy_ddp(seed=0) does before the risk branch's init
     ft_ref, _ = finetune(loaded, data, epochs=1, token=token, log=None)
     assert _max_diff(ft_ref, ft) == 0.0 and res.steps == 4
-    assert TFPPStylePolicy.from_pretrained(tmp_path / "ft").metadata["finetune"]["with_risk"]
+    assert tfpp_adapter.from_pretrained(tmp_path / "ft").metadata["finetune"]["with_risk"]
 
 
 def test_bad_inputs_are_explained(data_and_ref, tmp_path):
@@ -155,7 +157,7 @@ def test_torchrun_finetune_with_risk_token_matches_one_process(data_and_ref, tmp
     _torchrun("--mode", "finetune", "--policy", str(root / "pre"), "--token-run",
               str(tmp_path / "scorer"), "--data", str(root / "demos.safetensors"),
               "--out", str(tmp_path / "ft"))  # fmt: skip
-    two = TFPPStylePolicy.from_pretrained(tmp_path / "ft")
+    two = tfpp_adapter.from_pretrained(tmp_path / "ft")
     torch.manual_seed(0)  # what train_policy_ddp(seed=0) does before the risk branch's init
     token = RiskToken.from_pretrained(tmp_path / "scorer", frame_stride=1)
     one, result = finetune(ref, data, epochs=5, lr=1e-4, token=token, log=None)

@@ -87,7 +87,7 @@ def test_degraded_agent_is_deterministic_and_noisier():
 
 def test_degraded_config_validation():
     with pytest.raises(
-        ValueError, match=r"DegradedConfig.steer_noise: expected a number in \[0.0, 1.0\], got 2"
+        ValueError, match=r"DegradedConfig.steer_noise: expected a number >= 0.0 and <= 1.0, got 2"
     ):
         DegradedConfig(steer_noise=2)
     with pytest.raises(ValueError, match="distraction_s: expected 0 < min <= max"):

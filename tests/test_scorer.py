@@ -168,7 +168,7 @@ def test_nan_weights_are_rejected(saved):
             lambda d: d.update(format="something-else"),
             "expected format 'vlaad-scorer', got 'something-else'",
         ),
-        (lambda d: d["config"].update(adaptor=1), r"unknown scorer config keys \['adaptor'\]"),
+        (lambda d: d["config"].update(adaptor=1), r"ScorerConfig: unknown keys \['adaptor'\]"),
         (
             lambda d: d.update(threshold=1.5),
             r"threshold must be a probability in \[0, 1\], got 1.5",

@@ -7,7 +7,10 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from vlaad_plugin.rates import DEFAULT_RATES, Rates
 from vlaad_plugin.sim import SCENARIOS, Pedestrian, ego_frame, make_env, render_frame
+from vlaad_plugin.sim.clocks import check_simulation_hz
+from vlaad_plugin.sim.env import NullObservation
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
@@ -197,3 +200,33 @@ def test_ego_frame_axes():
     np.testing.assert_allclose(pts, [[5.0, 0.0], [0.0, 3.0]], atol=1e-12)
     pts = ego_frame([0.0, 0.0], np.pi / 2, [[0.0, 4.0]])  # heading +y: forward is +y
     np.testing.assert_allclose(pts, [[4.0, 0.0]], atol=1e-12)
+
+
+def test_rates_object_equals_the_rate_keywords():
+    """`make_env(rates=Rates(...))` is the same env as the ``control_hz`` / ``frame_hz`` keywords."""
+    by_rates = make_env("highway", seed=5, frame_size=32, rates=Rates(4, 4), simulation_hz=8)
+    by_keywords = make_env("highway", seed=5, frame_size=32, **FAST)
+    assert by_rates.rates == by_keywords.rates == Rates(control_hz=4.0, frame_hz=4.0)
+    assert (by_rates.control_hz, by_rates.frame_stride) == (4.0, 1)
+    for env in (by_rates, by_keywords):
+        env.reset()
+        for _ in range(3):
+            env.step(ZERO)
+    np.testing.assert_array_equal(render_frame(by_rates), render_frame(by_keywords))
+    assert make_env("highway").rates == DEFAULT_RATES
+    with pytest.raises(ValueError, match="pass rates= or control_hz=/frame_hz=, not both"):
+        make_env("highway", rates=DEFAULT_RATES, control_hz=20)
+    with pytest.raises(TypeError, match="rates: expected a vlaad_plugin.rates.Rates"):
+        make_env("highway", rates=(20, 4))
+
+
+def test_check_simulation_hz_and_null_observation():
+    check_simulation_hz(Rates(4, 4), 8)
+    with pytest.raises(ValueError, match="whole multiple of control_hz"):
+        check_simulation_hz(Rates(4, 4), 6)
+    with pytest.raises(ValueError, match="expected whole numbers"):
+        check_simulation_hz(Rates(2.5, 0.5), 5)
+    env = make_env("highway", observation="none", **FAST)
+    obs, _ = env.reset(seed=0)
+    assert isinstance(env.unwrapped.observation_type, NullObservation)
+    assert obs.shape == (1,) and obs.dtype == np.float32

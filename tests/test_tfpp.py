@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import nn
 
+from vlaad_plugin.adapters import tfpp as adapter
 from vlaad_plugin.adapters.tfpp import LOG_HALF, inject_risk, is_risk_injected
 from vlaad_plugin.policies import TFPPConfig, TFPPStylePolicy
 from vlaad_plugin.policies.tfpp import load_state_dict_allowing_risk, sine_position_encoding
@@ -54,8 +55,8 @@ def pair_tp():
         ({"dropout": 1.0}, "dropout must be in \\[0, 1\\), got 1.0"),
         ({"speed_classes": (5.0, 1.0)}, "strictly increasing"),
         ({"speed_class_weights": (1.0,)}, "one weight per speed class"),
-        ({"speed_std": 0.0}, "speed_std must be > 0, got 0.0"),
-        ({"num_layers": 0}, "num_layers must be an int >= 1, got 0"),
+        ({"speed_std": 0.0}, "speed_std: expected a number > 0.0, got 0.0"),
+        ({"num_layers": 0}, "num_layers: expected an int >= 1, got 0"),
     ],
 )
 def test_config_validation(overrides, match):
@@ -256,14 +257,17 @@ def test_save_load_roundtrip(pair, tmp_path):
     base, patched = pair
     image, speed, command, _ = _inputs(base.config, 2, 9)
     base.save_pretrained(tmp_path / "base")
-    patched.save_pretrained(tmp_path / "patched")
+    adapter.save_pretrained(patched, tmp_path / "patched")
     assert sorted(p.name for p in (tmp_path / "base").iterdir()) == [
         "config.json",
         "model.safetensors",
     ]
     loaded = TFPPStylePolicy.from_pretrained(tmp_path / "base")
-    loaded_p = TFPPStylePolicy.from_pretrained(tmp_path / "patched")
+    loaded_p = adapter.from_pretrained(tmp_path / "patched")
     assert not is_risk_injected(loaded) and is_risk_injected(loaded_p)
+    assert not is_risk_injected(adapter.from_pretrained(tmp_path / "base"))
+    with pytest.raises(ValueError, match="vlaad_plugin.adapters.tfpp.from_pretrained"):
+        TFPPStylePolicy.from_pretrained(tmp_path / "patched")  # policies never import adapters
     with torch.no_grad():
         assert torch.equal(base(image, speed, command).waypoints, loaded(image, speed, command)[0])
         a = patched(image, speed, command, risk=0.7).speed_logits
@@ -279,7 +283,7 @@ def test_unpatched_checkpoint_into_patched_reports_only_risk(pair, tmp_path):
     assert all(k.startswith("risk_") for k in result.missing_keys)
     assert not result.unexpected_keys
     base.save_pretrained(tmp_path / "b")
-    loaded = TFPPStylePolicy.from_pretrained(tmp_path / "b", with_risk=True)
+    loaded = adapter.from_pretrained(tmp_path / "b", with_risk=True)
     assert is_risk_injected(loaded) and loaded.missing_risk_keys == missing
     image, speed, command, _ = _inputs(base.config, 2, 4)
     with torch.no_grad():

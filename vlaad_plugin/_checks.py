@@ -6,7 +6,20 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["check_uint8_frames", "describe"]
+from vlaad_plugin.strict import check_float
+
+__all__ = ["check_number", "check_uint8_frames", "describe"]
+
+
+def check_number(config: Any, name: str, **bounds: Any) -> None:
+    """`vlaad_plugin.strict.check_float` that keeps the value's own type (int stays int).
+
+    For fields that reach a stored file or a hash through ``to_dict()`` (a dataset's config, a
+    checkpoint's config.json): a user's ``4`` must not silently become ``4.0`` there.
+    """
+    value = getattr(config, name)
+    check_float(config, name, **bounds)
+    object.__setattr__(config, name, value)
 
 
 def describe(array: Any) -> str:

@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "behaviour-clone the TF++-style policy data-parallel (torchrun; one process without it)",
     ),
     "export": ("vlaad_plugin.export.cli", "export a scorer to ONNX"),
-    "demo": ("vlaad_plugin.demo", "the main job: the closed-loop comparison end to end"),
+    "demo": ("vlaad_plugin.pipeline.cli", "the main job: the closed-loop comparison end to end"),
 }
 
 

@@ -10,9 +10,12 @@ from __future__ import annotations
 import copy
 import json
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from vlaad_plugin._checks import check_number
+from vlaad_plugin.strict import StrictConfig, check_bool, check_choice, check_int
 
 __all__ = ["ScorerConfig", "IMAGENET_MEAN", "IMAGENET_STD", "CLIP_MEAN", "CLIP_STD"]
 
@@ -61,7 +64,7 @@ def _small_xclip(image_size: int, hidden: int, layers: int, heads: int, projecti
 
 
 @dataclass(frozen=True)
-class ScorerConfig:
+class ScorerConfig(StrictConfig):
     """Everything needed to rebuild a `VLAADScorer` (weights aside).
 
     Attributes:
@@ -88,35 +91,40 @@ class ScorerConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.xclip, dict):
             raise TypeError(
-                f"xclip must be a dict of XCLIPConfig kwargs, got {type(self.xclip).__name__}"
+                f"ScorerConfig.xclip: expected a dict of XCLIPConfig kwargs, "
+                f"got {type(self.xclip).__name__}"
             )
         vision = self.xclip.get("vision_config")
         if not isinstance(vision, dict):
-            raise ValueError("xclip['vision_config'] must be a dict (XCLIPVisionConfig kwargs)")
+            raise ValueError(
+                "ScorerConfig.xclip: expected xclip['vision_config'] to be a dict "
+                "(XCLIPVisionConfig kwargs)"
+            )
         # Freeze a private deep copy so callers mutating their dict cannot change this config.
         object.__setattr__(self, "xclip", copy.deepcopy(self.xclip))
         for name in ("image_mean", "image_std"):
             value = tuple(float(v) for v in getattr(self, name))
             if len(value) != 3 or not all(math.isfinite(v) for v in value):
-                raise ValueError(f"{name} must be 3 finite floats, got {getattr(self, name)!r}")
+                raise ValueError(
+                    f"ScorerConfig.{name}: expected 3 finite floats, got {getattr(self, name)!r}"
+                )
             object.__setattr__(self, name, value)
         if min(self.image_std) <= 0:
-            raise ValueError(f"image_std must be > 0 per channel, got {self.image_std}")
-        if not isinstance(self.adapter_hidden, int) or self.adapter_hidden < 1:
-            raise ValueError(f"adapter_hidden must be an int >= 1, got {self.adapter_hidden!r}")
-        if self.text_encoder not in TEXT_ENCODERS:
             raise ValueError(
-                f"text_encoder must be one of {TEXT_ENCODERS}, got {self.text_encoder!r}"
+                f"ScorerConfig.image_std: expected > 0 per channel, got {self.image_std}"
             )
-        if not (isinstance(self.mil_gamma, int | float) and self.mil_gamma > 0):
-            raise ValueError(f"mil_gamma must be > 0, got {self.mil_gamma!r}")
-        if not isinstance(self.snippet_stride, int) or self.snippet_stride < 1:
-            raise ValueError(f"snippet_stride must be an int >= 1, got {self.snippet_stride!r}")
+        check_int(self, "adapter_hidden", minimum=1)
+        check_choice(self, "text_encoder", TEXT_ENCODERS)
+        check_bool(self, "use_adapter")
+        # Type kept (int stays int): the config is stored in checkpoints as it was given.
+        check_number(self, "mil_gamma", minimum=0.0, inclusive=False)
+        check_int(self, "snippet_stride", minimum=1)
         for key, minimum in (("num_frames", 1), ("image_size", 16)):
             value = self.vision.get(key, 8 if key == "num_frames" else 224)
-            if not isinstance(value, int) or value < minimum:
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise ValueError(
-                    f"xclip vision_config.{key} must be an int >= {minimum}, got {value!r}"
+                    f"ScorerConfig.xclip: expected vision_config.{key} to be an int >= {minimum}, "
+                    f"got {value!r}"
                 )
 
     # ------------------------------------------------------------------ derived sizes
@@ -207,17 +215,3 @@ class ScorerConfig:
                 kwargs["image_mean"] = tuple(pre_raw["image_mean"])
                 kwargs["image_std"] = tuple(pre_raw["image_std"])
         return cls(**{**kwargs, **overrides})
-
-    # ------------------------------------------------------------------ (de)serialisation
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ScorerConfig:
-        if not isinstance(data, dict):
-            raise TypeError(f"scorer config must be a dict, got {type(data).__name__}")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown scorer config keys {unknown}; valid keys: {sorted(known)}")
-        return cls(**data)

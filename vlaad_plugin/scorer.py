@@ -212,6 +212,8 @@ class VLAADScorer(nn.Module):
         Keyword arguments (`frame_size`, `int8`, `opset`, `check`) are those of
         `vlaad_plugin.export.onnx.export_onnx`; run it with `RiskToken.from_onnx(path)`.
         """
+        # Optional extra (onnx), imported on call: export sits above the core, so the core never
+        # imports it at module level (and `export.onnx` does not import this module: no cycle).
         from .export.onnx import export_onnx
 
         return export_onnx(self, path, **kwargs)

@@ -17,7 +17,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from vlaad_plugin.demo import PRESETS, run_pipeline
+from vlaad_plugin.pipeline import PRESETS, run_pipeline
 
 HERE = Path(__file__).resolve().parent
 POLICIES = ("tfpp", "sb3", "lerobot")

@@ -13,7 +13,9 @@ from vlaad_plugin.closedloop import metrics, routes, rollout, stats, report
 - :mod:`~vlaad_plugin.closedloop.stats`: the route-paired one-sided Wilcoxon signed-rank test.
 - :mod:`~vlaad_plugin.closedloop.report`: ``results.md``, ``results.json`` and the plots.
 
-Submodules are imported on first use, so importing this package is light.
+The evaluator knows no policy stack: agents arrive as factories (each recipe in
+`vlaad_plugin.recipes` has one). Submodules are imported on first use, so importing this package
+is light.
 """
 
 from __future__ import annotations

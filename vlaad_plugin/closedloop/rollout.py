@@ -7,11 +7,12 @@ the agent has a ``token`` attribute (a ``RiskToken``), the rollout wraps it to t
 the policy and to record its risk trace.
 
 Agents cross process boundaries as **factories**: small picklable, hashable objects whose
-``build()`` returns the agent (e.g. `TFPPAgentFactory` loads a policy checkpoint and, for the
-token rows, a scorer checkpoint — safetensors + JSON only). Each worker builds an agent once per
+``build()`` returns the agent (`CheckpointAgentFactory` subclasses load a policy checkpoint and,
+for the token rows, a scorer checkpoint — safetensors + JSON only; each recipe in
+`vlaad_plugin.recipes` has one). This module knows no policy stack. Each worker builds an agent once per
 factory and reuses it for all its episodes.
 
-**Executors** are pluggable and are the collection's (``vlaad_plugin.collect.runner``): any
+**Executors** are pluggable and are the collection's (`vlaad_plugin.executors`): any
 callable ``executor(fn, items) -> iterator of fn(item) in the order of items`` —
 ``SerialExecutor``, ``LocalExecutor(workers)`` (spawned worker processes, the default when
 ``workers > 1``), or a Ray executor with the same call. ``fn`` is the module-level `run_task`, and
@@ -28,9 +29,17 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from highway_env.vehicle.kinematics import Vehicle
+from tqdm.auto import tqdm
 
 from vlaad_plugin.closedloop.metrics import episode_record
 from vlaad_plugin.closedloop.routes import Route, episode_seed
+from vlaad_plugin.executors import LocalExecutor
+from vlaad_plugin.policies.expert import PrivilegedExpert
+from vlaad_plugin.rates import DEFAULT_RATES
+from vlaad_plugin.sim.env import make_env, render_frame
+from vlaad_plugin.strict import StrictConfig, check_bool, check_float, check_int
+from vlaad_plugin.token import RiskToken
 
 __all__ = [
     "RolloutConfig",
@@ -40,7 +49,6 @@ __all__ = [
     "cached_agent",
     "evaluate",
     "CheckpointAgentFactory",
-    "TFPPAgentFactory",
     "ConstantAgentFactory",
     "ExpertAgentFactory",
     "TimedToken",
@@ -61,51 +69,38 @@ _INFRACTION_KEYS = (
 
 
 @dataclass(frozen=True)
-class RolloutConfig:
+class RolloutConfig(StrictConfig):
     """How closed-loop episodes are driven and what they record.
 
     Attributes:
-        control_hz: control ticks per second (the agent acts every tick; 20 as TF++).
+        control_hz: control ticks per second (the agent acts every tick; 20 as TF++,
+            `vlaad_plugin.rates.DEFAULT_RATES`).
         frame_size: rendered frame side in pixels (the policy's and the scorer's input).
         stuck_speed_mps: below this speed the ego counts as standing still.
         stuck_seconds: standing still this long ends the route with a ``stuck`` infraction
             (CARLA's "agent blocked").
-        frame_stride: ticks between recorded frames (5: 4 Hz at 20 Hz ticks, as the token).
+        frame_stride: ticks between recorded frames (the token's stride: 4 Hz at 20 Hz ticks).
         record_risk: store the token's per-tick risk in the record (``risk`` list).
         record_frames: store the 4 Hz frames in the record (``frames`` array; for plots / GIFs,
             not written to results.json).
     """
 
-    control_hz: int = 20
+    control_hz: int = int(DEFAULT_RATES.control_hz)
     frame_size: int = 128
     stuck_speed_mps: float = 0.5
     stuck_seconds: float = 6.0
-    frame_stride: int = 5
+    frame_stride: int = DEFAULT_RATES.frame_stride
     record_risk: bool = True
     record_frames: bool = False
 
     def __post_init__(self) -> None:
-        for name, lo, hi in (
-            ("control_hz", 1, 200),
-            ("frame_size", 16, 1024),
-            ("frame_stride", 1, 200),
-        ):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-                raise ValueError(
-                    f"RolloutConfig.{name}: expected an int in [{lo}, {hi}], got {v!r}"
-                )
-        for name in ("stuck_speed_mps", "stuck_seconds"):
-            v = getattr(self, name)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float)
-                or not (math.isfinite(v) and v > 0)
-            ):
-                raise ValueError(f"RolloutConfig.{name}: expected a finite number > 0, got {v!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        check_int(self, "control_hz", minimum=1, maximum=200)
+        check_int(self, "frame_size", minimum=16, maximum=1024)
+        check_int(self, "frame_stride", minimum=1, maximum=200)
+        check_float(self, "stuck_speed_mps", minimum=0.0, inclusive=False)
+        check_float(self, "stuck_seconds", minimum=0.0, inclusive=False)
+        check_bool(self, "record_risk")
+        check_bool(self, "record_frames")
 
 
 class TimedToken:
@@ -148,8 +143,6 @@ def _unlogged_crash(env, tick: int, dt: float) -> dict[str, Any]:
     ahead, applied in ``Vehicle.step``) without ``handle_collisions`` seeing the overlap, so the
     sim's contact log misses it. The partner is taken to be the nearest other actor.
     """
-    from highway_env.vehicle.kinematics import Vehicle
-
     u = env.unwrapped
     ego = u.vehicle
     others = [o for o in list(u.road.vehicles) + list(u.road.objects) if o is not ego]
@@ -172,6 +165,55 @@ def _unlogged_crash(env, tick: int, dt: float) -> dict[str, Any]:
     }
 
 
+def _tick_infractions(env, info: Mapping[str, Any], ticks: int, dt: float) -> list[dict]:
+    """This tick's infractions: one per (type, partner), since the sim can log one contact twice;
+    a crash the sim flagged without a contact becomes an inferred one (`_unlogged_crash`)."""
+    new, seen = [], set()
+    for inf in info.get("infractions", []):
+        key = (inf.get("type"), inf.get("other_id"))
+        if key not in seen:
+            seen.add(key)
+            new.append(_compact(inf))
+    if not new and info.get("crashed"):
+        new = [_unlogged_crash(env, ticks, dt)]
+    return new
+
+
+def _timing_ms(ticks: int, t_act: float, t_token: float, t_sim: float, t_render: float):
+    """Per-tick milliseconds of the policy (without the token), token, sim step and render."""
+    n = max(ticks, 1)
+    return {
+        "policy": 1e3 * (t_act - t_token) / n,
+        "token": 1e3 * t_token / n,
+        "sim": 1e3 * t_sim / n,
+        "render": 1e3 * t_render / n,
+    }
+
+
+def _route_env(route: Route, config: RolloutConfig):
+    """The route's env: frames only, control and physics at the rollout's rate."""
+    return make_env(
+        route.scenario,
+        variant=route.variant,
+        frame_size=config.frame_size,
+        control_hz=config.control_hz,
+        simulation_hz=config.control_hz,
+        observation="none",
+        duration_s=route.duration_s + 1.0,  # the route's own budget ends it first
+    )
+
+
+def _timed_token(agent: Any) -> TimedToken | None:
+    """Wrap the agent's token (if any) in a cleared `TimedToken`; the rollout puts it back."""
+    token = getattr(agent, "token", None)
+    if token is None:
+        return None
+    timed = token if isinstance(token, TimedToken) else TimedToken(token)
+    agent.token = timed
+    timed.clear()
+    return timed
+
+
 def run_episode(
     agent: Any,
     route: Route,
@@ -190,25 +232,10 @@ def run_episode(
         token, sim step, render), ``token_stats``, optionally ``risk`` (per tick) and ``frames``
         ((F, S, S, 3) uint8 at ``frame_stride``).
     """
-    from vlaad_plugin.sim.env import make_env, render_frame
-
     config = config or RolloutConfig()
     seed = episode_seed(route.seed, eval_seed)
-    env = make_env(
-        route.scenario,
-        variant=route.variant,
-        frame_size=config.frame_size,
-        control_hz=config.control_hz,
-        simulation_hz=config.control_hz,
-        observation="none",
-        duration_s=route.duration_s + 1.0,  # the route's own budget ends it first
-    )
-    token = getattr(agent, "token", None)
-    timed = None
-    if token is not None:
-        timed = token if isinstance(token, TimedToken) else TimedToken(token)
-        agent.token = timed
-        timed.clear()
+    env = _route_env(route, config)
+    timed = _timed_token(agent)
     act = agent.act if hasattr(agent, "act") else agent
     dt = 1.0 / config.control_hz
     max_ticks = int(round(route.duration_s * config.control_hz))
@@ -241,15 +268,7 @@ def run_episode(
             pos = np.array(ego.position, dtype=np.float64)
             distance += float(np.linalg.norm(pos - last_pos))
             last_pos = pos
-            # One infraction per (type, partner) per tick: the sim can log one contact twice.
-            new, seen = [], set()
-            for inf in info.get("infractions", []):
-                key = (inf.get("type"), inf.get("other_id"))
-                if key not in seen:
-                    seen.add(key)
-                    new.append(_compact(inf))
-            if not new and info.get("crashed"):
-                new = [_unlogged_crash(env, ticks, dt)]
+            new = _tick_infractions(env, info, ticks, dt)
             infractions.extend(new)
             if new or info.get("crashed"):
                 outcome = "collision"
@@ -279,19 +298,13 @@ def run_episode(
         if timed is not None:
             agent.token = timed.inner
     t_token = timed.seconds if timed is not None else 0.0
-    n = max(ticks, 1)
     extra: dict[str, Any] = {
         "scenario": route.config_name,
         "episode_seed": seed,
         "outcome": outcome,
         "ticks": ticks,
         "sim_seconds": round(ticks * dt, 4),
-        "timing_ms": {
-            "policy": 1e3 * (t_act - t_token) / n,
-            "token": 1e3 * t_token / n,
-            "sim": 1e3 * t_sim / n,
-            "render": 1e3 * t_render / n,
-        },
+        "timing_ms": _timing_ms(ticks, t_act, t_token, t_sim, t_render),
     }
     if timed is not None:
         extra["token_stats"] = dict(getattr(timed.inner, "stats", {}) or {})
@@ -311,39 +324,6 @@ def run_episode(
 
 
 # ---- agents -------------------------------------------------------------------------------------
-class _TFPPRouteAgent:
-    """`TFPPAgent` behind the rollout protocol, with the training-time navigation command."""
-
-    def __init__(self, inner: Any) -> None:
-        self.inner = inner
-        self._command: int | None = None
-
-    @property
-    def token(self):
-        return self.inner.token
-
-    @token.setter
-    def token(self, value) -> None:
-        self.inner.token = value
-
-    def reset(self) -> None:
-        self.inner.reset()
-        self._command = None
-
-    def act(self, env, frame) -> np.ndarray:
-        if self._command is None:
-            from vlaad_plugin.imitation import navigation_command
-
-            self._command = int(navigation_command(env))
-        speed = float(env.unwrapped.vehicle.speed)
-        target_point = None
-        if self.inner.policy.config.use_target_point:
-            from vlaad_plugin.closedloop.demos import route_target_point
-
-            target_point = route_target_point(env)
-        return self.inner.act(frame, speed, self._command, target_point)
-
-
 @dataclass(frozen=True)
 class CheckpointAgentFactory:
     """Base of the factories that build an agent from checkpoint directories (safetensors + JSON).
@@ -351,37 +331,21 @@ class CheckpointAgentFactory:
     Attributes:
         policy_dir: the policy checkpoint (risk-injected for token rows).
         scorer_dir: ``VLAADScorer`` directory for the risk token (None: no token).
-        frame_stride: ticks per token frame (5: 4 Hz frames at 20 Hz ticks).
+        frame_stride: ticks per token frame (`DEFAULT_RATES`: 4 Hz frames at 20 Hz ticks).
     """
 
     policy_dir: str
     scorer_dir: str | None = None
-    frame_stride: int = 5
+    frame_stride: int = DEFAULT_RATES.frame_stride
 
     def token(self) -> Any:
         """A fresh ``RiskToken`` over ``scorer_dir``, or None for a row without the token."""
         if self.scorer_dir is None:
             return None
-        from vlaad_plugin import RiskToken
-
         return RiskToken.from_pretrained(self.scorer_dir, frame_stride=self.frame_stride)
 
     def build(self) -> Any:
         raise NotImplementedError(f"{type(self).__name__} must implement build()")
-
-
-@dataclass(frozen=True)
-class TFPPAgentFactory(CheckpointAgentFactory):
-    """Builds a closed-loop TF++-style agent; ``policy_dir`` is a
-    ``TFPPStylePolicy.save_pretrained`` directory."""
-
-    def build(self) -> Any:
-        from vlaad_plugin.policies.controller import TFPPAgent
-        from vlaad_plugin.policies.tfpp import TFPPStylePolicy
-
-        # from_pretrained re-applies inject_risk for a risk-injected checkpoint (its config says so).
-        policy = TFPPStylePolicy.from_pretrained(self.policy_dir)
-        return _TFPPRouteAgent(TFPPAgent(policy, token=self.token()))
 
 
 class _ConstantAgent:
@@ -408,8 +372,6 @@ class ConstantAgentFactory:
 
 class _ExpertAgent:
     def __init__(self) -> None:
-        from vlaad_plugin.policies.expert import PrivilegedExpert
-
         self.expert = PrivilegedExpert()
 
     def reset(self) -> None:
@@ -502,8 +464,6 @@ def evaluate(
     if not routes or not seeds:
         raise ValueError(f"evaluate expected routes and seeds, got {len(routes)} and {len(seeds)}")
     if executor is None:
-        from vlaad_plugin.collect.runner import LocalExecutor
-
         executor = LocalExecutor(workers)
     # Route-major order: each worker's first tasks spread over rows, so all rows progress together.
     tasks = [
@@ -514,8 +474,6 @@ def evaluate(
     ]
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=len(tasks), desc="closed-loop episodes", unit="ep")
     out: dict[str, list[dict[str, Any]]] = {row: [] for row in agents}
     try:

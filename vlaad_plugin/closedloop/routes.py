@@ -37,6 +37,7 @@ __all__ = [
     "held_out_configs",
     "interleave_scenarios",
     "make_routes",
+    "parse_config_name",
     "save_routes",
     "load_routes",
 ]
@@ -127,7 +128,8 @@ class Route:
         return cls(**data)
 
 
-def _parse_config(name: str) -> tuple[str, int]:
+def parse_config_name(name: str) -> tuple[str, int]:
+    """``"<scenario>/v<variant>"`` -> ``(scenario, variant)``; a malformed name is an error."""
     scenario, sep, v = str(name).rpartition("/v")
     if not sep or not v.isdigit():
         raise ValueError(
@@ -158,7 +160,7 @@ def held_out_configs(
             "scenario-based splits?"
         )
     for c in configs:
-        _parse_config(c)
+        parse_config_name(c)
     return sorted(configs)
 
 
@@ -167,8 +169,8 @@ def interleave_scenarios(configs: Iterable[str]) -> list[str]:
     ..., highway/v1, merge/v1, ...``), so the first ``n`` of them cover as many scenarios as
     possible: a small fine-tuning set drawn from the front must not be all one scenario."""
     groups: dict[str, list[str]] = {}
-    for c in sorted(set(configs), key=_parse_config):
-        groups.setdefault(_parse_config(c)[0], []).append(c)
+    for c in sorted(set(configs), key=parse_config_name):
+        groups.setdefault(parse_config_name(c)[0], []).append(c)
     rounds = max((len(g) for g in groups.values()), default=0)
     return [g[i] for i in range(rounds) for g in groups.values() if i < len(g)]
 
@@ -192,7 +194,7 @@ def make_routes(
     """
     from vlaad_plugin.sim.scenarios import get_scenario
 
-    configs = [_parse_config(c) for c in configs]
+    configs = [parse_config_name(c) for c in configs]
     if not configs:
         raise ValueError("make_routes expected at least one scenario configuration, got none")
     if isinstance(n_routes, bool) or not isinstance(n_routes, int) or n_routes < 1:

@@ -7,8 +7,9 @@ records = collect_shard(PRESETS["smoke"], make_shards(PRESETS["smoke"])[0], "run
 ```
 
 Shards (one episode: split, scenario, variant, role, seed) are independent and deterministic;
-`collect` takes any ``executor(fn, items)`` that returns results in order (`LocalExecutor` is a
-process pool), so the same shards can run on Ray. The failing agent is pluggable through
+`collect` takes any ``executor(fn, items)`` that returns results in order (`vlaad_plugin.executors`:
+a process pool or Ray tasks); `run_shards` is the retrying, manifest-writing shard loop over a
+`concurrent.futures.Executor` such as `RayExecutor`. The failing agent is pluggable through
 ``CollectConfig.failing_agent = "module:factory"``.
 """
 
@@ -30,7 +31,7 @@ from vlaad_plugin.collect.clips import (
     position_range,
 )
 from vlaad_plugin.collect.config import PRESETS, CollectConfig, preset
-from vlaad_plugin.collect.runner import CollectSummary, LocalExecutor, SerialExecutor, collect
+from vlaad_plugin.collect.runner import CollectSummary, collect, run_shards
 from vlaad_plugin.collect.shards import (
     Shard,
     ShardResult,
@@ -46,8 +47,7 @@ __all__ = [
     "preset",
     "collect",
     "CollectSummary",
-    "LocalExecutor",
-    "SerialExecutor",
+    "run_shards",
     "Shard",
     "ShardResult",
     "make_shards",

@@ -22,6 +22,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from vlaad_plugin.sim.actors import Pedestrian
+
 __all__ = [
     "SUMMARISE_PROMPT",
     "PARAPHRASE_PROMPT",
@@ -79,8 +81,6 @@ def _kmh(v: float) -> int:
 
 def frame_facts(env, agent: int = 0) -> dict:
     """Per-frame scene facts of a controlled vehicle (JSON-safe): the captioner's input."""
-    from vlaad_plugin.sim.actors import Pedestrian
-
     u = env.unwrapped
     ego = u.controlled_vehicles[agent]
     road = u.road

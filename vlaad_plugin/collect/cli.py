@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 
+from vlaad_plugin.collect.config import PRESETS, preset
+from vlaad_plugin.collect.runner import collect
+from vlaad_plugin.executors import add_executor_arguments, executor_from_args
+
 __all__ = ["add_arguments", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from vlaad_plugin.collect.config import PRESETS
-
     parser.add_argument(
         "--preset",
         choices=sorted(PRESETS),
@@ -47,15 +49,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="override any CollectConfig field, e.g. --set failure_episodes=5",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    from vlaad_plugin.distributed.ray_executor import add_executor_arguments
-
     add_executor_arguments(parser)  # --executor process|ray, --ray-address, --max-retries
 
 
 def run(args: argparse.Namespace) -> int:
-    from vlaad_plugin.collect.config import preset
-    from vlaad_plugin.collect.runner import collect
-
     config = preset(args.preset)
     changes = {}
     for name in ("seed", "frame_size", "captions", "failing_agent"):
@@ -72,8 +69,6 @@ def run(args: argparse.Namespace) -> int:
             changes[key] = raw  # a bare string
     if changes:
         config = type(config).from_dict({**config.to_dict(), **changes})
-    from vlaad_plugin.distributed.ray_executor import executor_from_args
-
     executor = executor_from_args(args)  # None: the local process pool of --workers
     try:
         summary = collect(

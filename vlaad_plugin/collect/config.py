@@ -2,18 +2,52 @@
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from dataclasses import dataclass, fields
-from typing import Any
+from dataclasses import dataclass
+
+from vlaad_plugin._checks import check_number
+from vlaad_plugin.rates import DEFAULT_RATES, Rates
+from vlaad_plugin.sim.clocks import check_simulation_hz
+from vlaad_plugin.sim.scenarios import SCENARIOS
+from vlaad_plugin.strict import StrictConfig, check_choice, check_int
 
 __all__ = ["CollectConfig", "PRESETS", "preset"]
 
 _FAILING_AGENTS = ("degraded", "expert")
+_TUPLE_FIELDS = (
+    "scenarios",
+    "train_variants",
+    "val_variants",
+    "base_range_s",
+    "aug_range",
+    "ollama_models",
+    "multi_agent_scenarios",
+)
+_INT_BOUNDS = (
+    ("failure_episodes", 0, 100_000),
+    ("val_failure_episodes", 0, 100_000),
+    ("normal_episodes", 0, 100_000),
+    ("val_normal_episodes", 0, 100_000),
+    ("normal_stride_frames", 1, 10_000),
+    ("normal_clips_per_episode", 0, 10_000),
+    ("clip_frames", 2, 10_000),
+    ("control_hz", 1, 200),
+    ("simulation_hz", 1, 200),
+    ("frame_size", 16, 1024),
+    ("augment", 0, 100),
+    ("seed", 0, 2**31 - 1),
+    ("multi_agent_episodes", 0, 100_000),
+    ("val_multi_agent_episodes", 0, 100_000),
+    ("multi_agents", 2, 8),
+)
+_MULTI_AGENT_SCENARIOS = (
+    "highway",
+    "highway-blocked",
+    "intersection",
+)  # honour controlled_vehicles
 
 
 @dataclass(frozen=True)
-class CollectConfig:
+class CollectConfig(StrictConfig):
     """Everything that determines a collected dataset (same config -> identical dataset).
 
     Attributes:
@@ -28,7 +62,8 @@ class CollectConfig:
         normal_stride_frames / normal_clips_per_episode: normal windows every this many frames,
             at most this many per episode.
         clip_frames: frames per clip (40 = 10 s at 4 Hz).
-        frame_hz: dataset frame rate; control_hz / simulation_hz: the simulator's clocks.
+        frame_hz / control_hz: the dataset's frame and control clocks (`rates`; default
+            `DEFAULT_RATES`); simulation_hz: highway-env's physics clock.
         frame_size: frame side in pixels.
         augment: re-cuts per collision with the collision at a uniform position in
             ``aug_range`` (fractions of the clip); the base cut uses ``base_range_s`` (seconds).
@@ -65,9 +100,9 @@ class CollectConfig:
     normal_stride_frames: int = 20
     normal_clips_per_episode: int = 3
     clip_frames: int = 40
-    frame_hz: float = 4.0
-    control_hz: int = 12
-    simulation_hz: int = 12
+    frame_hz: float = DEFAULT_RATES.frame_hz
+    control_hz: int = int(DEFAULT_RATES.control_hz)
+    simulation_hz: int = int(DEFAULT_RATES.control_hz)
     frame_size: int = 128
     augment: int = 5
     base_range_s: tuple[float, float] = (2.5, 7.5)
@@ -84,24 +119,38 @@ class CollectConfig:
     multi_agent_scenarios: tuple[str, ...] = ("highway", "intersection")
 
     def __post_init__(self) -> None:
-        from vlaad_plugin.sim.scenarios import SCENARIOS
-
-        for name in (
-            "scenarios",
-            "train_variants",
-            "val_variants",
-            "base_range_s",
-            "aug_range",
-            "ollama_models",
-            "multi_agent_scenarios",
-        ):
+        for name in _TUPLE_FIELDS:  # from_dict / JSON give lists
             value = getattr(self, name)
             if isinstance(value, list):
                 object.__setattr__(self, name, tuple(value))
+        self._check_scenarios()
+        for name, lo, hi in _INT_BOUNDS:
+            check_int(self, name, minimum=lo, maximum=hi)
+        for name in ("failure_max_s", "normal_episode_s", "frame_hz"):
+            check_number(self, name, minimum=0.0, inclusive=False)
+        self._check_clip_timing()
+        if self.failing_agent not in _FAILING_AGENTS and ":" not in self.failing_agent:
+            raise ValueError(
+                f"CollectConfig.failing_agent: expected one of {_FAILING_AGENTS} or "
+                f"'module:factory', got {self.failing_agent!r}"
+            )
+        check_choice(self, "frame_format", (".avi", ".mkv", ""))  # "": a PNG folder
+        bad = [m for m in self.multi_agent_scenarios if m not in _MULTI_AGENT_SCENARIOS]
+        if bad:
+            raise ValueError(
+                f"CollectConfig.multi_agent_scenarios: expected names from "
+                f"{_MULTI_AGENT_SCENARIOS}, got {bad}"
+            )
+        check_choice(self, "captions", ("template", "ollama"))
+        # The clocks must fit together (checked again by make_env, but fail before any work).
+        check_simulation_hz(self.rates, self.simulation_hz)
+
+    def _check_scenarios(self) -> None:
         bad = [s for s in self.scenarios if s not in SCENARIOS]
         if not self.scenarios or bad:
             raise ValueError(
-                f"CollectConfig.scenarios: expected names from {sorted(SCENARIOS)}, got {list(self.scenarios)}"
+                f"CollectConfig.scenarios: expected names from {sorted(SCENARIOS)}, "
+                f"got {list(self.scenarios)}"
             )
         overlap = set(self.train_variants) & set(self.val_variants)
         if overlap:
@@ -114,39 +163,11 @@ class CollectConfig:
             for v in (*self.train_variants, *self.val_variants):
                 if not (isinstance(v, int) and 0 <= v < n):
                     raise ValueError(
-                        f"CollectConfig variants: expected ints in [0, {n - 1}] for {s!r}, got {v!r}"
+                        f"CollectConfig variants: expected ints in [0, {n - 1}] for {s!r}, "
+                        f"got {v!r}"
                     )
-        ints = (
-            ("failure_episodes", 0, 100_000),
-            ("val_failure_episodes", 0, 100_000),
-            ("normal_episodes", 0, 100_000),
-            ("val_normal_episodes", 0, 100_000),
-            ("normal_stride_frames", 1, 10_000),
-            ("normal_clips_per_episode", 0, 10_000),
-            ("clip_frames", 2, 10_000),
-            ("control_hz", 1, 200),
-            ("simulation_hz", 1, 200),
-            ("frame_size", 16, 1024),
-            ("augment", 0, 100),
-            ("seed", 0, 2**31 - 1),
-            ("multi_agent_episodes", 0, 100_000),
-            ("val_multi_agent_episodes", 0, 100_000),
-            ("multi_agents", 2, 8),
-        )
-        for name, lo, hi in ints:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-                raise ValueError(
-                    f"CollectConfig.{name}: expected an int in [{lo}, {hi}], got {value!r}"
-                )
-        for name in ("failure_max_s", "normal_episode_s", "frame_hz"):
-            value = getattr(self, name)
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, int | float)
-                or not (math.isfinite(value) and value > 0)
-            ):
-                raise ValueError(f"CollectConfig.{name}: expected a number > 0, got {value!r}")
+
+    def _check_clip_timing(self) -> None:
         if self.normal_episode_s * self.frame_hz < self.clip_frames:
             raise ValueError(
                 f"CollectConfig.normal_episode_s: expected >= clip_frames / frame_hz = "
@@ -155,60 +176,19 @@ class CollectConfig:
         lo, hi = self.base_range_s
         if not 0 <= lo <= hi <= self.clip_frames / self.frame_hz:
             raise ValueError(
-                f"CollectConfig.base_range_s: expected 0 <= lo <= hi <= clip length in s, got {self.base_range_s}"
+                "CollectConfig.base_range_s: expected 0 <= lo <= hi <= clip length in s, "
+                f"got {self.base_range_s}"
             )
         lo, hi = self.aug_range
         if not 0 <= lo <= hi <= 1:
             raise ValueError(
                 f"CollectConfig.aug_range: expected 0 <= lo <= hi <= 1, got {self.aug_range}"
             )
-        if self.failing_agent not in _FAILING_AGENTS and ":" not in self.failing_agent:
-            raise ValueError(
-                f"CollectConfig.failing_agent: expected one of {_FAILING_AGENTS} or 'module:factory', "
-                f"got {self.failing_agent!r}"
-            )
-        if self.frame_format not in (".avi", ".mkv", ""):
-            raise ValueError(
-                f"CollectConfig.frame_format: expected '.avi', '.mkv' or '' (PNG folder), got {self.frame_format!r}"
-            )
-        multi_ok = (
-            "highway",
-            "highway-blocked",
-            "intersection",
-        )  # envs that honour controlled_vehicles
-        bad = [m for m in self.multi_agent_scenarios if m not in multi_ok]
-        if bad:
-            raise ValueError(
-                f"CollectConfig.multi_agent_scenarios: expected names from {multi_ok}, got {bad}"
-            )
-        if self.captions not in ("template", "ollama"):
-            raise ValueError(
-                f"CollectConfig.captions: expected 'template' or 'ollama', got {self.captions!r}"
-            )
-        # The clocks must fit together (checked again by make_env, but fail before any work).
-        from vlaad_plugin.sim.env import _check_rates
 
-        _check_rates(self.control_hz, self.simulation_hz, self.frame_hz)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-safe dict (tuples as lists)."""
-        return {
-            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
-            for f in fields(self)
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> CollectConfig:
-        """Inverse of `to_dict`; unknown keys raise ValueError listing the valid ones."""
-        names = [f.name for f in fields(cls)]
-        unknown = sorted(set(d) - set(names))
-        if unknown:
-            raise ValueError(f"CollectConfig: unknown key(s) {unknown}; valid keys: {names}")
-        return cls(**d)
-
-    def replace(self, **changes) -> CollectConfig:
-        """A copy with some fields changed (validated)."""
-        return dataclasses.replace(self, **changes)
+    @property
+    def rates(self) -> Rates:
+        """The control and frame clocks (validated: ``frame_hz`` must divide ``control_hz``)."""
+        return Rates(control_hz=self.control_hz, frame_hz=self.frame_hz)
 
 
 PRESETS: dict[str, CollectConfig] = {
@@ -259,8 +239,8 @@ PRESETS: dict[str, CollectConfig] = {
         normal_episode_s=60.0,
         normal_stride_frames=20,
         normal_clips_per_episode=10,
-        control_hz=20,
-        simulation_hz=20,
+        control_hz=int(DEFAULT_RATES.control_hz),
+        simulation_hz=int(DEFAULT_RATES.control_hz),
     ),
 }
 

@@ -1,5 +1,10 @@
 """Run a whole collection: shards -> executor -> crash-safe manifest, shard log and dataset card.
 
+`collect` runs a `CollectConfig`'s shards through any ``executor(fn, items)``
+(`vlaad_plugin.executors`); `run_shards` is the lower-level loop over a
+`concurrent.futures.Executor` (e.g. `RayExecutor`): failed shards are reported together, the others
+written, and records reach the manifest in shard order whatever the completion order.
+
 Output folder::
 
     manifest.jsonl        one ClipRecord per line (vlaad_plugin.data)
@@ -16,72 +21,30 @@ already in the manifest, and produces exactly the manifest an uninterrupted run 
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import json
 import os
+import shutil
 import sys
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+from tqdm.auto import tqdm as auto_tqdm
 
 from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.collect.card import write_card
 from vlaad_plugin.collect.config import CollectConfig
 from vlaad_plugin.collect.shards import make_shards, shard_task, shard_to_dict
 from vlaad_plugin.data.manifest import ClipRecord, ManifestWriter
+from vlaad_plugin.executors import Executor, LocalExecutor
 
-__all__ = ["collect", "CollectSummary", "LocalExecutor", "SerialExecutor", "Executor"]
+__all__ = ["collect", "CollectSummary", "run_shards"]
 
-Executor = Callable[[Callable, Iterable], Iterator]
-"""``executor(fn, items)`` -> iterator of ``fn(item)`` results **in the order of items**."""
-
-
-class SerialExecutor:
-    """Runs shards one after another in this process."""
-
-    def __call__(self, fn, items):
-        for item in items:
-            yield fn(item)
-
-
-class LocalExecutor:
-    """A local process pool (forked workers on Linux, spawned elsewhere; ordered results).
-
-    Args:
-        workers: number of worker processes (1 runs in-process).
-    """
-
-    def __init__(self, workers: int = 1) -> None:
-        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-            raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
-        self.workers = workers
-
-    def __call__(self, fn, items):
-        items = list(items)
-        if self.workers == 1 or len(items) <= 1:
-            yield from SerialExecutor()(fn, items)
-            return
-        import multiprocessing as mp
-
-        # fork on Linux: workers start in milliseconds instead of re-importing the stack for
-        # seconds; the parent never initialises pygame's display (only workers render).
-        method = "fork" if sys.platform.startswith("linux") else "spawn"
-        ctx = mp.get_context(method)
-        with ctx.Pool(self.workers, initializer=_worker_init) as pool:
-            yield from pool.imap(fn, items, chunksize=1)
-
-
-def _worker_init() -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
-    if sys.platform.startswith("linux"):  # die with the parent (kill -9 of `vlaad collect`)
-        try:
-            import ctypes
-            import signal
-
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-        except OSError:
-            pass
+_ORDERS = ("shard", "completion")
 
 
 @dataclass(frozen=True)
@@ -134,6 +97,36 @@ def _write_json_atomic(path: Path, obj) -> None:
     atomic_write_json(path, obj, indent=2, sort_keys=True)
 
 
+def _prepare_folder(out: Path, config: CollectConfig, resume: bool) -> None:
+    """Refuse a resume under another config (or a fresh run over clips); write the config;
+    on resume, remove the clip being written when the previous run was killed."""
+    cfg_path = out / "collect_config.json"
+    manifest_path = out / "manifest.jsonl"
+    if resume and cfg_path.exists():
+        previous = json.loads(cfg_path.read_text())
+        if previous != config.to_dict():
+            changed = sorted(
+                k
+                for k in set(previous) | set(config.to_dict())
+                if previous.get(k) != config.to_dict().get(k)
+            )
+            raise ValueError(
+                f"--resume: {cfg_path} was written by a different config (fields {changed} differ); "
+                "resume with the same preset/options or collect into a new folder"
+            )
+    elif not resume and (manifest_path.exists() and manifest_path.stat().st_size > 0):
+        raise FileExistsError(
+            f"{manifest_path} already has clips: pass resume=True (--resume) or choose an empty folder"
+        )
+    _write_json_atomic(cfg_path, config.to_dict())
+    for stale in (out / "clips").glob(".*.tmp-*") if resume else ():
+        # a clip being written when the previous run was killed (never in the manifest)
+        if stale.is_dir():
+            shutil.rmtree(stale, ignore_errors=True)
+        else:
+            stale.unlink(missing_ok=True)
+
+
 def collect(
     config: CollectConfig,
     out_dir: str | os.PathLike,
@@ -157,33 +150,8 @@ def collect(
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    cfg_path = out / "collect_config.json"
     manifest_path = out / "manifest.jsonl"
-    if resume and cfg_path.exists():
-        previous = json.loads(cfg_path.read_text())
-        if previous != config.to_dict():
-            changed = sorted(
-                k
-                for k in set(previous) | set(config.to_dict())
-                if previous.get(k) != config.to_dict().get(k)
-            )
-            raise ValueError(
-                f"--resume: {cfg_path} was written by a different config (fields {changed} differ); "
-                "resume with the same preset/options or collect into a new folder"
-            )
-    elif not resume and (manifest_path.exists() and manifest_path.stat().st_size > 0):
-        raise FileExistsError(
-            f"{manifest_path} already has clips: pass resume=True (--resume) or choose an empty folder"
-        )
-    _write_json_atomic(cfg_path, config.to_dict())
-    for stale in (out / "clips").glob(".*.tmp-*") if resume else ():
-        # a clip being written when the previous run was killed (never in the manifest)
-        if stale.is_dir():
-            import shutil
-
-            shutil.rmtree(stale, ignore_errors=True)
-        else:
-            stale.unlink(missing_ok=True)
+    _prepare_folder(out, config, resume)
     writer = ManifestWriter(manifest_path, resume=resume)
     shard_log = _JsonlLog(out / "shards.jsonl")
     shards = make_shards(config)
@@ -196,8 +164,6 @@ def collect(
     frames = 0
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(
             total=len(shards),
             initial=len(shards) - len(todo),
@@ -243,3 +209,145 @@ def collect(
         wall_s=round(wall, 2),
         frames_simulated=frames,
     )
+
+
+class _ShardResults:
+    """`run_shards`' bookkeeping: results per shard, failures, and the manifest writes (in shard
+    order — a finished shard waits for the ones before it — or as shards complete)."""
+
+    def __init__(self, n: int, skipped: set[int], writer, order: str, bar) -> None:
+        self.results: list[Any] = [None] * n
+        self.done: dict[int, Any] = {}
+        self.failures: list[tuple[int, BaseException]] = []
+        self.failed: set[int] = set()
+        self.skipped = skipped
+        self.writer, self.order, self.bar = writer, order, bar
+        self.next_write = 0
+        self.written = 0
+
+    def _write(self, i: int) -> None:
+        res = self.done.pop(i)
+        self.results[i] = res
+        if self.writer is not None and res is not None:
+            for rec in res:
+                if rec.clip_id not in self.writer:
+                    self.writer.append(rec)
+                    self.written += 1
+
+    def flush(self) -> None:
+        """Write every finished shard whose predecessors are all written, failed or skipped."""
+        while self.next_write < len(self.results):
+            i = self.next_write
+            if i in self.skipped or i in self.failed:
+                self.next_write += 1
+            elif i in self.done:
+                self._write(i)
+                self.next_write += 1
+            else:
+                return
+
+    def _tick(self) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(records=self.written, failed=len(self.failures))
+
+    def finished(self, i: int, res: Any) -> None:
+        """Shard ``i`` returned ``res``."""
+        self.done[i] = res
+        if self.order == "completion":
+            self._write(i)
+        else:
+            self.flush()
+        self._tick()
+
+    def fail(self, i: int, exc: BaseException, *, tick: bool) -> None:
+        """Shard ``i`` raised ``exc`` (the shards after it may be written now)."""
+        self.failures.append((i, exc))
+        self.failed.add(i)
+        self.flush()
+        if tick:
+            self._tick()
+
+
+def run_shards(
+    fn: Callable[[Any], Any],
+    shards: Sequence[Any] | Iterable[Any],
+    *,
+    executor: cf.Executor | None = None,
+    manifest: str | Path | None = None,
+    resume: bool = True,
+    order: str = "shard",
+    skip: Callable[[Any], bool] | None = None,
+    progress: bool = True,
+    desc: str = "shards",
+) -> list[Any]:
+    """Run ``fn(shard)`` for every shard, one task each, and write records as shards complete.
+
+    Args:
+        fn: a picklable callable (module-level function or `functools.partial` of one), e.g.
+            ``partial(collect_shard, config, out_dir=out)``; it returns the shard's records
+            (a list of `ClipRecord`) when ``manifest`` is given, anything otherwise.
+        shards: the shards, e.g. ``[("highway", 0), ("merge", 0), ...]``.
+        executor: where to run (None: in this process, one shard after another).
+        manifest: append each completed shard's records through `ManifestWriter` here; ids already
+            present (``resume``) are not appended again, so a re-run fills in only what is missing.
+        resume: continue an existing manifest (else an existing non-empty one is an error).
+        order: ``"shard"`` writes shards in the given order (a completed shard waits for the ones
+            before it), so the manifest is identical whatever the executor; ``"completion"``
+            writes each shard as soon as it ends.
+        skip: ``skip(shard) -> True`` leaves a shard out (e.g. already complete on disk).
+        progress: a tqdm bar over shards, with the records written so far.
+        desc: the bar's label.
+
+    Returns:
+        ``fn``'s result per shard, in shard order (None for skipped shards).
+
+    Raises:
+        RuntimeError: some shards failed (after Ray's retries); the others were written, and a
+            re-run with ``resume=True`` redoes only the missing ones. The first failure is chained.
+    """
+    if order not in _ORDERS:
+        raise ValueError(f"order: expected one of {_ORDERS}, got {order!r}")
+    if not callable(fn):
+        raise TypeError(f"fn: expected a callable taking one shard, got {type(fn).__name__}")
+    if executor is not None and not isinstance(executor, cf.Executor):
+        raise TypeError(
+            f"executor: expected a concurrent.futures.Executor (e.g. RayExecutor, "
+            f"ProcessPoolExecutor) or None, got {type(executor).__name__}"
+        )
+    shards = list(shards)
+    writer = ManifestWriter(manifest, resume=resume) if manifest is not None else None
+    todo = [i for i, s in enumerate(shards) if skip is None or not skip(s)]
+    bar = auto_tqdm(total=len(todo), desc=desc, unit="shard") if progress else None
+    out = _ShardResults(len(shards), set(range(len(shards))) - set(todo), writer, order, bar)
+    try:
+        if executor is None:
+            for i in todo:
+                try:
+                    out.finished(i, fn(shards[i]))
+                except Exception as exc:
+                    out.fail(i, exc, tick=False)
+        else:
+            futures = {executor.submit(fn, shards[i]): i for i in todo}
+            for fut in cf.as_completed(futures):
+                i = futures[fut]
+                exc = fut.exception()
+                if exc is not None:
+                    out.fail(i, exc, tick=True)
+                    continue
+                out.finished(i, fut.result())
+        out.flush()
+    finally:
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+    failures = sorted(out.failures, key=lambda f: f[0])
+    if failures:
+        names = ", ".join(repr(shards[i]) for i, _ in failures[:5])
+        more = f" (+{len(failures) - 5} more)" if len(failures) > 5 else ""
+        raise RuntimeError(
+            f"{len(failures)} of {len(todo)} shards failed: {names}{more}; the other shards were "
+            "written — re-run with resume to redo only the missing ones"
+        ) from failures[0][1]
+    return out.results

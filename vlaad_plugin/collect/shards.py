@@ -21,6 +21,9 @@ from vlaad_plugin.collect.captions import Captioner, OllamaClient, frame_facts
 from vlaad_plugin.collect.clips import collision_cuts, normal_windows, position_range
 from vlaad_plugin.collect.config import CollectConfig
 from vlaad_plugin.data.manifest import ClipRecord
+from vlaad_plugin.data.video import write_frames
+from vlaad_plugin.policies.expert import DegradedExpert, PrivilegedExpert
+from vlaad_plugin.sim import get_scenario, make_env, render_frame
 
 __all__ = ["Shard", "ShardResult", "make_shards", "collect_shard", "run_shard", "make_agent"]
 
@@ -111,8 +114,6 @@ def make_shards(config: CollectConfig) -> list[Shard]:
 
 def make_agent(config: CollectConfig, shard: Shard):
     """The failing agent of a failure shard (any ``agent(env) -> action`` callable)."""
-    from vlaad_plugin.policies.expert import DegradedExpert, PrivilegedExpert
-
     if config.failing_agent == "degraded":
         return DegradedExpert(seed=shard.seed)
     if config.failing_agent == "expert":
@@ -139,8 +140,6 @@ def _json_safe(obj):
 
 
 def _agent_for(config: CollectConfig, shard: Shard, k: int):
-    from vlaad_plugin.policies.expert import PrivilegedExpert
-
     if shard.role == "normal":
         return PrivilegedExpert()
     if shard.agents == 1:
@@ -153,17 +152,14 @@ def _agent_for(config: CollectConfig, shard: Shard, k: int):
 
 def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int):
     """Run one episode; per controlled vehicle: frames, facts and first collision (or None)."""
-    from vlaad_plugin.sim import make_env, render_frame
-
     fps = config.frame_hz
     n = shard.agents
     kwargs = dict(
         seed=shard.seed,
         variant=shard.variant,
         frame_size=config.frame_size,
-        control_hz=config.control_hz,
+        rates=config.rates,
         simulation_hz=config.simulation_hz,
-        frame_hz=fps,
         duration_s=max_s + post_frames / fps + 1.0,
     )
     agents = [_agent_for(config, shard, k) for k in range(n)]
@@ -175,7 +171,7 @@ def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int
         env.reset()
         penv = None
     else:  # through the PettingZoo wrapper: one clip stream per controlled vehicle
-        from vlaad_plugin.adapters.pettingzoo import parallel_env
+        from vlaad_plugin.sim.multiagent import parallel_env  # optional extra (pettingzoo)
 
         seed = kwargs.pop("seed")
         penv = parallel_env(shard.scenario, n_agents=n, token=None, **kwargs)
@@ -239,25 +235,12 @@ def run_shard(
     captioner: Captioner | None = None,
 ) -> ShardResult:
     """Run one shard's episode, write its clips' frames and return records + counters."""
-    from vlaad_plugin.data.video import write_frames
-    from vlaad_plugin.sim import get_scenario
-
-    out_dir = Path(out_dir)
-    spec = get_scenario(shard.scenario)
     L = config.clip_frames
     fps = config.frame_hz
     post_frames = L - position_range(L, *config.aug_range, in_seconds=False, fps=fps)[0]
     max_s = config.failure_max_s if shard.role == "failure" else config.normal_episode_s
     all_frames, all_facts, collisions, ep = _episode(config, shard, max_s, post_frames)
-    agent_name = (config.failing_agent if shard.role == "failure" else "expert").split(":")[-1]
-    captioner = captioner or _default_captioner(config)
-    rng = _rng(config, shard, "cuts")
-    cap_rng = _rng(config, shard, "captions")
-    records: list[ClipRecord] = []
-    clip_dir = out_dir / "clips"
-    clip_dir.mkdir(parents=True, exist_ok=True)
-    base_rng = position_range(L, *config.base_range_s, in_seconds=True, fps=fps)
-    aug_rng = position_range(L, *config.aug_range, in_seconds=False, fps=fps)
+    clips = _ShardClips(config, shard, Path(out_dir), ep, captioner or _default_captioner(config))
     stats = {
         "episode_frames": sum(len(f) for f in all_frames),
         "sim_s": ep["sim_s"],
@@ -272,84 +255,110 @@ def run_shard(
     }
     for k in range(shard.agents):
         frames, facts, collision = all_frames[k], all_facts[k], collisions[k]
-        n_frames = len(frames)
+        if collision is not None:
+            dropped = clips.collision_clips(k, frames, facts, collision)
+            stats["dropped_cuts"] += dropped
+            stats["events"] += 1
+        usable = len(frames)
+        if collision is not None:
+            usable = max(0, int(collision["frame"]) - 2 * int(fps))
+        if shard.role == "normal":
+            clips.normal_clips(k, frames, facts, usable)
+    stats["clips"] = len(clips.records)
+    stats["llm_captions"] = clips.captioner.llm_captions
+    return ShardResult(shard.shard_id, clips.records, stats)
+
+
+class _ShardClips:
+    """Cuts, writes and records the clips of one shard's episode (per controlled vehicle).
+
+    The cut and caption generators are drawn in episode order (vehicle by vehicle, collision
+    clips before normal ones), so a shard's clips are a pure function of config and shard.
+    """
+
+    def __init__(self, config: CollectConfig, shard: Shard, out_dir: Path, ep, captioner):
+        self.config, self.shard, self.out_dir, self.ep = config, shard, out_dir, ep
+        self.captioner = captioner
+        self.road_type = get_scenario(shard.scenario).road_type
+        self.agent_name = (config.failing_agent if shard.role == "failure" else "expert").split(
+            ":"
+        )[-1]
+        self.rng = _rng(config, shard, "cuts")
+        self.cap_rng = _rng(config, shard, "captions")
+        self.records: list[ClipRecord] = []
+        (out_dir / "clips").mkdir(parents=True, exist_ok=True)
+        L, fps = config.clip_frames, config.frame_hz
+        self.base_range = position_range(L, *config.base_range_s, in_seconds=True, fps=fps)
+        self.aug_range = position_range(L, *config.aug_range, in_seconds=False, fps=fps)
+
+    def _base(self, k: int) -> str:
+        shard = self.shard
         base = f"{shard.split}-{shard.scenario}-v{shard.variant}-s{shard.seed}"
+        return base + (f"-a{k}" if shard.agents > 1 else "")
+
+    def _emit(self, k: int, frames, clip_id: str, start: int, **fields) -> None:
+        config, shard = self.config, self.shard
+        L, fps = config.clip_frames, config.frame_hz
+        rel = f"clips/{clip_id}{config.frame_format}"
+        write_frames(np.stack(frames[start : start + L]), self.out_dir / rel, fps=fps)
+        meta = {
+            "episode_start_frame": start,
+            "episode_frames": len(frames),
+            "frame_size": config.frame_size,
+            "simulation_hz": float(config.simulation_hz),
+        }
         if shard.agents > 1:
-            base += f"-a{k}"
+            meta.update({"agent_index": k, "controlled_vehicles": shard.agents})
         common = {
             "split": shard.split,
             "num_frames": L,
             "fps": float(fps),
             "control_hz": float(config.control_hz),
             "source": "highway-env" if shard.agents == 1 else "highway-env-multiagent",
-            "agent": agent_name,
-            "scenario": ep["scenario_config"],
+            "agent": self.agent_name,
+            "scenario": self.ep["scenario_config"],
             "seed": shard.seed,
         }
+        self.records.append(ClipRecord(clip_id=clip_id, frames=rel, meta=meta, **common, **fields))
 
-        def emit(
-            clip_id: str, start: int, frames=frames, n_frames=n_frames, common=common, k=k, **kw
-        ) -> None:
-            rel = f"clips/{clip_id}{config.frame_format}"
-            write_frames(np.stack(frames[start : start + L]), out_dir / rel, fps=fps)
-            meta = {
-                "episode_start_frame": start,
-                "episode_frames": n_frames,
-                "frame_size": config.frame_size,
-                "simulation_hz": float(config.simulation_hz),
-            }
-            if shard.agents > 1:
-                meta.update({"agent_index": k, "controlled_vehicles": shard.agents})
-            records.append(ClipRecord(clip_id=clip_id, frames=rel, meta=meta, **common, **kw))
+    def collision_clips(self, k: int, frames, facts, collision) -> int:
+        """The base cut and the augmented re-cuts of vehicle ``k``'s collision; returns the
+        number of cuts dropped (too close to the episode's ends)."""
+        L, base = self.config.clip_frames, self._base(k)
+        c = min(int(collision["frame"]), len(frames) - 1)
+        cuts, dropped = collision_cuts(
+            c,
+            len(frames),
+            clip_frames=L,
+            base_range=self.base_range,
+            aug_range=self.aug_range,
+            augment=self.config.augment,
+            rng=self.rng,
+        )
+        infraction = _json_safe(collision)
+        infraction["scenario_type"] = self.shard.scenario
+        pre = facts[max(0, c - L) : c + 1]
+        caption = self.captioner.collision(infraction, pre, self.road_type, self.cap_rng)
+        for cut in cuts:
+            suffix = "c0" if cut.index == 0 else f"c0a{cut.index}"
+            self._emit(k, frames, f"{base}-{suffix}", cut.start, label="collision",
+                       caption=caption, collision_frame=cut.position, augmented=cut.augmented,
+                       parent_id=f"{base}-c0", infraction=infraction)  # fmt: skip
+        return dropped
 
-        if collision is not None:
-            c = min(int(collision["frame"]), n_frames - 1)
-            cuts, dropped = collision_cuts(
-                c,
-                n_frames,
-                clip_frames=L,
-                base_range=base_rng,
-                aug_range=aug_rng,
-                augment=config.augment,
-                rng=rng,
-            )
-            stats["dropped_cuts"] += dropped
-            stats["events"] += 1
-            infraction = _json_safe(collision)
-            infraction["scenario_type"] = shard.scenario
-            pre = facts[max(0, c - L) : c + 1]
-            caption = captioner.collision(infraction, pre, spec.road_type, cap_rng)
-            for cut in cuts:
-                suffix = "c0" if cut.index == 0 else f"c0a{cut.index}"
-                emit(
-                    f"{base}-{suffix}",
-                    cut.start,
-                    label="collision",
-                    caption=caption,
-                    collision_frame=cut.position,
-                    augmented=cut.augmented,
-                    parent_id=f"{base}-c0",
-                    infraction=infraction,
-                )
-        usable = n_frames if collision is None else max(0, int(collision["frame"]) - 2 * int(fps))
-        if shard.role == "normal":
-            for cut in normal_windows(
-                usable,
-                clip_frames=L,
-                stride=config.normal_stride_frames,
-                limit=config.normal_clips_per_episode,
-            ):
-                window = facts[cut.start : cut.start + L]
-                emit(
-                    f"{base}-n{cut.index}",
-                    cut.start,
-                    label="normal",
-                    caption=captioner.normal(window, spec.road_type, cap_rng),
-                    parent_id=f"{base}-n",
-                )
-    stats["clips"] = len(records)
-    stats["llm_captions"] = captioner.llm_captions
-    return ShardResult(shard.shard_id, records, stats)
+    def normal_clips(self, k: int, frames, facts, usable: int) -> None:
+        """Normal windows of vehicle ``k`` in its first ``usable`` frames."""
+        config, base = self.config, self._base(k)
+        for cut in normal_windows(
+            usable,
+            clip_frames=config.clip_frames,
+            stride=config.normal_stride_frames,
+            limit=config.normal_clips_per_episode,
+        ):
+            window = facts[cut.start : cut.start + config.clip_frames]
+            caption = self.captioner.normal(window, self.road_type, self.cap_rng)
+            self._emit(k, frames, f"{base}-n{cut.index}", cut.start, label="normal",
+                       caption=caption, parent_id=f"{base}-n")  # fmt: skip
 
 
 def collect_shard(

@@ -33,17 +33,30 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from safetensors.torch import load, save
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel as DDP
+
+from vlaad_plugin._io import atomic_write_json
+from vlaad_plugin.strict import StrictConfig, check_choice, check_int
+from vlaad_plugin.training.cache import LoadedManifest, embedding_cache
+from vlaad_plugin.training.heads import VARIANTS, TrainConfig, train_heads
+from vlaad_plugin.training.trainer import ParallelHooks, train_scorer
 
 __all__ = [
     "DistContext",
+    "all_gather_bytes",
+    "head_parallel",
     "init_distributed",
+    "parallel_hooks",
     "shard_indices",
     "sharded_embedding_cache",
     "train_heads_ddp",
@@ -58,13 +71,19 @@ __all__ = [
 
 
 @dataclass(frozen=True)
-class DistContext:
+class DistContext(StrictConfig):
     """Where this process stands: rank, world size, and whether a process group is up."""
 
     rank: int = 0
     world_size: int = 1
     local_rank: int = 0
     backend: str | None = None  # None: one process, no process group
+
+    def __post_init__(self) -> None:
+        check_int(self, "world_size", minimum=1)
+        check_int(self, "rank", minimum=0, maximum=self.world_size - 1)
+        check_int(self, "local_rank", minimum=0)
+        check_choice(self, "backend", (None, "gloo"))
 
     @property
     def distributed(self) -> bool:
@@ -76,8 +95,6 @@ class DistContext:
 
     def barrier(self) -> None:
         if self.distributed:
-            import torch.distributed as dist
-
             dist.barrier()
 
 
@@ -111,8 +128,6 @@ def init_distributed(backend: str | None = None) -> DistContext:
         raise ValueError(f"expected 0 <= RANK < WORLD_SIZE, got RANK={rank}, WORLD_SIZE={world}")
     if world == 1:
         return DistContext()
-    import torch.distributed as dist
-
     backend = backend or "gloo"
     if backend != "gloo":
         raise ValueError(
@@ -133,12 +148,10 @@ def shard_indices(n: int, rank: int, world_size: int) -> np.ndarray:
     return np.arange(rank, n, world_size, dtype=np.int64)
 
 
-def _all_gather_bytes(ctx: DistContext, payload: bytes) -> list[bytes]:
+def all_gather_bytes(ctx: DistContext, payload: bytes) -> list[bytes]:
     """Every rank's ``payload`` (rank order), over the process group's all_gather."""
     if not ctx.distributed:
         return [payload]
-    import torch.distributed as dist
-
     size = torch.tensor([len(payload)], dtype=torch.int64)
     sizes = [torch.zeros_like(size) for _ in range(ctx.world_size)]
     dist.all_gather(sizes, size)
@@ -186,8 +199,6 @@ class _ReplayScorer:
 
 
 def _pack_shard(cache) -> bytes:
-    from safetensors.torch import save
-
     meta = {"clip_ids": cache.clip_ids, "num_frames": cache.num_frames, "skipped": cache.skipped}
     tensors = {
         "clip_embeds": cache.clip_embeds.contiguous(),
@@ -199,8 +210,6 @@ def _pack_shard(cache) -> bytes:
 
 
 def _unpack_shard(data: bytes) -> dict[str, Any]:
-    from safetensors.torch import load
-
     t = load(data)
     meta = json.loads(bytes(t.pop("meta_json").numpy().tobytes()).decode())
     return {**t, **meta}
@@ -216,8 +225,6 @@ def _probe_loader(rec, root):
 
 def _cached(scorer, manifest, cache_dir: Path, skip_bad: bool):
     """The full cache if its file exists under the single-process key, else None (no compute)."""
-    from vlaad_plugin.training.cache import embedding_cache
-
     try:
         return embedding_cache(
             _ReplayScorer(scorer, torch.zeros(0)), manifest, cache_dir, skip_bad=skip_bad,
@@ -251,14 +258,12 @@ def sharded_embedding_cache(
         The full `CachedEmbeddings`, identical on every rank, equal (to float rounding of batched
         forwards) to what a single process computes, and stored under the single-process key.
     """
-    from vlaad_plugin.training.cache import LoadedManifest, embedding_cache
-
     cache_dir = Path(cache_dir)
     if not ctx.distributed:
         return embedding_cache(scorer, manifest, cache_dir, skip_bad=skip_bad, progress=progress)
     # Already merged by an earlier run? (Collective decision: every rank must take the same path.)
     found = _cached(scorer, manifest, cache_dir, skip_bad)
-    flags = _all_gather_bytes(ctx, b"1" if found is not None else b"0")
+    flags = all_gather_bytes(ctx, b"1" if found is not None else b"0")
     if all(f == b"1" for f in flags):
         return found
     mine = shard_indices(len(manifest.records), ctx.rank, ctx.world_size)
@@ -278,7 +283,7 @@ def sharded_embedding_cache(
         except ValueError as err:
             if not (skip_bad and "no readable clips" in str(err)):
                 raise
-    parts = _all_gather_bytes(ctx, _pack_shard(shard) if shard is not None else b"")
+    parts = all_gather_bytes(ctx, _pack_shard(shard) if shard is not None else b"")
     by_id: dict[str, tuple[torch.Tensor, torch.Tensor, int]] = {}
     skipped: set[str] = set()
     for data in parts:
@@ -373,23 +378,19 @@ def _split_forward(model, heads: _Heads, x: torch.Tensor, mine: torch.Tensor, wo
     return torch.cat([a_mine, a_other])[inverse], torch.cat([z_mine, z_other])[inverse]
 
 
-def train_heads_ddp(scorer, data, splits, variant: str, seed: int, config, ctx: DistContext):
-    """`vlaad_plugin.training.trainer.train_heads`, data-parallel over the ranks of ``ctx``.
+def head_parallel(ctx: DistContext) -> Callable:
+    """`train_heads`'s ``parallel=`` hook for the ranks of ``ctx``.
 
-    Same arguments and result (`HeadResult`) as ``train_heads``, which runs the loop: each rank
-    forwards the whole batch but keeps gradients only for its own rows (`_split_forward`); DDP
-    averages them. With one process it is the same computation in the same order.
+    Each rank forwards the whole batch but keeps gradients only for its own rows
+    (`_split_forward`); DDP averages them. With one process it is the same computation in the
+    same order.
     """
-    from vlaad_plugin.training import trainer as T
-
     world, rank = ctx.world_size, ctx.rank
 
     def parallel(head, weighting):
         heads = _Heads(head)
         model: nn.Module = heads
         if ctx.distributed:
-            from torch.nn.parallel import DistributedDataParallel as DDP
-
             model = DDP(heads)  # broadcasts rank 0's initial weights (already equal: same seed)
 
         def forward(x: torch.Tensor):
@@ -401,15 +402,43 @@ def train_heads_ddp(scorer, data, splits, variant: str, seed: int, config, ctx: 
                 return
             # Replicated, not in DDP: every rank has the full-batch gradient already; averaging
             # keeps the copies bit-identical despite rounding differences.
-            import torch.distributed as dist
-
             for p in weighting.parameters():
                 dist.all_reduce(p.grad)
                 p.grad /= world
 
         return forward, after_backward
 
-    return T.train_heads(scorer, data, splits, variant, seed, config, parallel=parallel)
+    return parallel
+
+
+def train_heads_ddp(scorer, data, splits, variant: str, seed: int, config, ctx: DistContext):
+    """`vlaad_plugin.training.heads.train_heads`, data-parallel over the ranks of ``ctx``.
+
+    Same arguments and result (`HeadResult`) as ``train_heads``, which runs the loop with
+    `head_parallel` (``ctx``) as its ``parallel=`` hook.
+    """
+    return train_heads(scorer, data, splits, variant, seed, config, parallel=head_parallel(ctx))
+
+
+def parallel_hooks(ctx: DistContext, timings: dict[str, float] | None = None) -> ParallelHooks:
+    """`train_scorer`'s `ParallelHooks` for the ranks of ``ctx`` (sharded embedding cache, DDP
+    heads, rank 0 writes); the embedding seconds go to ``timings["embedding"]`` if given."""
+
+    def cache(scorer, manifest, cache_dir, *, skip_bad: bool, progress: bool):
+        t = time.perf_counter()
+        out = sharded_embedding_cache(scorer, manifest, cache_dir, ctx, skip_bad=skip_bad,
+                                      progress=progress)  # fmt: skip
+        if timings is not None:
+            timings["embedding"] = time.perf_counter() - t
+        return out
+
+    return ParallelHooks(
+        is_main=ctx.is_main,
+        barrier=ctx.barrier,
+        embedding_cache=cache,
+        heads_parallel=head_parallel(ctx),
+        provenance={"world_size": ctx.world_size},
+    )
 
 
 # ---------------------------------------------------------------------------------- entry point
@@ -434,84 +463,46 @@ def train_scorer_ddp(
 ) -> Path:
     """Train scorer heads on a frozen backbone, on as many processes as torchrun started.
 
-    Writes (rank 0) a run directory in `vlaad train`'s format: the main scorer, ``heads/``,
-    ``metrics.json``, ``table.md``, plus ``ddp.json`` (world size, timings). Other arguments as in
-    `vlaad_plugin.training.trainer.train_scorer`.
+    `vlaad_plugin.training.train_scorer` with this process group's `parallel_hooks`: rank 0
+    writes a run directory in `vlaad train`'s format (the main scorer, ``heads/``,
+    ``metrics.json``, ``table.md``, ``run.json``) plus ``ddp.json`` (world size, timings). Other
+    arguments as in `train_scorer`.
     """
-    from vlaad_plugin.training import trainer as T
-    from vlaad_plugin.training.cache import caption_cache, load_manifest
-
     ctx = ctx or init_distributed()
     t0 = time.perf_counter()
-    unknown = sorted(set(variants) - set(T.VARIANTS))
+    unknown = sorted(set(variants) - set(VARIANTS))
     if unknown or not variants:
         raise ValueError(
-            f"variants: expected a non-empty subset of {list(T.VARIANTS)}, got {list(variants)} "
+            f"variants: expected a non-empty subset of {list(VARIANTS)}, got {list(variants)} "
             "(zero_shot needs no training: use `vlaad train`)"
         )
-    main_variant = "full" if mil else "no_mil"
-    variants = tuple(v for v in T.VARIANTS if v in set(variants) | {main_variant})
-    tcfg = replace(train_config or T.TrainConfig(), epochs=epochs)
-    run_dir = Path(out_dir)
-    man = load_manifest(manifest, skip_bad=skip_bad)
-    cache_dir = Path(cache_dir) if cache_dir is not None else man.root / ".vlaad-cache"
-    scorer, backbone_dir, _ = T._build_scorer(backbone, None, seed)
-    enc_id, encode = T._text_encoder(scorer.config, backbone_dir)
-    needs_text = any(T.VARIANTS[v][1] for v in variants)
-    if needs_text and encode is None:
-        raise ValueError(
-            f"no text encoder for text_encoder={scorer.config.text_encoder!r}: variants with text "
-            "need MiniLM or an X-CLIP checkpoint with its tokenizer"
-        )
-    captions = None
-    if encode is not None:
-        # Rank 0 encodes (and caches) the captions first; the others then read the cache file.
-        if ctx.is_main:
-            captions = caption_cache([r.caption for r in man.records], enc_id, encode, cache_dir)
-        ctx.barrier()
-        if not ctx.is_main:
-            captions = caption_cache([r.caption for r in man.records], enc_id, encode, cache_dir)
-    t_embed = time.perf_counter()
-    cache = sharded_embedding_cache(scorer, man, cache_dir, ctx, skip_bad=skip_bad,
-                                    progress=progress)  # fmt: skip
-    t_embed = time.perf_counter() - t_embed
-    data = T._align(man, cache, captions)
-    splits = T._splits(data.records, seed, tcfg.val_fraction)
-    seeds = list(range(seed, seed + n_seeds))
-    t_train = time.perf_counter()
-    results = [
-        train_heads_ddp(scorer, data, splits, v, s, tcfg, ctx) for v in variants for s in seeds
-    ]
-    t_train = time.perf_counter() - t_train
+    timings: dict[str, float] = {}
+    tcfg = replace(train_config or TrainConfig(), epochs=epochs)
+    run_dir = train_scorer(
+        manifest, out_dir, mil=mil, backbone=backbone, epochs=epochs, seed=seed, n_seeds=n_seeds,
+        variants=tuple(variants), train_config=tcfg, cache_dir=cache_dir, skip_bad=skip_bad,
+        plots=plots, progress=progress and ctx.is_main, export_counterpart=False,
+        parallel=parallel_hooks(ctx, timings),
+    )  # fmt: skip
     if ctx.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        final = T._save_final_scorer(
-            run_dir, scorer, results, main_variant, seed, manifest, cache, tcfg,
-            backbone=str(backbone_dir.resolve()) if backbone_dir else str(backbone),
-            backbone_trained=False, world_size=ctx.world_size,
-        )  # fmt: skip
-        eval_split = "test" if splits["test"].size else "val"
-        T._write_outputs(
-            run_dir, final, results, data, splits[eval_split], eval_split, tcfg.eval_batch_size,
-            main_variant, "", {"skipped": len(cache.skipped) + len(man.skipped_lines)}, plots,
-        )  # fmt: skip
+        run = json.loads((run_dir / "run.json").read_text())
         info = {
             "argv": sys.argv,
             "world_size": ctx.world_size,
             "backend": ctx.backend,
-            "variants": list(variants),
-            "seeds": seeds,
-            "train_config": asdict(tcfg),
-            "splits": {k: int(v.size) for k, v in splits.items()},
+            "variants": run["variants"],
+            "seeds": run["seeds"],
+            "train_config": tcfg.to_dict(),
+            "splits": run["splits"],
             "timings_s": {
-                "embedding": t_embed,
-                "head_training": t_train,
+                "embedding": timings.get("embedding", 0.0),
+                "head_training": run["timings_s"]["head_training_total"],
                 "total": time.perf_counter() - t0,
             },
             "torch": torch.__version__,
             "threads_per_process": torch.get_num_threads(),
         }
-        T._atomic_text(run_dir / "ddp.json", json.dumps(info, indent=2, default=str))
+        atomic_write_json(run_dir / "ddp.json", info, indent=2, default=str)
     ctx.barrier()
     return run_dir
 
@@ -551,8 +542,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point (also ``python -m vlaad_plugin.distributed.ddp`` / ``torchrun -m ...``)."""
-    from vlaad_plugin.training.trainer import TrainConfig
-
     ctx = init_distributed(args.backend)
     try:
         cfg = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr)
@@ -567,8 +556,6 @@ def run(args: argparse.Namespace) -> int:
             print(json.dumps({"run_dir": str(out), "world_size": ctx.world_size}))
     finally:
         if ctx.distributed:
-            import torch.distributed as dist
-
             dist.destroy_process_group()
     return 0
 

@@ -1,7 +1,7 @@
 """Behaviour cloning of the TF++-style policy under torch DDP (``torchrun``), exact to one process.
 
 ```
-# one process: the default path, no process group (the same computation as `imitation.pretrain`)
+# one process: the default path, no process group (the same computation as `recipes.tfpp.training.pretrain`)
 python -m vlaad_plugin.distributed.ddp_policy --data runs/bc/demos.safetensors --out runs/pre
 # the same on 2 processes (gloo); fine-tuning 5 epochs at lr 1e-4 with the risk token
 torchrun --standalone --nproc_per_node=2 -m vlaad_plugin.distributed.ddp_policy \\
@@ -46,7 +46,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vlaad_plugin.distributed.ddp import DistContext, _all_gather_bytes, init_distributed
+from vlaad_plugin._io import atomic_write
+from vlaad_plugin.distributed.ddp import DistContext, all_gather_bytes, init_distributed
+from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
+from vlaad_plugin.rates import DEFAULT_RATES
+from vlaad_plugin.recipes.tfpp import training as bc
+from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset, compute_risk, stored_every
+from vlaad_plugin.recipes.tfpp.training import BCConfig
+from vlaad_plugin.token import RiskToken
 
 __all__ = [
     "SyncBatchNorm2dCPU",
@@ -234,8 +241,6 @@ class RowShardedDDP:
 
 def load_dataset(path: str | Path):
     """A saved `DrivingDataset`: the ``.safetensors`` file, or a folder holding exactly one."""
-    from vlaad_plugin.imitation import DrivingDataset
-
     path = Path(path)
     if path.is_dir():
         found = sorted(path.glob("*.safetensors"))
@@ -251,12 +256,10 @@ def load_dataset(path: str | Path):
 
 
 def sharded_risk(data, token, ctx: DistContext) -> np.ndarray:
-    """`imitation.compute_risk`, episodes ``r::W`` on rank r, gathered: (N,) float32 on every rank.
+    """`recipes.tfpp.dataset.compute_risk`, episodes ``r::W`` on rank r, gathered: (N,) float32 on every rank.
 
     Values equal a single process's up to float rounding of differently batched streams.
     """
-    from vlaad_plugin.imitation import compute_risk
-
     if not ctx.distributed:
         return compute_risk(data, token)
     episodes = data.episodes()
@@ -265,7 +268,7 @@ def sharded_risk(data, token, ctx: DistContext) -> np.ndarray:
     risk = compute_risk(data.subset(rows), token) if rows.size else np.zeros(0, np.float32)
     payload = rows.astype(np.int64).tobytes() + risk.astype(np.float32).tobytes()
     full = np.full(len(data), np.nan, dtype=np.float32)
-    for part in _all_gather_bytes(ctx, payload):
+    for part in all_gather_bytes(ctx, payload):
         k = len(part) // 12
         idx = np.frombuffer(part[: 8 * k], dtype=np.int64)
         full[idx] = np.frombuffer(part[8 * k :], dtype=np.float32)
@@ -297,14 +300,14 @@ def train_policy_ddp(
     Args:
         data: a `DrivingDataset`.
         out_dir: written by rank 0 with ``save_pretrained`` (+ ``ddp_policy.json``).
-        mode: ``"pretrain"`` (fresh policy, `imitation.pretrain`) or ``"finetune"``
-            (`imitation.finetune` of ``policy_dir``: 5 epochs, lr 1e-4 by default).
+        mode: ``"pretrain"`` (fresh policy, `recipes.tfpp.training.pretrain`) or ``"finetune"``
+            (`recipes.tfpp.training.finetune` of ``policy_dir``: 5 epochs, lr 1e-4 by default).
         policy_dir: the pretrained checkpoint (finetune).
         token_run: a scorer directory for the risk token (finetune with VLAAD); None: the
             w/o-VLAAD control.
         policy_config: `TFPPConfig` for pretraining (default: from the frames' size).
         epochs, lr: defaults 30 / config's lr (pretrain), 5 / 1e-4 (finetune).
-        config: `imitation.TrainConfig` (pretrain default ``TrainConfig(seed=seed)``; finetune
+        config: `recipes.tfpp.training.BCConfig` (pretrain default ``BCConfig(seed=seed)``; finetune
             default: the checkpoint's recorded one).
         seed: policy-initialisation / shuffling seed (pretrain); finetune seeds torch with it
             before the risk branch is initialised.
@@ -314,8 +317,6 @@ def train_policy_ddp(
     Returns:
         ``(policy, TrainResult)``; with one process exactly `pretrain` / `finetune`.
     """
-    from vlaad_plugin import imitation as im
-
     if mode not in ("pretrain", "finetune"):
         raise ValueError(f"mode: expected 'pretrain' or 'finetune', got {mode!r}")
     ctx = ctx or init_distributed()
@@ -327,29 +328,24 @@ def train_policy_ddp(
     if mode == "pretrain":
         if policy_dir is not None or token_run is not None:
             raise ValueError("--policy/--token-run are for --mode finetune, got mode pretrain")
-        policy, result = im.pretrain(data, policy_config, epochs=30 if epochs is None else epochs,
+        policy, result = bc.pretrain(data, policy_config, epochs=30 if epochs is None else epochs,
                                      config=config, seed=seed, log=log,
                                      parallel=parallel)  # fmt: skip
     else:
-        from vlaad_plugin.policies.tfpp import TFPPStylePolicy
-
         if policy_dir is None:
             raise ValueError("mode finetune: expected --policy (the pretrained checkpoint)")
         policy = TFPPStylePolicy.from_pretrained(policy_dir)
         risk = None
         if token_run is not None:
-            from vlaad_plugin.imitation import TICKS_PER_FRAME, _stored_every
-            from vlaad_plugin.token import RiskToken
-
-            every = _stored_every(data.meta) or TICKS_PER_FRAME
-            token = RiskToken.from_pretrained(
-                token_run, frame_stride=max(1, TICKS_PER_FRAME // every)
-            )
+            # A token stepped once per stored row sees the closed loop's frames.
+            stride = DEFAULT_RATES.frame_stride
+            every = stored_every(data.meta) or stride
+            token = RiskToken.from_pretrained(token_run, frame_stride=max(1, stride // every))
             t_risk = time.perf_counter()
             risk = sharded_risk(data, token, ctx)
             t_risk = time.perf_counter() - t_risk
         torch.manual_seed(seed)  # the fresh risk_* parameters (DDP then broadcasts rank 0's)
-        policy, result = im.finetune(policy, data, epochs=5 if epochs is None else epochs,
+        policy, result = bc.finetune(policy, data, epochs=5 if epochs is None else epochs,
                                      lr=1e-4 if lr is None else lr, risk=risk, config=config,
                                      log=log, parallel=parallel)  # fmt: skip
     seconds = time.perf_counter() - t0
@@ -370,8 +366,6 @@ def train_policy_ddp(
             "threads_per_process": torch.get_num_threads(),
             "torch": torch.__version__,
         }
-        from vlaad_plugin._io import atomic_write
-
         text = json.dumps(info, indent=2, default=str) + "\n"
         atomic_write(out / "ddp_policy.json", lambda p: p.write_text(text))
     ctx.barrier()
@@ -403,11 +397,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point (``python -m vlaad_plugin.distributed.ddp_policy`` / ``torchrun -m ...``)."""
-    import dataclasses
-
-    from vlaad_plugin.imitation import TrainConfig
-    from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
-
     data = load_dataset(args.data)
     ctx = init_distributed(args.backend)
     try:
@@ -419,12 +408,12 @@ def run(args: argparse.Namespace) -> int:
             if args.dropout is not None:
                 extra["dropout"] = args.dropout
             policy_config = getattr(TFPPConfig, args.preset)(**extra)
-            config = TrainConfig(seed=args.seed, **({"lr": args.lr} if args.lr else {}),
+            config = BCConfig(seed=args.seed, **({"lr": args.lr} if args.lr else {}),
                                  **({"batch_size": args.batch_size} if args.batch_size else {}))  # fmt: skip
         elif args.batch_size is not None:
             rec = TFPPStylePolicy.from_pretrained(args.policy).metadata.get("train_config")
-            base = TrainConfig.from_dict(rec) if rec else TrainConfig()
-            config = dataclasses.replace(base, batch_size=args.batch_size)
+            base = BCConfig.from_dict(rec) if rec else BCConfig()
+            config = base.replace(batch_size=args.batch_size)
         policy, result = train_policy_ddp(
             data, args.out, mode=args.mode, policy_dir=args.policy, token_run=args.token_run,
             policy_config=policy_config, epochs=args.epochs,

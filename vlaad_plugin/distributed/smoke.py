@@ -18,6 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from vlaad_plugin.data import ClipRecord, write_frames
+from vlaad_plugin.rates import DEFAULT_RATES
+
 __all__ = ["KillOnce", "synthetic_shard", "busy_shard", "warm_worker", "hashed_caption_embeddings"]
 
 
@@ -81,8 +84,6 @@ def synthetic_shard(
     ``out_dir/clips/``; the returned `ClipRecord`s alternate collision / normal.
     ``seconds_per_clip`` adds simulated work (a sleep) per clip, for overlap measurements.
     """
-    from vlaad_plugin.data import ClipRecord, write_frames
-
     scenario, seed = shard
     rng = np.random.default_rng(_shard_seed(scenario, seed))
     out = Path(out_dir)
@@ -105,7 +106,7 @@ def synthetic_shard(
                 split="train",
                 collision_frame=cf,
                 num_frames=frames,
-                fps=4.0,
+                fps=DEFAULT_RATES.frame_hz,
                 source="synthetic",
                 scenario=scenario,
                 seed=int(seed),

@@ -6,7 +6,12 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
+from ..rates import DEFAULT_RATES
 from ._format import OPSET
+from .onnx import export_onnx, parse_frame_size
+from .runtime import OnnxScorer, read_metadata
 
 __all__ = ["add_arguments", "run"]
 
@@ -36,10 +41,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _int8_cost(scorer, path: Path, frame_size: tuple[int, int], clips: int = 8) -> float:
     """Max abs difference of probabilities, int8 ONNX vs the torch scorer, on random clips."""
-    import numpy as np
-
-    from .runtime import OnnxScorer
-
     rng = np.random.default_rng(0)
     batch = rng.integers(0, 256, (clips, scorer.num_frames, *frame_size, 3), dtype=np.uint8)
     ours = OnnxScorer(path).predict_proba(batch)
@@ -47,9 +48,7 @@ def _int8_cost(scorer, path: Path, frame_size: tuple[int, int], clips: int = 8) 
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..scorer import VLAADScorer
-    from .onnx import export_onnx, parse_frame_size
-    from .runtime import read_metadata
+    from ..scorer import VLAADScorer  # import-time cost (torch, transformers): not for --help
 
     directory = args.checkpoint
     if not (directory / "config.json").is_file():
@@ -83,5 +82,6 @@ def run(args: argparse.Namespace) -> int:
     if args.int8:
         cost = _int8_cost(scorer, path, frame_size)
         print(f"int8 cost: max |p_int8 - p_torch| = {cost:.3g} on 8 random clips")
-    print(f"use it: RiskToken.from_onnx({str(path)!r}, frame_stride=5)")
+    stride = DEFAULT_RATES.frame_stride
+    print(f"use it: RiskToken.from_onnx({str(path)!r}, frame_stride={stride})")
     return 0

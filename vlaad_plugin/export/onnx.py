@@ -17,11 +17,14 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from .._io import atomic_write
+from .._version import __version__
 from ._format import (
     FORMAT,
     FORMAT_VERSION,
@@ -34,9 +37,12 @@ from ._format import (
     PIXELS_FLAT,
     PROBABILITY,
 )
+from .runtime import read_metadata
 
 __all__ = ["export_onnx", "quantize_int8", "parse_frame_size"]
 
+# What `export_onnx` calls on a scorer (a `VLAADScorer`).
+_SCORER_SURFACE = ("pixel_values", "logits_from_pixels", "predict_proba", "cpu", "eval", "train")
 _MAX_INLINE_BYTES = 1_800_000_000  # protobuf's 2 GiB limit, with a margin: beyond it, external data
 
 
@@ -65,7 +71,7 @@ def parse_frame_size(value: Any, image_size: int) -> tuple[int, int]:
 
 def _export_module(module, example, input_name: str, output_name: str, dim_name: str, opset: int):
     """torch.onnx dynamo export of `module(example)` with a dynamic axis 0 → ModelProto."""
-    import torch
+    import torch  # import-time cost: importing `vlaad_plugin.export` never loads torch
 
     dim = torch.export.Dim(dim_name, min=1, max=1 << 20)
     program = torch.onnx.export(
@@ -101,8 +107,7 @@ def _prefix_graph(graph, prefix: str, keep: set[str]) -> None:
 
 def _compose(pre, pix, num_frames: int, frame_size: tuple[int, int], image_size: int):
     """Join the preprocessing and backbone models at the fixed names into the uint8 graph."""
-    import numpy as np
-    import onnx
+    import onnx  # optional extra (onnx)
     from onnx import TensorProto, helper, numpy_helper
 
     pre_opsets = {o.domain: o.version for o in pre.opset_import}
@@ -165,31 +170,26 @@ def _set_metadata(model, entries: dict[str, str]) -> None:
 
 
 def _save_atomic(model, path: Path) -> None:
-    """Write `model` to `path` via a temp file + os.replace (external data only past 1.8 GB)."""
-    import onnx
+    """Write `model` to `path` atomically (`vlaad_plugin._io`; external data only past 1.8 GB)."""
+    import onnx  # optional extra (onnx)
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    def write(tmp: Path) -> None:
         if model.ByteSize() > _MAX_INLINE_BYTES:
             onnx.save_model(
                 model,
-                tmp,
+                str(tmp),
                 save_as_external_data=True,
                 all_tensors_to_one_file=True,
                 location=f"{path.name}.data",
             )
         else:
-            onnx.save_model(model, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+            onnx.save_model(model, str(tmp))
+
+    atomic_write(path, write)
 
 
 def _check(model, path: Path) -> None:
-    import onnx
+    import onnx  # optional extra (onnx)
 
     if model.ByteSize() > _MAX_INLINE_BYTES:
         onnx.checker.check_model(str(path))
@@ -220,19 +220,15 @@ def export_onnx(
     Returns:
         The path written.
     """
-    import onnx
-    import torch
-
-    from ..scorer import VLAADScorer
-
-    if not isinstance(scorer, VLAADScorer):
+    # Duck-typed, not isinstance: export sits above the core and `VLAADScorer.export_onnx` calls
+    # this function, so importing `vlaad_plugin.scorer` here would close an import cycle.
+    if not all(callable(getattr(scorer, n, None)) for n in _SCORER_SURFACE):
         raise TypeError(f"scorer must be a VLAADScorer, got {type(scorer).__name__}")
     if isinstance(opset, bool) or not isinstance(opset, int) or opset < OPSET:
         raise ValueError(
             f"opset must be an int >= {OPSET} (antialiased Resize needs opset 18), got {opset!r}"
         )
-    config = scorer.config
-    size = config.image_size
+    size = scorer.config.image_size
     height, width = parse_frame_size(frame_size, size)
     num_frames = scorer.num_frames
     path = Path(path)
@@ -240,8 +236,22 @@ def export_onnx(
         raise ValueError(f"path must end in .onnx, got {str(path)!r}")
 
     model_cpu = scorer if scorer.device.type == "cpu" else copy.deepcopy(scorer).cpu()
-    was_training = model_cpu.training
-    model_cpu.eval()
+    model = _export_graph(model_cpu, (height, width), size, num_frames, opset)
+    meta = _metadata(scorer, (height, width), size, num_frames, opset)
+    _set_metadata(model, meta)
+    if int8:
+        model = _quantize_model(model, path.parent)
+        _set_metadata(model, {META["quantization"]: "int8-dynamic"})
+    if check:
+        _check(model, path)
+    _save_atomic(model, path)
+    return path
+
+
+def _export_graph(model_cpu, frame_hw: tuple[int, int], size: int, num_frames: int, opset: int):
+    """The uint8 graph of a CPU scorer: preprocessing and backbone exported apart (in eval mode,
+    the scorer's mode restored after), then joined at the fixed names."""
+    import torch  # import-time cost: importing `vlaad_plugin.export` never loads torch
 
     class _Preprocess(torch.nn.Module):
         def __init__(self, owner) -> None:
@@ -259,8 +269,10 @@ def export_onnx(
         def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
             return self.owner.logits_from_pixels(pixel_values)  # (B, K, 3, S, S) -> (B,)
 
+    was_training = model_cpu.training
+    model_cpu.eval()
     try:
-        frames = torch.zeros((2, height, width, 3), dtype=torch.uint8)  # (N, H, W, 3)
+        frames = torch.zeros((2, *frame_hw, 3), dtype=torch.uint8)  # (N, H, W, 3)
         pixels = torch.zeros((2, num_frames, 3, size, size))  # (B, K, 3, S, S)
         pre = _export_module(
             _Preprocess(model_cpu).eval(), frames, FRAMES_FLAT, PIXELS_FLAT, "N", opset
@@ -268,22 +280,26 @@ def export_onnx(
         pix = _export_module(_Backbone(model_cpu).eval(), pixels, PIXEL_VALUES, LOGIT, "B", opset)
     finally:
         model_cpu.train(was_training)
-    model = _compose(pre, pix, num_frames, (height, width), size)
-    del pre, pix
+    return _compose(pre, pix, num_frames, frame_hw, size)
 
-    from .._version import __version__
 
+def _metadata(scorer, frame_hw: tuple[int, int], size: int, num_frames: int, opset: int):
+    """``metadata_props`` of the exported model: format, config, threshold, sizes, provenance."""
+    import onnx  # optional extra (onnx)
+    import torch  # import-time cost: importing `vlaad_plugin.export` never loads torch
+
+    height, width = frame_hw
     provenance = dict(scorer.provenance)
     provenance["export"] = {
         "exporter": f"torch.onnx dynamo (torch {torch.__version__}, onnx {onnx.__version__})",
         "opset": opset,
         "frame_size": [height, width],
     }
-    meta = {
+    return {
         META["format"]: FORMAT,
         META["format_version"]: str(FORMAT_VERSION),
         META["version"]: __version__,
-        META["config"]: json.dumps(config.to_dict()),
+        META["config"]: json.dumps(scorer.config.to_dict()),
         META["threshold"]: repr(float(scorer.threshold)),
         META["num_frames"]: str(num_frames),
         META["frame_height"]: str(height),
@@ -293,19 +309,11 @@ def export_onnx(
         META["quantization"]: "none",
         META["provenance"]: json.dumps(provenance, default=str),
     }
-    _set_metadata(model, meta)
-    if int8:
-        model = _quantize_model(model, path.parent)
-        _set_metadata(model, {META["quantization"]: "int8-dynamic"})
-    if check:
-        _check(model, path)
-    _save_atomic(model, path)
-    return path
 
 
 def _quantize_model(model, workdir: Path):
     """int8 dynamic quantisation (per channel, MatMul/Gemm weights) of a ModelProto."""
-    import onnx
+    import onnx  # optional extra (onnx, onnxruntime)
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     with tempfile.TemporaryDirectory(dir=workdir, prefix=".vlaad-int8-") as tmp:
@@ -328,9 +336,7 @@ def _quantize_model(model, workdir: Path):
 
 def quantize_int8(src: str | Path, dst: str | Path, *, check: bool = True) -> Path:
     """int8-quantise an exported fp32 VLAAD model file `src` into `dst` (metadata kept)."""
-    import onnx
-
-    from .runtime import read_metadata
+    import onnx  # optional extra (onnx)
 
     src, dst = Path(src), Path(dst)
     meta = read_metadata(src)  # raises a clear error for corrupt / foreign files

@@ -1,7 +1,12 @@
-"""`make_env`: highway-env scenarios with continuous control, pedestrians, infraction logs, frames."""
+"""`make_env`: highway-env scenarios with continuous control, pedestrians, infraction logs, frames.
+
+A little over 600 lines: `CollideEnv` is one wrapper whose reset, step, scene set-up and
+infraction logging share private state; splitting it would spread one class over modules.
+"""
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
 
@@ -13,16 +18,19 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium.utils import RecordConstructorArgs  # noqa: E402
 
+from vlaad_plugin.rates import Rates  # noqa: E402
 from vlaad_plugin.sim.actors import (  # noqa: E402
     Pedestrian,
     actor_class,
     actor_id,
     instrument_road,
 )
+from vlaad_plugin.sim.clocks import check_simulation_hz, resolve_rates  # noqa: E402
 from vlaad_plugin.sim.scenarios import get_scenario, scenario_config_name  # noqa: E402
 
 __all__ = [
     "CollideEnv",
+    "NullObservation",
     "make_env",
     "render_frame",
     "ego_frame",
@@ -133,9 +141,10 @@ class CollideEnv(gym.Wrapper, RecordConstructorArgs):
         variant: int = 0,
         seed: int | None = None,
         frame_size: int = 128,
-        control_hz: float = 20,
+        rates: Rates | None = None,
+        control_hz: float | None = None,
         simulation_hz: float = 20,
-        frame_hz: float = 4,
+        frame_hz: float | None = None,
         controlled_vehicles: int = 1,
         observation: str = "kinematics",
         duration_s: float | None = None,
@@ -148,6 +157,7 @@ class CollideEnv(gym.Wrapper, RecordConstructorArgs):
             variant=variant,
             seed=seed,
             frame_size=frame_size,
+            rates=rates,
             control_hz=control_hz,
             simulation_hz=simulation_hz,
             frame_hz=frame_hz,
@@ -159,18 +169,11 @@ class CollideEnv(gym.Wrapper, RecordConstructorArgs):
         )
         spec = get_scenario(scenario)
         config = spec.variant(variant)
-        _check_rates(control_hz, simulation_hz, frame_hz)
-        for name, value, lo, hi in (
-            ("frame_size", frame_size, 16, 1024),
-            ("controlled_vehicles", controlled_vehicles, 1, 16),
-        ):
-            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-                raise ValueError(f"{name}: expected an int in [{lo}, {hi}], got {value!r}")
-        if observation not in OBSERVATIONS:
-            raise ValueError(f"observation: expected one of {OBSERVATIONS}, got {observation!r}")
-        duration_s = spec.duration_s if duration_s is None else float(duration_s)
-        if not duration_s > 0:
-            raise ValueError(f"duration_s: expected > 0 seconds, got {duration_s}")
+        rates = resolve_rates(rates, control_hz=control_hz, frame_hz=frame_hz)
+        check_simulation_hz(rates, simulation_hz)
+        duration_s = _check_arguments(
+            spec, frame_size, controlled_vehicles, observation, duration_s
+        )
         import highway_env  # noqa: F401  (registers the envs)
 
         env_cls = _env_class(spec)
@@ -187,10 +190,11 @@ class CollideEnv(gym.Wrapper, RecordConstructorArgs):
         self.scenario_config = scenario_config_name(scenario, variant)
         self.spec_info = spec
         self.frame_size = frame_size
-        self.control_hz = float(control_hz)
+        self.rates = rates
+        self.control_hz = rates.control_hz
         self.simulation_hz = float(simulation_hz)
-        self.frame_hz = float(frame_hz)
-        self.frame_stride = int(round(self.control_hz / self.frame_hz))
+        self.frame_hz = rates.frame_hz
+        self.frame_stride = rates.frame_stride
         self.duration_s = duration_s
         self.terminate_on_collision = bool(terminate_on_collision)
         self.n_pedestrians = int(config.pop("pedestrians", 0))
@@ -198,29 +202,8 @@ class CollideEnv(gym.Wrapper, RecordConstructorArgs):
         self.ego_on_ramp = bool(config.pop("ego_on_ramp", False))
         if spec.spawn_per_s and "spawn_probability" in config:
             config["spawn_probability"] = min(1.0, config["spawn_probability"] / self.control_hz)
-        action = {
-            "type": "ContinuousAction",
-            "acceleration_range": [-5.0, 5.0],
-            "steering_range": [-math.pi / 4, math.pi / 4],
-        }
-        obs_cfg = {"type": "Kinematics"}
-        if controlled_vehicles > 1:
-            action = {"type": "MultiAgentAction", "action_config": action}
-            obs_cfg = {"type": "MultiAgentObservation", "observation_config": obs_cfg}
         config.update(
-            {
-                "action": action,
-                "observation": obs_cfg,
-                "simulation_frequency": int(simulation_hz),
-                "policy_frequency": int(control_hz),
-                "controlled_vehicles": controlled_vehicles,
-                "screen_width": frame_size,
-                "screen_height": frame_size,
-                "scaling": frame_size / spec.view_m,
-                "centering_position": [0.5, 0.5],
-                "offscreen_rendering": True,
-                "duration": duration_s,
-            }
+            _control_config(spec, rates, simulation_hz, controlled_vehicles, frame_size, duration_s)
         )
         inner = env_cls(config=config, render_mode="rgb_array")
         super().__init__(inner)
@@ -248,7 +231,7 @@ class CollideEnv(gym.Wrapper, RecordConstructorArgs):
         self.infraction_log = []
         self._setup_scene()
         if self._observation == "none":
-            u.observation_type = _NullObservation(u)
+            u.observation_type = NullObservation(u)
         self.observation_space = self._space()
         obs = self._observe(obs)
         info = self._augment_info(info, [])
@@ -524,50 +507,71 @@ class CollideEnv(gym.Wrapper, RecordConstructorArgs):
         return base
 
 
-class _NullObservation:
-    """Skips highway-env's per-step observation (pandas-based Kinematics costs ~1/3 of a tick)."""
+class NullObservation:
+    """A highway-env observation type that observes nothing: a constant ``(1,)`` float32 array.
+
+    Skips highway-env's per-step observation (pandas-based Kinematics costs ~1/3 of a tick); set
+    it as ``env.unwrapped.observation_type`` when only frames or privileged state are needed.
+    """
 
     def __init__(self, env) -> None:
         self.env = env
 
     def space(self):
+        """The ``(1,)`` Box the constant observation lives in."""
         return gym.spaces.Box(0.0, 1.0, (1,), dtype=np.float32)
 
     def observe(self):
+        """The constant observation."""
         return np.zeros(1, np.float32)
 
 
-def _env_class(spec):
-    import importlib
+def _check_arguments(spec, frame_size, controlled_vehicles, observation, duration_s) -> float:
+    """Validate `CollideEnv`'s own arguments; return the episode length (default: the spec's)."""
+    for name, value, lo, hi in (
+        ("frame_size", frame_size, 16, 1024),
+        ("controlled_vehicles", controlled_vehicles, 1, 16),
+    ):
+        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+            raise ValueError(f"{name}: expected an int in [{lo}, {hi}], got {value!r}")
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation: expected one of {OBSERVATIONS}, got {observation!r}")
+    duration_s = spec.duration_s if duration_s is None else float(duration_s)
+    if not duration_s > 0:
+        raise ValueError(f"duration_s: expected > 0 seconds, got {duration_s}")
+    return duration_s
 
+
+def _control_config(spec, rates, simulation_hz, controlled_vehicles, frame_size, duration_s):
+    """highway-env config keys for our control, clocks, camera and episode length."""
+    action = {
+        "type": "ContinuousAction",
+        "acceleration_range": [-5.0, 5.0],
+        "steering_range": [-math.pi / 4, math.pi / 4],
+    }
+    obs_cfg = {"type": "Kinematics"}
+    if controlled_vehicles > 1:
+        action = {"type": "MultiAgentAction", "action_config": action}
+        obs_cfg = {"type": "MultiAgentObservation", "observation_config": obs_cfg}
+    return {
+        "action": action,
+        "observation": obs_cfg,
+        "simulation_frequency": int(simulation_hz),
+        "policy_frequency": int(rates.control_hz),
+        "controlled_vehicles": controlled_vehicles,
+        "screen_width": frame_size,
+        "screen_height": frame_size,
+        "scaling": frame_size / spec.view_m,
+        "centering_position": [0.5, 0.5],
+        "offscreen_rendering": True,
+        "duration": duration_s,
+    }
+
+
+def _env_class(spec):
     path = spec.env_class or gym.spec(spec.env_id).entry_point
     module, _, name = path.partition(":")
     return getattr(importlib.import_module(module), name)
-
-
-def _check_rates(control_hz, simulation_hz, frame_hz) -> None:
-    for name, value in (
-        ("control_hz", control_hz),
-        ("simulation_hz", simulation_hz),
-        ("frame_hz", frame_hz),
-    ):
-        if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value <= 200:
-            raise ValueError(f"{name}: expected a number in (0, 200] Hz, got {value!r}")
-    if float(control_hz) != int(control_hz) or float(simulation_hz) != int(simulation_hz):
-        raise ValueError(
-            f"control_hz and simulation_hz: expected whole numbers, got {control_hz}, {simulation_hz}"
-        )
-    if int(simulation_hz) % int(control_hz):
-        raise ValueError(
-            f"simulation_hz must be a whole multiple of control_hz (highway-env runs "
-            f"int(sim // control) sub-steps per tick); got {simulation_hz} and {control_hz}"
-        )
-    ratio = control_hz / frame_hz
-    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-        raise ValueError(
-            f"frame_hz must divide control_hz (frames are taken every control_hz / frame_hz "
-            f"ticks); got control_hz={control_hz}, frame_hz={frame_hz}"
-        )
 
 
 def make_env(
@@ -575,12 +579,13 @@ def make_env(
     *,
     seed: int | None = None,
     frame_size: int = 128,
-    control_hz: float = 20,
+    rates: Rates | None = None,
+    control_hz: float | None = None,
     simulation_hz: float = 20,
     controlled_vehicles: int = 1,
     observation: str = "kinematics",
     variant: int = 0,
-    frame_hz: float = 4,
+    frame_hz: float | None = None,
     duration_s: float | None = None,
     terminate_on_collision: bool = True,
     **overrides,
@@ -591,13 +596,16 @@ def make_env(
         scenario: a `SCENARIOS` key (highway, highway-blocked, merge, roundabout, intersection).
         seed: used by the first `reset()` that passes no seed.
         frame_size: side of `render_frame` images in pixels.
-        control_hz: control ticks per second (policy frequency); 20 as TF++ / the RiskToken.
-        simulation_hz: physics sub-steps per second; a whole multiple of ``control_hz``.
+        rates: the control and frame clocks (default `DEFAULT_RATES`: 20 Hz control as TF++ /
+            the RiskToken, 4 Hz frames); or give them as ``control_hz`` / ``frame_hz``.
+        control_hz: control ticks per second (policy frequency), instead of ``rates``.
+        simulation_hz: physics sub-steps per second (highway-env's physics clock, not a `Rates`
+            field); a whole multiple of the control rate.
         controlled_vehicles: > 1 gives highway-env's multi-agent mode (actions are tuples).
         observation: ``"kinematics"`` (highway-env's), ``"rgb"`` ((S, S, 3) uint8 frames) or
             ``"none"`` (a constant (1,) array: the fastest, for data collection).
         variant: scenario variant (density, lanes, pedestrians); see `ScenarioSpec.variants`.
-        frame_hz: dataset frame rate; ``info["frame"]`` counts frames at this rate.
+        frame_hz: dataset frame rate, instead of ``rates``; ``info["frame"]`` counts frames at it.
         duration_s: episode time limit (default: the scenario's).
         terminate_on_collision: end the episode when a controlled vehicle crashes. Collection sets
             it False to keep recording the seconds after a collision.
@@ -611,6 +619,7 @@ def make_env(
         variant=variant,
         seed=seed,
         frame_size=frame_size,
+        rates=rates,
         control_hz=control_hz,
         simulation_hz=simulation_hz,
         frame_hz=frame_hz,

@@ -11,11 +11,14 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
+from vlaad_plugin._checks import check_number
+from vlaad_plugin.strict import StrictConfig, check_bool
+
 __all__ = ["ScenarioSpec", "SCENARIOS", "get_scenario", "scenario_config_name"]
 
 
 @dataclass(frozen=True)
-class ScenarioSpec:
+class ScenarioSpec(StrictConfig):
     """One scenario type.
 
     Attributes:
@@ -54,11 +57,10 @@ class ScenarioSpec:
     def __post_init__(self) -> None:
         if not self.variants:
             raise ValueError(f"scenario {self.name!r}: expected at least one variant, got none")
-        if not (self.view_m > 0 and self.duration_s > 0):
-            raise ValueError(
-                f"scenario {self.name!r}: expected view_m > 0 and duration_s > 0, "
-                f"got {self.view_m} and {self.duration_s}"
-            )
+        # Types kept (int stays int): duration_s reaches highway-env's config and the clip logs.
+        check_number(self, "view_m", minimum=0.0, inclusive=False)
+        check_number(self, "duration_s", minimum=0.0, inclusive=False)
+        check_bool(self, "spawn_per_s")
         object.__setattr__(self, "base_config", MappingProxyType(dict(self.base_config)))
         object.__setattr__(
             self, "variants", tuple(MappingProxyType(dict(v)) for v in self.variants)

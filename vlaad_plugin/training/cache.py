@@ -26,8 +26,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save
+from tqdm.auto import tqdm
 
 from vlaad_plugin._io import atomic_write_bytes
+from vlaad_plugin.data import load_clip, read_manifest
+from vlaad_plugin.windows import causal_window, snippet_starts
 
 __all__ = [
     "CachedEmbeddings",
@@ -44,8 +49,6 @@ CACHE_FORMAT = "vlaad-embedding-cache-v1"
 
 
 def _atomic_save(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
-    from safetensors.torch import save
-
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(
         path, save({k: v.contiguous() for k, v in tensors.items()}, metadata=metadata)
@@ -54,8 +57,6 @@ def _atomic_save(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[st
 
 def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]] | None:
     """Tensors + metadata of a cache file, or None when it is unreadable (then recomputed)."""
-    from safetensors import SafetensorError, safe_open
-
     try:
         with safe_open(str(path), framework="pt") as fh:
             meta = dict(fh.metadata() or {})
@@ -85,8 +86,6 @@ class LoadedManifest:
 
 def load_manifest(path: str | os.PathLike, *, skip_bad: bool = False) -> LoadedManifest:
     """Read a manifest with `vlaad_plugin.data.read_manifest` and note each clip's line number."""
-    from vlaad_plugin.data import read_manifest
-
     path = Path(path)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -119,8 +118,6 @@ def pad_to_window(frames: np.ndarray, num_frames: int) -> np.ndarray:
     """Left-pad a clip shorter than one window with its first frame (RiskToken's warm-up rule)."""
     if len(frames) >= num_frames:
         return frames
-    from vlaad_plugin.windows import causal_window
-
     return causal_window(frames, num_frames)
 
 
@@ -232,8 +229,6 @@ def embedding_cache(
         progress: show a tqdm bar while embedding.
         frame_loader: ``(record, root) -> (L, H, W, 3) uint8``; default `vlaad_plugin.data.load_clip`.
     """
-    from vlaad_plugin.windows import snippet_starts
-
     k = scorer.config.num_frames
     stride = int(stride or scorer.config.snippet_stride)
     key_parts = {
@@ -246,112 +241,33 @@ def embedding_cache(
     }
     key = hashlib.sha256(json.dumps(key_parts, sort_keys=True).encode()).hexdigest()
     path = Path(cache_dir) / f"embeds-{key[:24]}.safetensors"
-    if path.is_file():
-        loaded = _read(path)
-        if loaded is not None:
-            tensors, meta = loaded
-            if meta.get("key") == key:
-                return CachedEmbeddings(
-                    clip_ids=json.loads(meta["clip_ids"]),
-                    clip_embeds=tensors["clip_embeds"],
-                    snippet_embeds=tensors["snippet_embeds"],
-                    snippet_offsets=tensors["snippet_offsets"],
-                    num_frames=json.loads(meta["num_frames"]),
-                    skipped=json.loads(meta["skipped"]),
-                    hit=True,
-                    path=path,
-                )
-
-    if frame_loader is None:
-        from vlaad_plugin.data import load_clip as frame_loader
-
-    clip_ids: list[str] = []
-    lengths: list[int] = []
-    skipped: dict[str, str] = {}
-    clip_embeds: list[torch.Tensor] = []
-    snippet_chunks: list[torch.Tensor] = []
-    offsets = [0]
-    pending: list[np.ndarray] = []  # windows waiting for a batched forward
-    outputs: list[torch.Tensor] = []
-    calls = 0
-
-    def flush() -> None:
-        nonlocal calls
-        if pending:
-            batch = np.stack(pending)  # (b, K, H, W, 3)
-            outputs.append(scorer.embed_clips(batch).detach().float().cpu())  # (b, P)
-            calls += len(pending)
-            pending.clear()
-
-    plan: list[tuple[int, int]] = []  # per clip: (n windows, n snippets)
+    hit = _cache_hit(path, key)
+    if hit is not None:
+        return hit
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=len(manifest.records), desc="embedding clips", unit="clip", leave=False)
     was_training = scorer.training
     scorer.eval()
     try:
         with torch.inference_mode():
-            for rec in manifest.records:
-                try:
-                    frames = frame_loader(rec, manifest.root)
-                except (ValueError, OSError) as err:
-                    msg = _bad_clip_message(manifest, rec, err)
-                    if not skip_bad:
-                        raise ValueError(
-                            msg + " (pass --skip-bad to skip unreadable clips)"
-                        ) from None
-                    skipped[rec.clip_id] = str(err)
-                    if bar is not None:
-                        bar.update(1)
-                    continue
-                frames = pad_to_window(frames, k)
-                windows = [frames[clip_window_indices(len(frames), k)]]
-                starts = snippet_starts(len(frames), k, stride)
-                windows.extend(frames[s : s + k] for s in starts)
-                clip_ids.append(rec.clip_id)
-                lengths.append(int(len(frames)))
-                plan.append((len(windows), len(starts)))
-                for w in windows:
-                    pending.append(w)
-                    if len(pending) >= batch_size:
-                        flush()
-                if bar is not None:
-                    bar.update(1)
-            flush()
+            run = _embed_manifest(scorer, manifest, stride, skip_bad, batch_size,
+                                  frame_loader or load_clip, bar)  # fmt: skip
     finally:
         scorer.train(was_training)
         if bar is not None:
             bar.close()
-    if not clip_ids:
-        raise ValueError(f"{manifest.path}: no readable clips ({len(skipped)} skipped)")
-    flat = torch.cat(outputs)  # (total windows, P)
-    pos = 0
-    for n_win, n_snip in plan:
-        clip_embeds.append(flat[pos])
-        snippet_chunks.append(flat[pos + 1 : pos + n_win])
-        offsets.append(offsets[-1] + n_snip)
-        pos += n_win
-    result = CachedEmbeddings(
-        clip_ids=clip_ids,
-        clip_embeds=torch.stack(clip_embeds),
-        snippet_embeds=torch.cat(snippet_chunks),
-        snippet_offsets=torch.tensor(offsets, dtype=torch.int64),
-        num_frames=lengths,
-        skipped=skipped,
-        hit=False,
-        path=path,
-        backbone_calls=calls,
-    )
+    if not run.clip_ids:
+        raise ValueError(f"{manifest.path}: no readable clips ({len(run.skipped)} skipped)")
+    result = run.assemble(path)
     meta = {
         "format": CACHE_FORMAT,
         "key": key,
         "key_parts": json.dumps(key_parts, sort_keys=True),
         "manifest_path": str(manifest.path),
-        "clip_ids": json.dumps(clip_ids),
-        "num_frames": json.dumps(lengths),
-        "skipped": json.dumps(skipped),
+        "clip_ids": json.dumps(run.clip_ids),
+        "num_frames": json.dumps(run.lengths),
+        "skipped": json.dumps(run.skipped),
     }
     _atomic_save(
         {
@@ -363,6 +279,101 @@ def embedding_cache(
         meta,
     )
     return result
+
+
+def _cache_hit(path: Path, key: str) -> CachedEmbeddings | None:
+    """The cache file at ``path`` if it exists, is readable and was written under ``key``."""
+    loaded = _read(path) if path.is_file() else None
+    if loaded is None:
+        return None
+    tensors, meta = loaded
+    if meta.get("key") != key:
+        return None
+    return CachedEmbeddings(
+        clip_ids=json.loads(meta["clip_ids"]),
+        clip_embeds=tensors["clip_embeds"],
+        snippet_embeds=tensors["snippet_embeds"],
+        snippet_offsets=tensors["snippet_offsets"],
+        num_frames=json.loads(meta["num_frames"]),
+        skipped=json.loads(meta["skipped"]),
+        hit=True,
+        path=path,
+    )
+
+
+@dataclass
+class _EmbeddingRun:
+    """What one pass of the backbone over a manifest produced, before assembly."""
+
+    clip_ids: list[str] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    skipped: dict[str, str] = field(default_factory=dict)
+    plan: list[tuple[int, int]] = field(default_factory=list)  # per clip: (windows, snippets)
+    outputs: list[torch.Tensor] = field(default_factory=list)  # (b, P) per backbone forward
+    calls: int = 0
+
+    def assemble(self, path: Path) -> CachedEmbeddings:
+        """Split the forwards' rows back into per-clip window and snippet embeddings."""
+        flat = torch.cat(self.outputs)  # (total windows, P)
+        clip_embeds, snippet_chunks, offsets = [], [], [0]
+        pos = 0
+        for n_win, n_snip in self.plan:
+            clip_embeds.append(flat[pos])
+            snippet_chunks.append(flat[pos + 1 : pos + n_win])
+            offsets.append(offsets[-1] + n_snip)
+            pos += n_win
+        return CachedEmbeddings(
+            clip_ids=self.clip_ids,
+            clip_embeds=torch.stack(clip_embeds),
+            snippet_embeds=torch.cat(snippet_chunks),
+            snippet_offsets=torch.tensor(offsets, dtype=torch.int64),
+            num_frames=self.lengths,
+            skipped=self.skipped,
+            hit=False,
+            path=path,
+            backbone_calls=self.calls,
+        )
+
+
+def _embed_manifest(scorer, manifest, stride, skip_bad, batch_size, frame_loader, bar):
+    """Per clip in manifest order: its clip window then its snippets, in batched forwards."""
+    k = scorer.config.num_frames
+    run = _EmbeddingRun()
+    pending: list[np.ndarray] = []  # windows waiting for a batched forward
+
+    def flush() -> None:
+        if pending:
+            batch = np.stack(pending)  # (b, K, H, W, 3)
+            run.outputs.append(scorer.embed_clips(batch).detach().float().cpu())  # (b, P)
+            run.calls += len(pending)
+            pending.clear()
+
+    for rec in manifest.records:
+        try:
+            frames = frame_loader(rec, manifest.root)
+        except (ValueError, OSError) as err:
+            msg = _bad_clip_message(manifest, rec, err)
+            if not skip_bad:
+                raise ValueError(msg + " (pass --skip-bad to skip unreadable clips)") from None
+            run.skipped[rec.clip_id] = str(err)
+            if bar is not None:
+                bar.update(1)
+            continue
+        frames = pad_to_window(frames, k)
+        windows = [frames[clip_window_indices(len(frames), k)]]
+        starts = snippet_starts(len(frames), k, stride)
+        windows.extend(frames[s : s + k] for s in starts)
+        run.clip_ids.append(rec.clip_id)
+        run.lengths.append(int(len(frames)))
+        run.plan.append((len(windows), len(starts)))
+        for w in windows:
+            pending.append(w)
+            if len(pending) >= batch_size:
+                flush()
+        if bar is not None:
+            bar.update(1)
+    flush()
+    return run
 
 
 def caption_cache(

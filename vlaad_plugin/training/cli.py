@@ -13,6 +13,8 @@ import json
 import sys
 from pathlib import Path
 
+from vlaad_plugin.config import ScorerConfig
+
 __all__ = ["add_train_arguments", "run_train", "add_evaluate_arguments", "run_evaluate"]
 
 
@@ -84,7 +86,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _setup_threads(n: int | None) -> None:
     if n is not None:
-        import torch
+        import torch  # import-time cost (~1 s): `vlaad train --help` stays instant
 
         torch.set_num_threads(max(1, n))
 
@@ -96,8 +98,8 @@ def _print_summary(run_dir: Path) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from vlaad_plugin.config import ScorerConfig
-    from vlaad_plugin.training.trainer import BackboneTrainConfig, TrainConfig, train_scorer
+    # Import-time cost (torch + transformers, ~2 s): loaded when training runs, not for --help.
+    from vlaad_plugin.training import BackboneTrainConfig, TrainConfig, train_scorer
 
     _setup_threads(args.threads)
     try:
@@ -148,7 +150,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    from vlaad_plugin.training.trainer import evaluate_run
+    from vlaad_plugin.training import evaluate_run  # import-time cost, as in run_train
 
     _setup_threads(args.threads)
     try:

@@ -11,13 +11,15 @@ from typing import Any
 import numpy as np
 
 from vlaad_plugin._io import atomic_write
+from vlaad_plugin.rates import DEFAULT_RATES
 from vlaad_plugin.training import metrics as M
+from vlaad_plugin.training.heads import ROW_NAMES
 
 __all__ = ["plot_risk_traces", "plot_roc", "write_all"]
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # optional extra (plots), imported when a plot is drawn
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
@@ -101,9 +103,7 @@ def write_all(
     n_collision: int = 2,
     n_normal: int = 3,
 ) -> list[Path]:
-    """The run's plots from `trainer._evaluate_heads` output (first seed of each variant)."""
-    from vlaad_plugin.training.trainer import ROW_NAMES
-
+    """The run's plots from `outputs.evaluate_heads` output (first seed of each variant)."""
     out_dir = Path(out_dir)
     written: list[Path] = []
     y = data.labels[idx].numpy().astype(int)
@@ -127,7 +127,7 @@ def write_all(
             plot_risk_traces(
                 out_dir / f"risk_{kind}_{rec.clip_id}.png",
                 traces,
-                rec.fps or 4.0,
+                rec.fps or DEFAULT_RATES.frame_hz,
                 window,
                 stride,
                 thresholds,

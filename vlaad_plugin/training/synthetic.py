@@ -14,6 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from vlaad_plugin.data import ClipRecord, ManifestWriter, write_frames
+from vlaad_plugin.rates import DEFAULT_RATES
+
 __all__ = ["synthetic_frames", "write_synthetic_manifest"]
 
 
@@ -60,8 +63,6 @@ def write_synthetic_manifest(
     suffix: str = ".avi",
 ) -> Path:
     """Write clips (OpenCV, lossless AVI by default) and ``root/manifest.jsonl``; return its path."""
-    from vlaad_plugin.data import ClipRecord, ManifestWriter, write_frames
-
     root = Path(root)
     rng = np.random.default_rng(seed)
     kinds = [True] * n_collision + [False] * n_normal
@@ -76,7 +77,7 @@ def write_synthetic_manifest(
             frames, cf = synthetic_frames(collision, rng, length, size)
             cid = f"{'col' if collision else 'nor'}{k:04d}"
             rel = f"clips/{cid}{suffix}"
-            write_frames(frames, root / rel, fps=4.0, fsync=False)
+            write_frames(frames, root / rel, fps=DEFAULT_RATES.frame_hz, fsync=False)
             caption = (
                 "a red car closes in and collides with the ego vehicle"
                 if collision
@@ -91,7 +92,7 @@ def write_synthetic_manifest(
                     split=splits[k % len(splits)],
                     collision_frame=cf,
                     num_frames=length,
-                    fps=4.0,
+                    fps=DEFAULT_RATES.frame_hz,
                     source="synthetic",
                     seed=seed,
                 )

@@ -1,4 +1,4 @@
-"""`closedloop.lerobot_policy`: the data the ACT rows learn from is what they see in closed loop."""
+"""The LeRobot recipe: the data the ACT rows learn from is what they see in closed loop."""
 
 from __future__ import annotations
 
@@ -9,7 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vlaad_plugin.closedloop import lerobot_policy as lp
+from vlaad_plugin.rates import DEFAULT_RATES
+from vlaad_plugin.recipes.lerobot import agent as la
+from vlaad_plugin.recipes.lerobot import stages as ls
+
+STRIDE = DEFAULT_RATES.frame_stride
 
 
 @settings(max_examples=40, deadline=None)
@@ -20,7 +24,7 @@ from vlaad_plugin.closedloop import lerobot_policy as lp
 )
 def test_policy_image_is_the_block_mean(side, max_side, seed):
     frame = np.random.default_rng(seed).integers(0, 256, (side, side, 3), dtype=np.uint8)
-    out = lp.policy_image(frame, max_side)
+    out = la.policy_image(frame, max_side)
     k = max(1, math.ceil(side / max_side))
     s = side // k
     assert out.shape == (s, s, 3) and out.dtype == np.uint8 and s <= max(max_side, 1)
@@ -33,9 +37,9 @@ def test_policy_image_is_the_block_mean(side, max_side, seed):
 
 def test_policy_image_rejects_bad_frames():
     with pytest.raises(ValueError, match="uint8"):
-        lp.policy_image(np.zeros((64, 64, 3), np.float32))
+        la.policy_image(np.zeros((64, 64, 3), np.float32))
     with pytest.raises(ValueError, match="uint8"):
-        lp.policy_image(np.zeros((64, 64), np.uint8))
+        la.policy_image(np.zeros((64, 64), np.uint8))
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +47,7 @@ def tiny_token_factory():
     from vlaad_plugin import RiskToken, ScorerConfig, VLAADScorer
 
     scorer = VLAADScorer(ScorerConfig.tiny(), seed=0)
-    return lambda: RiskToken(scorer, frame_stride=lp.FRAME_STRIDE)
+    return lambda: RiskToken(scorer, frame_stride=STRIDE)
 
 
 @settings(max_examples=12, deadline=None)
@@ -53,8 +57,8 @@ def test_dataset_risk_equals_the_closed_loop_token(tiny_token_factory, ticks, se
     equals, at every tick, the risk of a token stepped with every 20 Hz frame as `_ACTAgent`
     does in closed loop."""
     frames = np.random.default_rng(seed).integers(0, 256, (ticks, 32, 32, 3), dtype=np.uint8)
-    episode = {"frames": frames[:: lp.FRAME_STRIDE], "action": np.zeros((ticks, 2), np.float32)}
-    stored = lp.risk_for_episode(tiny_token_factory(), episode)
+    episode = {"frames": frames[::STRIDE], "action": np.zeros((ticks, 2), np.float32)}
+    stored = ls.risk_for_episode(tiny_token_factory(), episode)
     live = tiny_token_factory()
     live.reset()
     closed_loop = np.array([float(live.step(f)) for f in frames], np.float32)
@@ -66,7 +70,7 @@ def test_risk_for_episode_needs_the_rollout_stride(tiny_token_factory):
 
     token = RiskToken(VLAADScorer(ScorerConfig.tiny(), seed=0), frame_stride=1)
     with pytest.raises(ValueError, match="frame_stride 5"):
-        lp.risk_for_episode(token, {"frames": np.zeros((1, 32, 32, 3), np.uint8), "action": [0]})
+        ls.risk_for_episode(token, {"frames": np.zeros((1, 32, 32, 3), np.uint8), "action": [0]})
 
 
 def test_expert_episode_matches_the_agents_observation():
@@ -78,14 +82,14 @@ def test_expert_episode_matches_the_agents_observation():
     from vlaad_plugin.policies.expert import PrivilegedExpert
     from vlaad_plugin.sim.env import make_env, render_frame
 
-    task = lp.ACTEpisodeTask("highway/v0", seed=123, seconds=0.8, frame_size=64)
-    episode = lp.collect_episode(task)
+    task = ls.ACTEpisodeTask("highway/v0", seed=123, seconds=0.8, frame_size=64)
+    episode = ls.collect_episode(task)
     ticks = len(episode["action"])
     assert ticks == 16 and episode["image"].shape == (16, 64, 64, 3)
-    assert episode["state"].shape == (16, len(lp.STATE_NAMES)) and episode["frames"].shape[0] == 4
+    assert episode["state"].shape == (16, len(la.STATE_NAMES)) and episode["frames"].shape[0] == 4
     assert int(episode["policy_ticks"]) == 0 and np.all(np.abs(episode["action"]) <= 1)
 
-    agent = lp._ACTAgent(ACTPolicy(lp.act_config(64, tiny=True)), None, None)
+    agent = la.ACTAgent(ACTPolicy(la.act_config(64, tiny=True)), None, None)
     env = make_env(
         "highway", variant=0, frame_size=64, control_hz=20, simulation_hz=20, observation="none"
     )
@@ -98,8 +102,8 @@ def test_expert_episode_matches_the_agents_observation():
             want = torch.from_numpy(episode["image"][t]).permute(2, 0, 1).float() / 255.0
             torch.testing.assert_close(obs["observation.image"], want, rtol=0, atol=0)
             np.testing.assert_array_equal(obs["observation.state"].numpy(), episode["state"][t])
-            if t % lp.FRAME_STRIDE == 0:
-                np.testing.assert_array_equal(frame, episode["frames"][t // lp.FRAME_STRIDE])
+            if t % STRIDE == 0:
+                np.testing.assert_array_equal(frame, episode["frames"][t // STRIDE])
             env.step(expert.act(env))
     finally:
         env.close()
@@ -107,9 +111,9 @@ def test_expert_episode_matches_the_agents_observation():
 
 def test_episode_task_validation():
     with pytest.raises(ValueError, match="policy_dir"):
-        lp.ACTEpisodeTask("highway/v0", 0, 1.0, 64, beta=0.5)
+        ls.ACTEpisodeTask("highway/v0", 0, 1.0, 64, beta=0.5)
     with pytest.raises(ValueError, match="beta"):
-        lp.ACTEpisodeTask("highway/v0", 0, 1.0, 64, beta=1.5)
+        ls.ACTEpisodeTask("highway/v0", 0, 1.0, 64, beta=1.5)
 
 
 def test_agent_rejects_temporal_ensembling():
@@ -118,7 +122,7 @@ def test_agent_rejects_temporal_ensembling():
     from lerobot.policies.act.modeling_act import ACTPolicy
 
     cfg = dataclasses.replace(
-        lp.act_config(32, tiny=True), temporal_ensemble_coeff=0.01, n_action_steps=1
+        la.act_config(32, tiny=True), temporal_ensemble_coeff=0.01, n_action_steps=1
     )
     with pytest.raises(ValueError, match="temporal ensembling"):
-        lp._ACTAgent(ACTPolicy(cfg), None, None)
+        la.ACTAgent(ACTPolicy(cfg), None, None)

@@ -1,27 +1,21 @@
-"""Run collection / evaluation shards on Ray, behind the `concurrent.futures.Executor` interface.
+"""Executors: where independent shards run (in-process, a local process pool, or Ray tasks).
 
-```python
-from vlaad_plugin.distributed import RayExecutor
-from vlaad_plugin.collect import PRESETS, collect
-from vlaad_plugin.closedloop.rollout import evaluate
-with RayExecutor(address="auto", max_retries=3) as ex:           # address=None: a local Ray
-    collect(PRESETS["quick"], "runs/quick", executor=ex)          # executor(fn, items), in order
-    rows = evaluate(agents, routes, seeds, executor=ex)
-    futures = [ex.submit(fn, shard) for shard in shards]         # or as a concurrent.futures pool
-```
+Every executor is a callable ``executor(fn, items)`` returning an iterator of ``fn(item)``
+results **in the order of items**, so the caller writes its manifest / records exactly as a single
+process would. Collection (`vlaad_plugin.collect`) and closed-loop evaluation
+(`vlaad_plugin.closedloop`) both take one::
 
-One Ray task per shard ((scenario, seed) for collection, (route, seed) for evaluation). A worker
-writes its shard's frames with the atomic frame writer and *returns* its records; the driver
-appends them through `ManifestWriter` (one whole fsynced line each) once the shard is complete. So
-a worker lost mid-shard (killed, OOM, node gone) loses only that unfinished shard: Ray re-runs it
-(``max_retries``; frames are rewritten under the same names, atomically) and no partial shard ever
-reaches the manifest. Results reach the driver in shard order whatever the completion order
-(``executor(fn, items)`` yields in item order; `run_shards` defaults to ``order="shard"``), so
-any executor and any number of workers give a byte-identical manifest for the same shards and
-seeds (checked in ``tests/test_distributed.py`` with a worker SIGKILLed mid-shard).
+    collect(PRESETS["quick"], "runs/quick", executor=LocalExecutor(4))
+    with RayExecutor(address="auto", max_retries=3) as ex:        # address=None: a local Ray
+        collect(PRESETS["quick"], "runs/quick", executor=ex)
+        rows = evaluate(agents, routes, seeds, executor=ex)
+        futures = [ex.submit(fn, shard) for shard in shards]      # or as a concurrent.futures pool
 
-Task functions and their arguments travel through Ray's in-memory serialisation (cloudpickle) —
-the transport between our own processes, never a file loaded from disk.
+`RayExecutor` runs one Ray task per shard; a worker lost mid-shard loses only that unfinished shard
+and Ray re-runs it (``max_retries``). Ray is an optional extra (``pip install 'vlaad-plugin[ray]'``)
+imported lazily when a `RayExecutor` is built. Task functions and their arguments travel through
+Ray's in-memory serialisation (cloudpickle): the transport between our own processes, never a file
+loaded from disk.
 """
 
 from __future__ import annotations
@@ -30,22 +24,74 @@ import argparse
 import concurrent.futures as cf
 import functools
 import math
+import multiprocessing as mp
+import os
+import sys
 import threading
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
-from pathlib import Path
+from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
 __all__ = [
     "EXECUTOR_KINDS",
+    "Executor",
+    "LocalExecutor",
     "RayExecutor",
+    "SerialExecutor",
     "add_executor_arguments",
     "executor_from_args",
-    "run_shards",
 ]
 
 EXECUTOR_KINDS = ("process", "ray")
-_ORDERS = ("shard", "completion")
+
+Executor = Callable[[Callable, Iterable], Iterator]
+"""``executor(fn, items)`` -> iterator of ``fn(item)`` results **in the order of items**."""
+
+
+class SerialExecutor:
+    """Runs items one after another in this process."""
+
+    def __call__(self, fn, items):
+        for item in items:
+            yield fn(item)
+
+
+class LocalExecutor:
+    """A local process pool (forked workers on Linux, spawned elsewhere; ordered results).
+
+    Args:
+        workers: number of worker processes (1 runs in-process).
+    """
+
+    def __init__(self, workers: int = 1) -> None:
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
+        self.workers = workers
+
+    def __call__(self, fn, items):
+        items = list(items)
+        if self.workers == 1 or len(items) <= 1:
+            yield from SerialExecutor()(fn, items)
+            return
+        # fork on Linux: workers start in milliseconds instead of re-importing the stack for
+        # seconds; the parent never initialises pygame's display (only workers render).
+        method = "fork" if sys.platform.startswith("linux") else "spawn"
+        ctx = mp.get_context(method)
+        with ctx.Pool(self.workers, initializer=_worker_init) as pool:
+            yield from pool.imap(fn, items, chunksize=1)
+
+
+def _worker_init() -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+    if sys.platform.startswith("linux"):  # die with the parent (kill -9 of `vlaad collect`)
+        try:
+            import ctypes
+            import signal
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
 
 
 def _import_ray():
@@ -166,8 +212,7 @@ class RayExecutor(cf.Executor):
     def __call__(self, fn: Callable, items: Iterable[Any]):
         """``executor(fn, items)``: an iterator of ``fn(item)`` results in the order of ``items``.
 
-        The calling convention of `vlaad_plugin.collect.runner` and
-        `vlaad_plugin.closedloop.rollout` executors: all items are scheduled at once (at most
+        The `Executor` calling convention (collection and closed-loop evaluation): all items are scheduled at once (at most
         ``max_workers`` in flight) and results are yielded in order, so the caller writes its
         manifest / records exactly as a single process would.
         """
@@ -279,141 +324,3 @@ def executor_from_args(
     if kind == "process" and address is None:
         return None
     return RayExecutor(address, max_workers=workers, max_retries=getattr(args, "max_retries", 3))
-
-
-def run_shards(
-    fn: Callable[[Any], Any],
-    shards: Sequence[Any] | Iterable[Any],
-    *,
-    executor: cf.Executor | None = None,
-    manifest: str | Path | None = None,
-    resume: bool = True,
-    order: str = "shard",
-    skip: Callable[[Any], bool] | None = None,
-    progress: bool = True,
-    desc: str = "shards",
-) -> list[Any]:
-    """Run ``fn(shard)`` for every shard, one task each, and write records as shards complete.
-
-    Args:
-        fn: a picklable callable (module-level function or `functools.partial` of one), e.g.
-            ``partial(collect_shard, config, out_dir=out)``; it returns the shard's records
-            (a list of `ClipRecord`) when ``manifest`` is given, anything otherwise.
-        shards: the shards, e.g. ``[("highway", 0), ("merge", 0), ...]``.
-        executor: where to run (None: in this process, one shard after another).
-        manifest: append each completed shard's records through `ManifestWriter` here; ids already
-            present (``resume``) are not appended again, so a re-run fills in only what is missing.
-        resume: continue an existing manifest (else an existing non-empty one is an error).
-        order: ``"shard"`` writes shards in the given order (a completed shard waits for the ones
-            before it), so the manifest is identical whatever the executor; ``"completion"``
-            writes each shard as soon as it ends.
-        skip: ``skip(shard) -> True`` leaves a shard out (e.g. already complete on disk).
-        progress: a tqdm bar over shards, with the records written so far.
-        desc: the bar's label.
-
-    Returns:
-        ``fn``'s result per shard, in shard order (None for skipped shards).
-
-    Raises:
-        RuntimeError: some shards failed (after Ray's retries); the others were written, and a
-            re-run with ``resume=True`` redoes only the missing ones. The first failure is chained.
-    """
-    if order not in _ORDERS:
-        raise ValueError(f"order: expected one of {_ORDERS}, got {order!r}")
-    if not callable(fn):
-        raise TypeError(f"fn: expected a callable taking one shard, got {type(fn).__name__}")
-    if executor is not None and not isinstance(executor, cf.Executor):
-        raise TypeError(
-            f"executor: expected a concurrent.futures.Executor (e.g. RayExecutor, "
-            f"ProcessPoolExecutor) or None, got {type(executor).__name__}"
-        )
-    shards = list(shards)
-    writer = None
-    if manifest is not None:
-        from vlaad_plugin.data import ManifestWriter
-
-        writer = ManifestWriter(manifest, resume=resume)
-    results: list[Any] = [None] * len(shards)
-    done: dict[int, Any] = {}
-    failures: list[tuple[int, BaseException]] = []
-    failed: set[int] = set()
-    todo = [i for i, s in enumerate(shards) if skip is None or not skip(s)]
-    skipped = set(range(len(shards))) - set(todo)
-    next_write = 0
-    written = 0
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(todo), desc=desc, unit="shard")
-
-    def write(i: int) -> None:
-        nonlocal written
-        res = done.pop(i)
-        results[i] = res
-        if writer is not None and res is not None:
-            for rec in res:
-                if rec.clip_id not in writer:
-                    writer.append(rec)
-                    written += 1
-
-    def flush() -> None:
-        nonlocal next_write
-        while next_write < len(shards):
-            i = next_write
-            if i in skipped or i in failed:
-                next_write += 1
-            elif i in done:
-                write(i)
-                next_write += 1
-            else:
-                return
-
-    def finished(i: int, res: Any) -> None:
-        done[i] = res
-        if order == "completion":
-            write(i)
-        else:
-            flush()
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(records=written, failed=len(failures))
-
-    try:
-        if executor is None:
-            for i in todo:
-                try:
-                    finished(i, fn(shards[i]))
-                except Exception as exc:
-                    failures.append((i, exc))
-                    failed.add(i)
-                    flush()
-        else:
-            futures = {executor.submit(fn, shards[i]): i for i in todo}
-            for fut in cf.as_completed(futures):
-                i = futures[fut]
-                exc = fut.exception()
-                if exc is not None:
-                    failures.append((i, exc))
-                    failed.add(i)
-                    flush()
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix(records=written, failed=len(failures))
-                    continue
-                finished(i, fut.result())
-        flush()
-    finally:
-        if bar is not None:
-            bar.close()
-        if writer is not None:
-            writer.close()
-    if failures:
-        failures.sort(key=lambda f: f[0])
-        names = ", ".join(repr(shards[i]) for i, _ in failures[:5])
-        more = f" (+{len(failures) - 5} more)" if len(failures) > 5 else ""
-        raise RuntimeError(
-            f"{len(failures)} of {len(todo)} shards failed: {names}{more}; the other shards were "
-            "written — re-run with resume to redo only the missing ones"
-        ) from failures[0][1]
-    return results

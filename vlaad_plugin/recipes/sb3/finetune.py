@@ -20,7 +20,6 @@ the paper's "fine-tuned w/o VLAAD" control.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 import time
@@ -29,6 +28,20 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
+from gymnasium import spaces
+from highway_env.vehicle.behavior import IDMVehicle
+from stable_baselines3.common.logger import HumanOutputFormat, Logger
+from stable_baselines3.common.utils import ConstantSchedule, LinearSchedule, obs_as_tensor
+
+from vlaad_plugin.adapters.sb3 import (
+    RiskObservationWrapper,
+    copy_model,
+    inject_risk,
+    risk_parameters,
+)
+from vlaad_plugin.policies.expert import PrivilegedExpert
+from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
 
 __all__ = [
     "SB3FinetuneConfig",
@@ -45,7 +58,7 @@ MODES = ("bc", "rl")
 
 
 @dataclass(frozen=True)
-class SB3FinetuneConfig:
+class SB3FinetuneConfig(StrictConfig):
     """Fine-tuning hyperparameters (defaults: the paper's 5 epochs at lr 1e-4).
 
     Attributes:
@@ -73,40 +86,19 @@ class SB3FinetuneConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise ValueError(f"mode: expected one of {MODES}, got {self.mode!r}")
-        for name, lo in (
-            ("epochs", 1),
-            ("batch_size", 1),
-            ("bc_states", 1),
-            ("rl_timesteps_per_epoch", 1),
-        ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < lo:
-                raise ValueError(f"{name}: expected an int >= {lo}, got {value!r}")
-        if not (isinstance(self.learning_rate, int | float) and 0 < self.learning_rate <= 1):
+        check_choice(self, "mode", MODES)
+        for name in ("epochs", "batch_size", "bc_states", "rl_timesteps_per_epoch"):
+            check_int(self, name, minimum=1)
+        check_float(self, "learning_rate", minimum=0.0, inclusive=False)
+        if self.learning_rate > 1:
             raise ValueError(
-                f"learning_rate: expected a float in (0, 1], got {self.learning_rate!r}"
+                f"SB3FinetuneConfig.learning_rate: expected a number in (0, 1], got "
+                f"{self.learning_rate!r}"
             )
         for name in ("beta", "exploration_eps"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and 0.0 <= value <= 1.0):
-                raise ValueError(f"{name}: expected a float in [0, 1], got {value!r}")
-        if not (isinstance(self.dqn_margin, int | float) and self.dqn_margin >= 0):
-            raise ValueError(f"dqn_margin: expected a float >= 0, got {self.dqn_margin!r}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
-            raise ValueError(f"seed: expected an int, got {self.seed!r}")
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> SB3FinetuneConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown SB3FinetuneConfig keys {unknown}; known: {sorted(known)}")
-        return cls(**data)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+            check_float(self, name, minimum=0.0, maximum=1.0)
+        check_float(self, "dqn_margin", minimum=0.0)
+        check_int(self, "seed")
 
 
 @dataclass
@@ -139,8 +131,6 @@ def idm_expert(env: Any, cruise_speed: float = 25.0) -> np.ndarray:
     Returns (2,) float32 [acceleration, steering] normalised to [-1, 1] by the env's ranges
     (make_env: ±5 m/s², ±π/4). A fallback for when `vlaad_plugin.policies.expert` is absent.
     """
-    from highway_env.vehicle.behavior import IDMVehicle
-
     base = env.unwrapped
     ego = base.vehicle
     if ego.crashed:
@@ -165,12 +155,8 @@ def idm_expert(env: Any, cruise_speed: float = 25.0) -> np.ndarray:
 
 def resolve_expert(expert: Any = None) -> Callable[[Any], Any]:
     """`expert(env) -> action`: a callable, an object with `.act(env)`, or None (the project's
-    privileged expert when installed, else `idm_expert`)."""
+    privileged expert)."""
     if expert is None:
-        try:
-            from vlaad_plugin.policies.expert import PrivilegedExpert
-        except ImportError:
-            return idm_expert
         expert = PrivilegedExpert()
     if hasattr(expert, "act"):
         return expert.act
@@ -246,8 +232,6 @@ def _fresh_optimizers(model: Any, lr: float) -> list[tuple[Any, list]]:
 
 
 def _bc_loss(model: Any, obs: Any, actions: Any, margin: float):
-    import torch
-    from gymnasium import spaces
 
     policy, name = model.policy, type(model).__name__
     if name == "DQN":
@@ -295,9 +279,6 @@ def behaviour_clone(
 
     Counts the optimiser steps it takes and raises if they differ from epochs * batches.
     """
-    import torch
-    from stable_baselines3.common.utils import obs_as_tensor
-
     obs_all, act_all = data["obs"], np.asarray(data["actions"])
     n = len(act_all)
     if n == 0:
@@ -342,7 +323,6 @@ def behaviour_clone(
 
 # --------------------------------------------------------------------------------- RL
 def _prepare_rl(model: Any, learning_rate: float, exploration_eps: float) -> None:
-    from stable_baselines3.common.utils import ConstantSchedule, LinearSchedule
 
     model.learning_rate = learning_rate
     model.lr_schedule = ConstantSchedule(learning_rate)
@@ -375,7 +355,6 @@ def rl_finetune(
     if not getattr(model, "_custom_logger", False):
         # SB3's default logger makes an empty /tmp/SB3-<time> folder per learn() call; log to
         # stdout only (as verbose asks) and create nothing on disk.
-        from stable_baselines3.common.logger import HumanOutputFormat, Logger
 
         formats = [HumanOutputFormat(sys.stdout)] if model.verbose >= 1 else []
         model.set_logger(Logger(folder=None, output_formats=formats))
@@ -416,15 +395,6 @@ def finetune(
     Returns:
         `SB3FinetuneResult` with the fine-tuned model and per-epoch losses / rewards and seconds.
     """
-    import torch
-
-    from vlaad_plugin.adapters.sb3 import (
-        RiskObservationWrapper,
-        copy_model,
-        inject_risk,
-        risk_parameter_names,
-    )
-
     config = config or SB3FinetuneConfig()
     if token is not None:
         train_env = RiskObservationWrapper(env, token, frame_fn=frame_fn)
@@ -432,7 +402,7 @@ def finetune(
     else:  # the control: the same fresh copy (optimiser state, buffers), without the token
         train_env = env
         model = copy_model(model, env=train_env)
-    names = set(risk_parameter_names(model.policy))
+    names = set(risk_parameters(model.policy))
     before = {n: p.detach().clone() for n, p in model.policy.named_parameters() if n in names}
     result = SB3FinetuneResult(model=model, config=config, with_token=token is not None)
     torch.manual_seed(config.seed)

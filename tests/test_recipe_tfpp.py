@@ -1,4 +1,4 @@
-"""Demonstration datasets, behaviour cloning, causal risk and 5-epoch fine-tuning."""
+"""The TF++ recipe: demonstration datasets, behaviour cloning, causal risk and 5-epoch fine-tuning."""
 
 from __future__ import annotations
 
@@ -7,15 +7,14 @@ import pytest
 import torch
 
 from vlaad_plugin.adapters.tfpp import is_risk_injected
-from vlaad_plugin.imitation import (
-    DrivingDataset,
-    TrainConfig,
-    compute_risk,
-    finetune,
-    pretrain,
-    train_bc,
-)
 from vlaad_plugin.policies import TFPPConfig, TFPPStylePolicy
+from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset, compute_risk
+from vlaad_plugin.recipes.tfpp.episodes import (
+    EpisodeConfig,
+    collect_demonstrations,
+    collect_policy_states,
+)
+from vlaad_plugin.recipes.tfpp.training import BCConfig, finetune, pretrain, train_bc
 
 torch.set_num_threads(1)
 CFG = TFPPConfig.tiny()
@@ -58,7 +57,7 @@ def token():
 def pretrained():
     data = _synthetic(seed=1)
     policy, result = pretrain(
-        data, CFG, epochs=2, config=TrainConfig(batch_size=8, lr=1e-3), seed=0, log=None
+        data, CFG, epochs=2, config=BCConfig(batch_size=8, lr=1e-3), seed=0, log=None
     )
     return policy, result
 
@@ -194,9 +193,7 @@ class _StubExpert:
 
 
 def test_collect_demonstrations_and_policy_states():
-    from vlaad_plugin.imitation import CollectConfig, collect_demonstrations, collect_policy_states
-
-    cfg = CollectConfig(episodes=2, num_waypoints=4, max_ticks=11, frame_size=32, seed=3)
+    cfg = EpisodeConfig(episodes=2, num_waypoints=4, max_ticks=11, frame_size=32, seed=3)
     expert = _StubExpert()
     demo = collect_demonstrations(cfg, expert=expert, log=None)
     assert len(demo) == 2 * 3 and expert.plans == 6  # ticks 0, 5, 10 of each episode

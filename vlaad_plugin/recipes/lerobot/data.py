@@ -1,4 +1,5 @@
-"""Highway-env expert demonstrations written as a local, offline ``LeRobotDataset``.
+"""The LeRobot recipe's data: highway-env expert demonstrations as a local, offline
+``LeRobotDataset``.
 
 Layout (LeRobot v3 format, ``use_videos=False``, one frame per policy step):
 
@@ -23,13 +24,17 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from vlaad_plugin._io import atomic_write_text
+from vlaad_plugin.policies.expert import PrivilegedExpert
+from vlaad_plugin.sim import SCENARIOS, make_env
+from vlaad_plugin.sim import render_frame as sim_render
+from vlaad_plugin.strict import StrictConfig, check_int, check_optional_int
 
 __all__ = [
     "ACTION_NAMES",
@@ -52,7 +57,7 @@ _STEER_RANGE = math.pi / 4  # rad, highway-env ContinuousAction default [-pi/4, 
 
 
 @dataclass(frozen=True)
-class DemoConfig:
+class DemoConfig(StrictConfig):
     """What to collect.
 
     Attributes:
@@ -80,31 +85,19 @@ class DemoConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name, lo, hi in (
-            ("episodes", 1, 100_000),
-            ("max_steps", 1, 100_000),
-            ("frame_size", 32, 512),
-            ("policy_frequency", 1, 100),
-            ("simulation_frequency", 1, 1000),
-        ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-                raise ValueError(f"DemoConfig.{name} must be an int in [{lo}, {hi}], got {value!r}")
+        check_int(self, "episodes", minimum=1, maximum=100_000)
+        check_int(self, "max_steps", minimum=1, maximum=100_000)
+        check_int(self, "frame_size", minimum=32, maximum=512)
+        check_int(self, "policy_frequency", minimum=1, maximum=100)
+        check_int(self, "simulation_frequency", minimum=1, maximum=1000)
+        check_int(self, "seed")
         if self.simulation_frequency % self.policy_frequency:
             raise ValueError(
                 "DemoConfig.simulation_frequency must be a whole multiple of policy_frequency, got "
                 f"{self.simulation_frequency} and {self.policy_frequency} (for 4 Hz use 12 or 20)"
             )
-        if self.vehicles_count is not None and not (
-            isinstance(self.vehicles_count, int) and 0 <= self.vehicles_count <= 200
-        ):
-            raise ValueError(
-                f"DemoConfig.vehicles_count must be None or an int in [0, 200], got "
-                f"{self.vehicles_count!r}"
-            )
+        check_optional_int(self, "vehicles_count", minimum=0, maximum=200)
         if self.scenario is not None:
-            from vlaad_plugin.sim import SCENARIOS
-
             if self.scenario not in SCENARIOS:
                 raise ValueError(
                     f"DemoConfig.scenario must be one of {sorted(SCENARIOS)} or None, got "
@@ -116,23 +109,11 @@ class DemoConfig:
                 f"'highway-fast-v0', got {self.env_id!r}"
             )
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> DemoConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(
-                f"unknown DemoConfig keys {unknown}; expected a subset of {sorted(known)}"
-            )
-        return cls(**data)
-
 
 def make_demo_env(cfg: DemoConfig) -> Any:
     """The env of ``cfg``: continuous actions, frames of ``cfg.frame_size`` at the policy rate."""
     os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # "dummy" renders black frames
     if cfg.scenario is not None:
-        from vlaad_plugin.sim import make_env
-
         extra = {} if cfg.vehicles_count is None else {"vehicles_count": cfg.vehicles_count}
         return make_env(
             cfg.scenario,
@@ -164,8 +145,6 @@ def make_demo_env(cfg: DemoConfig) -> Any:
 def render_frame(env: Any) -> np.ndarray:
     """One ``(H, W, 3)`` uint8 frame without leaving highway-env's auto-render flag on."""
     if hasattr(env, "spec") and type(env).__name__ == "CollideEnv":
-        from vlaad_plugin.sim import render_frame as sim_render
-
         return sim_render(env)  # the project's renderer: crash colours neutralised
     frame = env.render()
     env.unwrapped.enable_auto_render = False  # else every sub-step is redrawn and discarded
@@ -265,12 +244,7 @@ def collect_episodes(
         "risk": (T,) float32 (only with a token), "crashed": () bool}``.
     """
     if expert is None:
-        if cfg.scenario is not None:
-            from vlaad_plugin.policies.expert import PrivilegedExpert
-
-            expert = PrivilegedExpert()
-        else:
-            expert = IDMShadowExpert()
+        expert = PrivilegedExpert() if cfg.scenario is not None else IDMShadowExpert()
     act = expert.act if hasattr(expert, "act") else expert
     env = env_factory(cfg)
     try:

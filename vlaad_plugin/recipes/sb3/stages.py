@@ -1,40 +1,54 @@
-"""The closed-loop table for other policies: `vlaad demo --policy sb3`.
-
-The same rows as the TF++ table, for a Stable-Baselines3 PPO (``MlpPolicy`` on highway-env's
-``Kinematics`` observation) driving at the rollout's 20 Hz:
+"""The SB3 recipe's stages: a Stable-Baselines3 PPO behaviour-cloned on the expert, its shared
+fine-tuning set and the three fine-tuned rows.
 
 - ``baseline``: PPO behaviour-cloned on the privileged expert's demonstrations on the train-split
-  scenario configurations (`vlaad_plugin.finetune_sb3.behaviour_clone`, NLL of the expert action).
+  scenario configurations (`vlaad_plugin.recipes.sb3.finetune.behaviour_clone`, NLL of the expert
+  action).
 - ``finetune_no_token`` / ``finetune_vlaad`` / ``finetune_vlaad_mil``: 5 epochs of behaviour
   cloning at lr 1e-4 from the pretrained model on **one** shared fine-tuning set (fresh expert
   episodes + DAgger states driven by the pretrained policy half of the time, all labelled by the
   expert); the token rows are `adapters.sb3.inject_risk` copies reading ``{"obs", "risk"}``, the
-  control is `adapters.sb3.copy_model`. The set stores the 4 Hz frames of its states, so each
-  token's risk is computed on the very same states (token stepped at 20 Hz, ``frame_stride`` 5, as
-  in closed loop).
+  control is `adapters.sb3.copy_model`. The set stores the frames of its states at the frame
+  rate, so each token's risk is computed on the very same states (token stepped every control
+  tick with the closed loop's ``frame_stride``, as in closed loop).
 
-Checkpoints are `adapters.sb3.save_risk_model` directories (config.json + policy.safetensors); the
-fine-tuning set is one safetensors file. Agents reach `closedloop.rollout.evaluate` as the picklable
-`SB3AgentFactory`.
+Checkpoints are `adapters.sb3.save_pretrained` directories (config.json + policy.safetensors); the
+fine-tuning set is one safetensors file.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from safetensors.numpy import load_file, save
+from stable_baselines3 import PPO
 
-from vlaad_plugin.closedloop.rollout import CheckpointAgentFactory
+from vlaad_plugin._io import atomic_write_bytes
+from vlaad_plugin.adapters.sb3 import (
+    copy_model,
+    from_pretrained,
+    grab_frame,
+    inject_risk,
+    risk_parameters,
+    save_pretrained,
+)
+from vlaad_plugin.closedloop.routes import parse_config_name
+from vlaad_plugin.rates import DEFAULT_RATES, Rates
+from vlaad_plugin.recipes.base import FINETUNE_ROWS, Episode
+from vlaad_plugin.recipes.sb3.finetune import behaviour_clone, collect_relabelled, resolve_expert
+from vlaad_plugin.sim.env import make_env
+from vlaad_plugin.token import RiskToken
 
 __all__ = [
-    "CONTROL_HZ",
-    "FRAME_STRIDE",
-    "SB3AgentFactory",
+    "PRETRAIN_EPOCH_FACTOR",
+    "PRETRAIN_LR",
     "sb3_env",
     "new_sb3_model",
     "sb3_pretrain",
@@ -43,30 +57,21 @@ __all__ = [
     "risk_for_states",
 ]
 
-CONTROL_HZ = 20  # the rollout's control rate (closedloop.rollout.RolloutConfig.control_hz)
-FRAME_STRIDE = 5  # 4 Hz token frames at 20 Hz ticks
 PRETRAIN_LR = 1e-3
 # The MLP's behaviour cloning is cheap: this many epochs per preset pretrain epoch.
 PRETRAIN_EPOCH_FACTOR = 10
 
 
-def _parse(config_name: str) -> tuple[str, int]:
-    scenario, _, v = config_name.rpartition("/v")
-    return scenario, int(v)
-
-
-def sb3_env(config_name: str, frame_size: int, duration_s: float):
+def sb3_env(config_name: str, frame_size: int, duration_s: float, rates: Rates = DEFAULT_RATES):
     """The training env of a ``"<scenario>/v<variant>"`` configuration: Kinematics observation,
-    20 Hz control and physics (the rollout's rates)."""
-    from vlaad_plugin.sim.env import make_env
-
-    scenario, variant = _parse(config_name)
+    control and physics at the closed loop's control rate."""
+    scenario, variant = parse_config_name(config_name)
     return make_env(
         scenario,
         variant=variant,
         frame_size=frame_size,
-        control_hz=CONTROL_HZ,
-        simulation_hz=CONTROL_HZ,
+        control_hz=int(rates.control_hz),
+        simulation_hz=int(rates.control_hz),
         observation="kinematics",
         duration_s=float(duration_s),
     )
@@ -74,8 +79,6 @@ def sb3_env(config_name: str, frame_size: int, duration_s: float):
 
 def new_sb3_model(env: Any, seed: int):
     """A fresh PPO (``MlpPolicy``, two 64-unit layers) on ``env``'s spaces, CPU."""
-    from stable_baselines3 import PPO
-
     return PPO(
         "MlpPolicy",
         env,
@@ -90,10 +93,11 @@ def new_sb3_model(env: Any, seed: int):
 
 class _FrameRecorder:
     """Wraps a CollideEnv for `collect_relabelled`: records, per emitted observation, its episode,
-    tick and (every `FRAME_STRIDE` ticks) the rendered frame."""
+    tick and (every ``frame_stride`` ticks) the rendered frame."""
 
-    def __init__(self, env: Any) -> None:
+    def __init__(self, env: Any, frame_stride: int) -> None:
         self.env = env
+        self.frame_stride = frame_stride
         self.emitted: list[tuple[int, int, int, bool]] = []  # (episode, tick, frame idx, terminal)
         self.frames: list[np.ndarray] = []
         self._episode, self._tick = -1, 0
@@ -103,9 +107,7 @@ class _FrameRecorder:
 
     def _emit(self, terminal: bool) -> None:
         idx = -1
-        if not terminal and self._tick % FRAME_STRIDE == 0:
-            from vlaad_plugin.adapters.sb3 import grab_frame
-
+        if not terminal and self._tick % self.frame_stride == 0:
             self.frames.append(np.asarray(grab_frame(self.env), dtype=np.uint8))
             idx = len(self.frames) - 1
         self.emitted.append((self._episode, self._tick, idx, terminal))
@@ -124,12 +126,10 @@ class _FrameRecorder:
         return out
 
 
-def _collect(model, config_name, seconds, frame_size, seed, beta, record):
-    from vlaad_plugin.finetune_sb3 import collect_relabelled, resolve_expert
-
-    states = max(1, int(round(seconds * CONTROL_HZ)))
-    env = sb3_env(config_name, frame_size, seconds)
-    wrapped = _FrameRecorder(env) if record else env
+def _collect(model, config_name, seconds, frame_size, seed, beta, record, rates):
+    states = max(1, rates.ticks(seconds))
+    env = sb3_env(config_name, frame_size, seconds, rates)
+    wrapped = _FrameRecorder(env, rates.frame_stride) if record else env
     try:
         data = collect_relabelled(
             model,
@@ -159,33 +159,26 @@ def _collect(model, config_name, seconds, frame_size, seed, beta, record):
 
 
 def sb3_pretrain(
-    train_configs: Sequence[str],
+    episodes: Sequence[Episode],
     out_dir: str | os.PathLike,
     *,
-    episodes: int,
-    seconds: float,
     epochs: int,
     frame_size: int,
     seed: int,
-    seed_base: int,
+    rates: Rates = DEFAULT_RATES,
 ) -> dict[str, Any]:
-    """Behaviour-clone a fresh PPO on expert demonstrations; saves it to ``out_dir``."""
-    import torch
-
-    from vlaad_plugin.adapters.sb3 import save_risk_model
-    from vlaad_plugin.finetune_sb3 import behaviour_clone
-
+    """Behaviour-clone a fresh PPO on expert demonstrations (`recipes.base.demo_episodes`, the
+    expert drives: beta 1); saves it to ``out_dir``."""
     torch.manual_seed(seed)
-    env = sb3_env(train_configs[0], frame_size, seconds)
+    env = sb3_env(episodes[0].config_name, frame_size, episodes[0].seconds, rates)
     model = new_sb3_model(env, seed)
     env.close()
     parts = []
-    for e in range(episodes):
-        for k, c in enumerate(train_configs):
-            data, _ = _collect(
-                model, c, seconds, frame_size, seed_base + 1000 * seed + 100 * e + k, 1.0, False
-            )
-            parts.append(data)
+    for ep in episodes:
+        data, _ = _collect(
+            model, ep.config_name, ep.seconds, frame_size, ep.seed, 1.0, False, rates
+        )
+        parts.append(data)
     data = {
         "obs": np.concatenate([p["obs"] for p in parts]),
         "actions": np.concatenate([p["actions"] for p in parts]),
@@ -194,7 +187,7 @@ def sb3_pretrain(
     losses, secs = behaviour_clone(
         model, data, epochs=n_epochs, learning_rate=PRETRAIN_LR, seed=seed
     )
-    save_risk_model(model, out_dir)
+    save_pretrained(model, out_dir)
     return {
         "rows": len(data["actions"]),
         "epochs": n_epochs,
@@ -207,33 +200,22 @@ def sb3_pretrain(
 
 def sb3_finetune_data(
     pretrained_dir: str | os.PathLike,
-    train_configs: Sequence[str],
+    episodes: Sequence[Episode],
     path: str | os.PathLike,
     *,
-    expert_episodes: int,
-    expert_seconds: float,
-    dagger_episodes: int,
-    dagger_seconds: float,
     frame_size: int,
-    seed: int,
-    seed_base: int,
+    rates: Rates = DEFAULT_RATES,
 ) -> dict[str, Any]:
-    """The shared fine-tuning set: expert episodes (beta 1) + DAgger episodes of the pretrained
-    policy (beta 0.5), expert-labelled, with their 4 Hz frames; written to ``path``."""
-    from safetensors.numpy import save
-
-    from vlaad_plugin._io import atomic_write_bytes
-    from vlaad_plugin.adapters.sb3 import load_risk_model
-
-    model = load_risk_model(pretrained_dir)
+    """The shared fine-tuning set (`recipes.base.finetune_episodes`: expert episodes, beta 1, and
+    DAgger episodes of the pretrained policy, beta 0.5), expert-labelled, with their frames at the
+    frame rate; written to ``path``."""
+    model = from_pretrained(pretrained_dir)
     parts = []
-    plan = [(e, 1.0, expert_seconds, 0) for e in range(expert_episodes)]
-    plan += [(e, 0.5, dagger_seconds, 500) for e in range(dagger_episodes)]
-    for e, beta, seconds, offset in plan:
-        c = train_configs[e % len(train_configs)]
-        s = seed_base + offset + 1000 * seed + e
-        data, meta = _collect(model, c, seconds, frame_size, s, beta, True)
-        parts.append((data, meta, beta))
+    for ep in episodes:
+        data, meta = _collect(
+            model, ep.config_name, ep.seconds, frame_size, ep.seed, ep.beta, True, rates
+        )
+        parts.append((data, meta, ep.beta))
     obs, actions, episode, frame_idx, frames, source = [], [], [], [], [], []
     n_frames = n_episodes = 0
     for data, meta, beta in parts:
@@ -260,7 +242,7 @@ def sb3_finetune_data(
 
 def risk_for_states(token: Any, data: dict[str, np.ndarray]) -> np.ndarray:
     """The token's risk at every state of the fine-tuning set, stepping it as in closed loop
-    (reset per episode, a frame every `FRAME_STRIDE` ticks). Returns ``(N, 1)`` float32."""
+    (reset per episode, a frame where the set stored one). Returns ``(N, 1)`` float32."""
     risk = np.zeros((len(data["actions"]), 1), np.float32)
     frames, frame_idx, episode = data["frames"], data["frame"], data["episode"]
     for i in range(len(risk)):
@@ -280,41 +262,23 @@ def sb3_finetune_rows(
     epochs: int,
     lr: float,
     seed: int,
+    rates: Rates = DEFAULT_RATES,
 ) -> dict[str, Any]:
     """The three fine-tuned rows from one pretrained PPO and one data set (same epochs, lr, seed)."""
-    import time
-
-    import torch
-    from safetensors.numpy import load_file
-
-    from vlaad_plugin import RiskToken
-    from vlaad_plugin.adapters.sb3 import (
-        copy_model,
-        inject_risk,
-        load_risk_model,
-        risk_parameter_names,
-        save_risk_model,
-    )
-    from vlaad_plugin.finetune_sb3 import behaviour_clone
-
     data = load_file(str(data_path))
-    pretrained = load_risk_model(pretrained_dir)
+    pretrained = from_pretrained(pretrained_dir)
     out = {}
-    for row, scorer in (
-        ("finetune_no_token", None),
-        ("finetune_vlaad", "vlaad"),
-        ("finetune_vlaad_mil", "vlaad_mil"),
-    ):
+    for row, scorer in FINETUNE_ROWS:
         t0 = time.perf_counter()
         torch.manual_seed(seed)
         if scorer is None:
             model = copy_model(pretrained)
             obs: Any = data["obs"]
         else:
-            token = RiskToken.from_pretrained(scorer_dirs[scorer], frame_stride=FRAME_STRIDE)
+            token = RiskToken.from_pretrained(scorer_dirs[scorer], frame_stride=rates.frame_stride)
             model = inject_risk(pretrained)
             obs = {"obs": data["obs"], "risk": risk_for_states(token, data)}
-        names = set(risk_parameter_names(model.policy))
+        names = set(risk_parameters(model.policy))
         before = {n: p.detach().clone() for n, p in model.policy.named_parameters() if n in names}
         losses, _ = behaviour_clone(
             model,
@@ -323,7 +287,7 @@ def sb3_finetune_rows(
             learning_rate=lr,
             seed=seed,
         )
-        save_risk_model(model, row_dirs[row])
+        save_pretrained(model, row_dirs[row])
         out[row] = {
             "epochs": epochs,
             "lr": lr,
@@ -338,56 +302,3 @@ def sb3_finetune_rows(
                 float((params[n].detach() - v).abs().max()) for n, v in before.items()
             )
     return out
-
-
-# ---- closed-loop agent ------------------------------------------------------------------------
-class _SB3Agent:
-    """An SB3 model behind the rollout protocol: Kinematics observation of the env, plus the risk
-    token (stepped with the frame every tick) for risk-injected models."""
-
-    def __init__(self, model: Any, token: Any = None) -> None:
-        self.model = model
-        self.token = token
-        self._observer: tuple[Any, Any] | None = None
-
-    def reset(self) -> None:
-        if self.token is not None:
-            self.token.reset()
-
-    def _observe(self, env) -> np.ndarray:
-        from highway_env.envs.common.observation import observation_factory
-
-        u = env.unwrapped
-        if self._observer is None or self._observer[0] is not u:
-            self._observer = (u, observation_factory(u, dict(u.config["observation"])))
-        return np.asarray(self._observer[1].observe(), dtype=np.float32)  # (V, F)
-
-    def act(self, env, frame) -> np.ndarray:
-        obs: Any = self._observe(env)
-        if self.token is not None:
-            risk = float(self.token.step(frame))
-            obs = {"obs": obs, "risk": np.array([risk], np.float32)}
-        action, _ = self.model.predict(obs, deterministic=True)
-        return np.asarray(action, np.float32).reshape(2)
-
-
-@dataclass(frozen=True)
-class SB3AgentFactory(CheckpointAgentFactory):
-    """Builds a closed-loop SB3 agent; ``policy_dir`` is a `save_risk_model` directory."""
-
-    frame_stride: int = FRAME_STRIDE
-
-    def build(self) -> Any:
-        from gymnasium import spaces
-
-        from vlaad_plugin.adapters.sb3 import load_risk_model
-
-        model = load_risk_model(self.policy_dir)
-        token = self.token()
-        if isinstance(model.observation_space, spaces.Dict) != (token is not None):
-            raise ValueError(
-                f"{self.policy_dir}: expected a risk-injected model with scorer_dir and a plain one "
-                f"without, got observation space {model.observation_space} with scorer_dir "
-                f"{self.scorer_dir!r}"
-            )
-        return _SB3Agent(model, token)

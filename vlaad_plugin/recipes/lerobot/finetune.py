@@ -1,11 +1,11 @@
-"""Behaviour-cloning (pre-)training and the five-epoch fine-tune of LeRobot ACT / Diffusion policies.
+"""The LeRobot recipe's training: behaviour cloning and the five-epoch fine-tune of ACT / Diffusion.
 
 A custom loop rather than ``lerobot-train``: that script replaces the checkpoint's normalisation
 stats with the dataset's, which would silently change a pretrained policy (NOTES.md). Here the
 pretrained pipelines are kept, only the risk's stats are appended.
 
 The same function gives both arms of the paper's comparison from one dataset written *with* risk
-(:func:`vlaad_plugin.lerobot_data.write_lerobot_dataset` ``with_risk=True``):
+(:func:`vlaad_plugin.recipes.lerobot.data.write_lerobot_dataset` ``with_risk=True``):
 
 * ``with_risk=True``: inject the token (``vlaad_plugin.adapters.lerobot``), fine-tune on
   ``observation.state`` including the risk;
@@ -15,14 +15,18 @@ The same function gives both arms of the paper's comparison from one dataset wri
 
 from __future__ import annotations
 
+import copy
 import math
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from vlaad_plugin.adapters import lerobot as adapter
+from vlaad_plugin.strict import StrictConfig, check_float, check_int, check_optional_int
 
 __all__ = [
     "FinetuneConfig",
@@ -38,7 +42,7 @@ OBS_STATE = "observation.state"
 
 
 @dataclass(frozen=True)
-class FinetuneConfig:
+class FinetuneConfig(StrictConfig):
     """Optimisation settings (defaults: the paper's fine-tune, 5 epochs at lr 1e-4).
 
     Attributes:
@@ -67,40 +71,19 @@ class FinetuneConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "seed", "sample_every"):
-            value = getattr(self, name)
-            low = 0 if name == "seed" else 1
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"FinetuneConfig.{name} must be an int >= {low}, got {value!r}")
-        if not (isinstance(self.lr, int | float) and 0 < self.lr < 1):
-            raise ValueError(f"FinetuneConfig.lr must be in (0, 1), got {self.lr!r}")
-        if self.weight_decay is not None and not (
-            isinstance(self.weight_decay, int | float) and 0 <= self.weight_decay < 1
-        ):
-            raise ValueError(
-                f"FinetuneConfig.weight_decay must be None or in [0, 1), got {self.weight_decay!r}"
-            )
-        if not (isinstance(self.grad_clip_norm, int | float) and self.grad_clip_norm > 0):
-            raise ValueError(
-                f"FinetuneConfig.grad_clip_norm must be > 0, got {self.grad_clip_norm!r}"
-            )
-        if self.max_steps_per_epoch is not None and not (
-            isinstance(self.max_steps_per_epoch, int) and self.max_steps_per_epoch >= 1
-        ):
-            raise ValueError(
-                "FinetuneConfig.max_steps_per_epoch must be None or an int >= 1, got "
-                f"{self.max_steps_per_epoch!r}"
-            )
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> FinetuneConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(
-                f"unknown FinetuneConfig keys {unknown}; expected a subset of {sorted(known)}"
-            )
-        return cls(**data)
+        for name in ("epochs", "batch_size", "sample_every"):
+            check_int(self, name, minimum=1)
+        check_int(self, "seed", minimum=0)
+        check_float(self, "lr", minimum=0.0, maximum=1.0, inclusive=False)
+        if self.weight_decay is not None:
+            check_float(self, "weight_decay", minimum=0.0)
+            if self.weight_decay >= 1:
+                raise ValueError(
+                    "FinetuneConfig.weight_decay: expected None or a number in [0, 1), got "
+                    f"{self.weight_decay!r}"
+                )
+        check_float(self, "grad_clip_norm", minimum=0.0, inclusive=False)
+        check_optional_int(self, "max_steps_per_epoch", minimum=1)
 
 
 @dataclass
@@ -138,18 +121,16 @@ def _dataset_has_risk(ds: Any) -> bool:
 
 
 def _risk_stats_from_meta(ds: Any) -> dict[str, float]:
-    from vlaad_plugin.adapters.lerobot import MIN_RISK_STD
-
     st = ds.meta.stats[OBS_STATE]
     out = {}
     for k, v in st.items():
         arr = np.asarray(v, dtype=np.float64).reshape(-1)
         if k != "count" and arr.size == len(ds.meta.features[OBS_STATE]["names"]):
             out[k] = float(arr[-1])
-    out["std"] = max(out.get("std", 1.0), MIN_RISK_STD)
+    out["std"] = max(out.get("std", 1.0), adapter.MIN_RISK_STD)
     for lo, hi in (("min", "max"), ("q01", "q99"), ("q10", "q90")):
         if lo in out and hi in out:
-            out[hi] = max(out[hi], out[lo] + MIN_RISK_STD)
+            out[hi] = max(out[hi], out[lo] + adapter.MIN_RISK_STD)
     return out
 
 
@@ -273,12 +254,8 @@ def finetune(
         output_dir: if given, the result is saved there (``save_policy``).
         log: ``print``-like callable, or ``None``.
     """
-    import copy
-
-    from vlaad_plugin.adapters import lerobot as adapter
-
     cfg = FinetuneConfig() if cfg is None else cfg
-    if adapter.risk_info(policy) is not None:
+    if adapter.is_risk_injected(policy):
         raise ValueError("expected the pretrained policy without the token; got a patched one")
     ds = open_dataset(dataset, policy.config)
     has_risk = _dataset_has_risk(ds)
@@ -312,9 +289,7 @@ def finetune(
 
 def save_policy(result: TrainResult, directory: str | Path) -> Path:
     """Save a trained policy with its pipelines (patched ones with the risk record), atomically."""
-    from vlaad_plugin.adapters import lerobot as adapter
-
-    if adapter.risk_info(result.policy) is not None:
+    if adapter.is_risk_injected(result.policy):
         return adapter.save_pretrained(
             result.policy,
             directory,
@@ -327,5 +302,5 @@ def save_policy(result: TrainResult, directory: str | Path) -> Path:
         result.preprocessor.save_pretrained(tmp)
         result.postprocessor.save_pretrained(tmp)
 
-    adapter._write_dir_atomic(Path(directory), fill)
+    adapter.write_dir_atomic(Path(directory), fill)
     return Path(directory)

@@ -1,105 +1,50 @@
-"""Fast expert demonstrations with hindsight labels, for the demo pipeline's policy data.
+"""Fast expert demonstrations with hindsight labels: the TF++ recipe's policy data.
 
-`vlaad_plugin.imitation.collect_demonstrations` labels every stored state with
+`vlaad_plugin.recipes.tfpp.episodes.collect_demonstrations` labels every stored state with
 ``PrivilegedExpert.plan`` — a roll-out on a deep copy of the env — which costs ~1 s per stored
 row on a 2-core CPU (measured: 40 rows in 48 s on highway). When the *expert itself* drives, the
 env is deterministic and the expert's plan from a state is exactly the trajectory it then drives,
 so the same labels can be read off the episode in hindsight, for free: the waypoints of the row at
 tick ``t`` are the ego's positions at ticks ``t + every, ..., t + W * every`` in the ego frame at
 ``t`` (x forward, y left; the last position held when the episode ends first, as
-``imitation._plan_labels`` does), and the target speed is the ego's speed
+``episodes.collect_demonstrations`` does), and the target speed is the ego's speed
 ``target_horizon_s`` later (the expert's ``label`` definition). The rows have the columns of
-``imitation.DrivingDataset`` and ``source = 0`` (expert).
+`vlaad_plugin.recipes.tfpp.dataset.DrivingDataset` and ``source = 0`` (expert).
 
-States visited by a *policy* (DAgger) still need the expert's plan; the pipeline uses
-``imitation.collect_policy_states`` for those.
+States visited by a *policy* (DAgger) still need the expert's plan: `DaggerTask` /
+`dagger_episode` label them with ``PrivilegedExpert.label``.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
+
+from vlaad_plugin.executors import SerialExecutor
+from vlaad_plugin.policies.controller import TFPPAgent
+from vlaad_plugin.policies.expert import PrivilegedExpert
+from vlaad_plugin.policies.tfpp import TFPPStylePolicy
+from vlaad_plugin.rates import DEFAULT_RATES
+from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
+from vlaad_plugin.sim.env import ego_frame, make_env, render_frame
+from vlaad_plugin.sim.navigation import navigation_command, route_target_point
+from vlaad_plugin.strict import StrictConfig, check_int
 
 __all__ = [
     "DemoTask",
     "DaggerTask",
-    "route_target_point",
     "hindsight_episode",
     "hindsight_demonstrations",
     "dagger_episode",
 ]
 
-TARGET_DISTANCE_M = 20.0
-
-
-def route_target_point(env, distance_m: float = TARGET_DISTANCE_M) -> np.ndarray:
-    """The navigation target point: ``distance_m`` ahead along the ego's route, in the ego frame.
-
-    TF++'s target point comes from the route planner; here the route is the ego's current lane
-    followed through the road network towards its destination (``vlaad_destination``: the
-    intersection / roundabout exit), or straight on where it has none. It carries the route's
-    geometry (curves, the exit to take), not the traffic: lane changes and speed remain the
-    policy's decisions.
-
-    Returns:
-        (2,) float32 [x forward, y left] metres.
-    """
-    from vlaad_plugin.sim.env import ego_frame
-
-    u = env.unwrapped
-    ego = u.vehicle
-    net = u.road.network
-    lane_index = ego.lane_index or net.get_closest_lane_index(ego.position, ego.heading)
-    route = getattr(ego, "vlaad_nav_route", None)
-    if route is None:
-        route = []
-        dest = getattr(ego, "vlaad_destination", None)
-        if dest:
-            from highway_env.vehicle.behavior import IDMVehicle
-
-            nav = IDMVehicle(u.road, ego.position.copy(), heading=ego.heading, speed=ego.speed)
-            nav.lane_index = lane_index
-            nav.plan_route_to(dest)
-            route = list(nav.route or [])
-        ego.vlaad_nav_route = route
-    # The remaining route from the current road on (next_lane expects it to start there).
-    roads = [r[:2] for r in route]
-    route = route[roads.index(lane_index[:2]) :] if lane_index[:2] in roads else []
-    lane = net.get_lane(lane_index)
-    s_pos, _ = lane.local_coordinates(ego.position)
-    remaining, idx = float(distance_m), lane_index
-    point = None
-    rng = np.random.RandomState(0)  # next_lane draws among branches only without a route
-    for _ in range(12):
-        lane = net.get_lane(idx)
-        if s_pos + remaining <= lane.length:
-            point = lane.position(s_pos + remaining, 0.0)
-            break
-        remaining -= max(0.0, lane.length - s_pos)
-        end = lane.position(lane.length, 0.0)
-        roads = [r[:2] for r in route]
-        ahead = route[roads.index(idx[:2]) :] if idx[:2] in roads else None
-        try:
-            nxt = net.next_lane(
-                idx, route=list(ahead) if ahead else None, position=end, np_random=rng
-            )
-        except (KeyError, ValueError, IndexError):
-            nxt = None
-        if nxt is None or nxt == idx:
-            point = lane.position(lane.length + remaining, 0.0)
-            break
-        idx, s_pos = nxt, 0.0
-    if point is None:
-        point = net.get_lane(idx).position(s_pos + remaining, 0.0)
-    return ego_frame(ego.position, ego.heading, np.asarray(point)).astype(np.float32)
-
 
 @dataclass(frozen=True)
-class DemoTask:
+class DemoTask(StrictConfig):
     """One expert episode to record.
 
     Attributes:
@@ -121,17 +66,16 @@ class DemoTask:
     duration_s: float = 15.0
     num_waypoints: int = 8
     waypoint_every: int = 5
-    store_every: int = 5
+    store_every: int = DEFAULT_RATES.frame_stride
     frame_size: int = 128
-    control_hz: int = 20
+    control_hz: int = int(DEFAULT_RATES.control_hz)
     target_horizon_s: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("num_waypoints", "waypoint_every", "store_every", "frame_size", "control_hz"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"DemoTask.{name}: expected an int >= 1, got {v!r}")
-        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            check_int(self, name, minimum=1)
+        # Not check_float: duration_s keeps the type it was given (it only sets the tick count).
+        if not (isinstance(self.duration_s, int | float) and 0 < self.duration_s < float("inf")):
             raise ValueError(f"DemoTask.duration_s: expected > 0 seconds, got {self.duration_s!r}")
 
 
@@ -140,10 +84,6 @@ def hindsight_episode(task: DemoTask) -> dict[str, Any]:
 
     Crashed episodes return no rows (their last seconds would teach the crash).
     """
-    from vlaad_plugin.imitation import navigation_command
-    from vlaad_plugin.policies.expert import PrivilegedExpert
-    from vlaad_plugin.sim.env import ego_frame, make_env, render_frame
-
     env = make_env(
         task.scenario,
         variant=task.variant,
@@ -210,21 +150,16 @@ def hindsight_episode(task: DemoTask) -> dict[str, Any]:
 def hindsight_demonstrations(
     tasks: Sequence[DemoTask], *, executor: Any = None, progress: bool = True
 ):
-    """Run ``tasks`` (in ``executor``, default this process) -> ``imitation.DrivingDataset``.
+    """Run ``tasks`` (in ``executor``, default this process) -> `vlaad_plugin.recipes.tfpp.dataset.DrivingDataset`.
 
     Returns:
         ``(dataset, info)`` with ``info = {"episodes", "crashed", "rows"}``.
     """
-    from vlaad_plugin.collect.runner import SerialExecutor
-    from vlaad_plugin.imitation import DrivingDataset
-
     if not tasks:
         raise ValueError("hindsight_demonstrations expected at least one task, got none")
     executor = executor or SerialExecutor()  # any executor(fn, items) -> results in order
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=len(tasks), desc="expert demonstrations", unit="ep")
     parts, crashed = [], 0
     try:
@@ -261,7 +196,7 @@ def hindsight_demonstrations(
 
 
 @dataclass(frozen=True)
-class DaggerTask:
+class DaggerTask(StrictConfig):
     """One DAgger episode: a policy checkpoint drives, the expert's plan labels the stored states.
 
     Attributes:
@@ -277,12 +212,6 @@ def dagger_episode(task: DaggerTask) -> dict[str, Any]:
     """States visited by the policy, labelled by ``PrivilegedExpert.label`` (waypoints, target
     speed) plus the route target point; ``source = 1``. A crash ends the episode; the states up
     to it are kept (the expert's labels there say how to avoid it)."""
-    from vlaad_plugin.imitation import navigation_command
-    from vlaad_plugin.policies.controller import TFPPAgent
-    from vlaad_plugin.policies.expert import PrivilegedExpert
-    from vlaad_plugin.policies.tfpp import TFPPStylePolicy
-    from vlaad_plugin.sim.env import make_env, render_frame
-
     d = task.demo
     policy = TFPPStylePolicy.from_pretrained(task.policy_dir)
     agent = TFPPAgent(policy)

@@ -1,0 +1,87 @@
+"""``vlaad demo``: the command line of the pipeline (see `vlaad_plugin.pipeline`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from vlaad_plugin import recipes
+from vlaad_plugin.executors import add_executor_arguments, executor_from_args
+from vlaad_plugin.pipeline.presets import PRESETS
+from vlaad_plugin.pipeline.run import run_pipeline
+from vlaad_plugin.pipeline.stages import STAGES
+from vlaad_plugin.pipeline.token_demo import run_token
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``vlaad demo``."""
+    parser.add_argument(
+        "--preset",
+        default="quick",
+        choices=[*PRESETS, "token"],
+        help="pipeline size (default quick, ~20 min on 2 cores); token: the short RiskToken demo",
+    )
+    parser.add_argument(
+        "--out", type=Path, default=None, help="run directory (default runs/demo-<preset>)"
+    )
+    parser.add_argument(
+        "--policy",
+        default=recipes.DEFAULT_RECIPE,
+        choices=list(recipes.names()),
+        help="the driving policy the token is plugged into (default tfpp)",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=None, help="worker processes (default: preset's)"
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads of the main process (default 1)",
+    )
+    parser.add_argument(
+        "--manifest",
+        type=Path,
+        default=None,
+        help="use this clip manifest instead of collecting one",
+    )
+    parser.add_argument(
+        "--redo", choices=STAGES, default=None, help="re-run this stage and every later one"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--seconds", type=float, default=8.0, help="token preset: seconds to drive")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the pipeline / token preset")
+    add_executor_arguments(parser)  # --executor process|ray, --ray-address, --max-retries
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``vlaad demo``; returns the exit status."""
+    if args.preset == "token":
+        return run_token(args)
+    suffix = recipes.get(args.policy).dir_suffix
+    out = args.out or Path("runs") / f"demo-{args.preset}{suffix}"
+    executor = None
+    if getattr(args, "executor", "process") != "process" or getattr(args, "ray_address", None):
+        executor = executor_from_args(args, workers=args.workers)
+    try:
+        run_pipeline(
+            PRESETS[args.preset],
+            out,
+            workers=args.workers,
+            threads=args.threads,
+            manifest=args.manifest,
+            redo=args.redo,
+            progress=not args.quiet,
+            seed=args.seed,
+            executor=executor,
+            policy=args.policy,
+        )
+    except (ValueError, FileNotFoundError) as err:
+        print(f"vlaad demo: error: {err}", file=sys.stderr)
+        return 2
+    print((Path(out) / "results.md").read_text())
+    print(f"run directory: {Path(out).resolve()}")
+    return 0

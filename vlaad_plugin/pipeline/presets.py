@@ -1,0 +1,163 @@
+"""The pipeline's presets: the sizes of one `vlaad demo` run (smoke, quick, full)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from vlaad_plugin.strict import (
+    StrictConfig,
+    check_choice,
+    check_float,
+    check_int,
+    check_optional_float,
+)
+
+__all__ = ["EVALUATION_FIELDS", "PRESETS", "PipelinePreset"]
+
+# Preset fields that only change the evaluation: a run directory can be re-evaluated with them.
+EVALUATION_FIELDS = ("n_routes", "n_seeds", "route_seconds", "workers")
+
+
+@dataclass(frozen=True)
+class PipelinePreset(StrictConfig):
+    """Sizes of one pipeline preset.
+
+    Attributes:
+        name: preset name.
+        collect: ``vlaad_plugin.collect`` preset name; ``collect_overrides`` change its fields.
+        collect_overrides: ``CollectConfig`` fields to change (as ``(name, value)`` pairs).
+        scorer: ``"embedded"`` (the offline default backbone) or ``"tiny"`` (tests).
+        backbone_steps: backbone training budget in optimiser steps.
+        head_epochs: head-training epochs.
+        policy: ``"small"`` (128 px TF++-style policy sized for a 2-core CPU), ``"default"``
+            or ``"tiny"``.
+        demo_episodes: expert episodes per training configuration for pre-training.
+        demo_seconds: length of each demonstration episode.
+        pretrain_epochs: behaviour-cloning epochs of the pretrained checkpoint.
+        finetune_demo_episodes: fresh expert episodes (over the training configurations) in the
+            fine-tuning set.
+        dagger_episodes: pretrained-policy episodes (expert-labelled) in the fine-tuning set.
+        dagger_seconds: length of each DAgger episode.
+        finetune_epochs: 5 (the paper); the same for the three fine-tuned rows.
+        finetune_lr: 1e-4 (the paper).
+        n_routes: evaluation routes (the paper: 20).
+        n_seeds: evaluation seeds per route (the paper: 3).
+        route_seconds: time budget of a route (None: the scenario's episode length).
+        workers: default worker processes.
+        notes: free-form notes.
+    """
+
+    name: str
+    collect: str
+    collect_overrides: tuple[tuple[str, Any], ...] = ()
+    scorer: str = "embedded"
+    backbone_steps: int = 150
+    head_epochs: int = 50
+    policy: str = "small"
+    demo_episodes: int = 1
+    demo_seconds: float = 12.0
+    pretrain_epochs: int = 10
+    finetune_demo_episodes: int = 5
+    dagger_episodes: int = 5
+    dagger_seconds: float = 6.0
+    finetune_epochs: int = 5
+    finetune_lr: float = 1e-4
+    n_routes: int = 10
+    n_seeds: int = 1
+    route_seconds: float | None = 12.0
+    workers: int = 2
+    notes: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        if isinstance(self.collect_overrides, dict):
+            object.__setattr__(self, "collect_overrides", tuple(self.collect_overrides.items()))
+        object.__setattr__(self, "notes", tuple(self.notes))
+        check_choice(self, "scorer", ("embedded", "tiny"))
+        check_choice(self, "policy", ("small", "default", "tiny"))
+        for name in (
+            "head_epochs",
+            "demo_episodes",
+            "pretrain_epochs",
+            "finetune_epochs",
+            "n_routes",
+            "n_seeds",
+            "workers",
+        ):
+            check_int(self, name, minimum=1)
+        for name in ("backbone_steps", "finetune_demo_episodes", "dagger_episodes"):
+            check_int(self, name, minimum=0)
+        for name in ("demo_seconds", "dagger_seconds", "finetune_lr"):
+            check_float(self, name, minimum=0.0, inclusive=False)
+        check_optional_float(self, "route_seconds", minimum=0.0, inclusive=False)
+        if self.finetune_demo_episodes + self.dagger_episodes < 1:
+            raise ValueError(
+                "PipelinePreset: the fine-tuning set needs at least one episode, got 0"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        """Every field as JSON types; ``collect_overrides`` as a dict."""
+        d = super().to_dict()
+        d["collect_overrides"] = dict(self.collect_overrides)
+        return d
+
+
+PRESETS: dict[str, PipelinePreset] = {
+    # Tests / CI: the collection's smoke preset, tiny models, two 3-second routes; fine-tuning
+    # still runs its 5 epochs.
+    "smoke": PipelinePreset(
+        name="smoke",
+        collect="smoke",
+        scorer="tiny",
+        backbone_steps=2,
+        head_epochs=2,
+        policy="tiny",
+        demo_episodes=1,
+        demo_seconds=3.0,
+        pretrain_epochs=1,
+        finetune_demo_episodes=1,
+        dagger_episodes=1,
+        dagger_seconds=1.0,
+        n_routes=2,
+        n_seeds=1,
+        route_seconds=3.0,
+        workers=1,
+    ),
+    # The README's run: the paper's 20 routes x 3 seeds with small models; ~10 minutes on 2 idle
+    # CPU cores (measured), within ~20 minutes on a busy one.
+    "quick": PipelinePreset(
+        name="quick",
+        collect="quick",
+        backbone_steps=60,
+        head_epochs=50,
+        policy="small",
+        demo_episodes=1,
+        demo_seconds=12.0,
+        pretrain_epochs=20,
+        finetune_demo_episodes=5,
+        dagger_episodes=5,
+        dagger_seconds=6.0,
+        n_routes=20,
+        n_seeds=3,
+        route_seconds=12.0,
+        workers=2,
+    ),
+    # Paper scale: the full collection, full-length routes (20 x 3), the default policy.
+    "full": PipelinePreset(
+        name="full",
+        collect="full",
+        backbone_steps=2000,
+        head_epochs=50,
+        policy="default",
+        demo_episodes=10,
+        demo_seconds=30.0,
+        pretrain_epochs=30,
+        finetune_demo_episodes=50,
+        dagger_episodes=50,
+        dagger_seconds=20.0,
+        n_routes=20,
+        n_seeds=3,
+        route_seconds=None,
+        workers=8,
+    ),
+}

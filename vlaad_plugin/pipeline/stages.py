@@ -1,0 +1,183 @@
+"""The pipeline's generic stages: collect, scorers, evaluate (the policy stages are the recipe's)."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from vlaad_plugin._io import atomic_write_json
+from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate
+from vlaad_plugin.closedloop.routes import Route
+from vlaad_plugin.collect import collect
+from vlaad_plugin.collect import preset as collect_preset
+from vlaad_plugin.config import ScorerConfig
+from vlaad_plugin.data.manifest import read_manifest
+from vlaad_plugin.data.video import load_clip
+from vlaad_plugin.pipeline.presets import PipelinePreset
+from vlaad_plugin.recipes.base import POLICY_STAGES
+from vlaad_plugin.training import BackboneTrainConfig, train_scorer
+
+__all__ = [
+    "STAGES",
+    "ClipData",
+    "Evaluation",
+    "collect_stage",
+    "evaluate_stage",
+    "read_records",
+    "scorer_config",
+    "scorer_dirs",
+    "scorers_stage",
+]
+
+STAGES = ("collect", "scorers", *POLICY_STAGES, "evaluate", "report")
+
+
+def scorer_config(preset: PipelinePreset) -> ScorerConfig:
+    """The scorer of a preset: the offline default backbone, or a tiny one for tests."""
+    if preset.scorer == "tiny":
+        return ScorerConfig.tiny(text_encoder="minilm")
+    return ScorerConfig.embedded()
+
+
+def scorer_dirs(root: Path) -> dict[str, Path]:
+    """Where the two scorers of a run live."""
+    return {"vlaad_mil": root / "scorers" / "vlaad_mil", "vlaad": root / "scorers" / "vlaad"}
+
+
+def collect_stage(
+    preset: PipelinePreset,
+    root: Path,
+    *,
+    manifest: str | os.PathLike | None,
+    seed: int,
+    workers: int,
+    executor: Any,
+    progress: bool,
+) -> dict[str, Any]:
+    """The clip dataset: ``manifest`` as given, or collected into ``root / "data"``."""
+    if manifest is not None:
+        path = Path(manifest).resolve()
+        if not path.is_file():
+            raise FileNotFoundError(f"--manifest {path}: no such file")
+        return {"manifest": str(path), "collected": False}
+    cfg = collect_preset(preset.collect).replace(seed=seed, **dict(preset.collect_overrides))
+    summary = collect(
+        cfg, root / "data", resume=True, workers=workers, executor=executor, progress=progress
+    )
+    return {
+        "manifest": str((root / "data" / "manifest.jsonl").resolve()),
+        "collected": True,
+        "clips": summary.clips_total,
+        "collect_config": cfg.to_dict(),
+    }
+
+
+def _configs(records, split: str) -> list[str]:
+    return sorted({str(r.scenario) for r in records if r.split == split and r.scenario})
+
+
+@dataclass(frozen=True)
+class ClipData:
+    """What the later stages need of the clip dataset.
+
+    Attributes:
+        manifest: the manifest path.
+        train_configs: the train split's scenario configurations.
+        held_out: the val (else test) split's configurations: the evaluation routes.
+        frame_size: the clips' frame side in pixels.
+    """
+
+    manifest: Path
+    train_configs: list[str]
+    held_out: list[str]
+    frame_size: int
+
+    @classmethod
+    def from_collect(cls, info: Mapping[str, Any]) -> ClipData:
+        """Read the manifest the collect stage names."""
+        manifest = Path(info["manifest"])
+        records = read_manifest(manifest)
+        train_configs = _configs(records, "train")
+        held_out = _configs(records, "val") or _configs(records, "test")
+        if not train_configs or not held_out:
+            raise ValueError(
+                f"{manifest}: expected clips with scenario configurations in both the train and "
+                f"the val split (scenario-based splits), got train {train_configs}, val {held_out}"
+            )
+        frame_size = int(info.get("collect_config", {}).get("frame_size", 0))
+        if not frame_size:
+            frame_size = int(load_clip(records[0], manifest.parent).shape[1])
+        return cls(manifest, train_configs, held_out, frame_size)
+
+
+def scorers_stage(
+    preset: PipelinePreset,
+    root: Path,
+    manifest: Path,
+    *,
+    seed: int,
+    progress: bool,
+) -> dict[str, Any]:
+    """The backbone trained on the train split, then frozen, with a VLAAD-MIL head and a
+    clip-level VLAAD head; returns their open-loop metrics."""
+    dirs = scorer_dirs(root)
+    common = dict(
+        epochs=preset.head_epochs,
+        seed=seed,
+        n_seeds=1,
+        plots=preset.name != "smoke",
+        progress=progress,
+        cache_dir=root / "cache",
+    )
+    train_scorer(
+        manifest,
+        dirs["vlaad_mil"],
+        mil=True,
+        variants=("full",),
+        scorer_config=scorer_config(preset),
+        backbone_config=BackboneTrainConfig(steps=preset.backbone_steps),
+        **common,
+    )
+    train_scorer(
+        manifest,
+        dirs["vlaad"],
+        mil=False,
+        variants=("no_mil",),
+        backbone=dirs["vlaad_mil"] / "backbone",
+        **common,
+    )
+    out = {}
+    for name, d in dirs.items():
+        path = d / "metrics.json"
+        m = json.loads(path.read_text()) if path.is_file() else {}
+        out[name] = {k: m.get(k) for k in ("auc", "f1", "accuracy", "threshold", "split")}
+    return {"open_loop": out}
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """What the evaluate stage ran: routes x seeds of each row's agent factory."""
+
+    routes: Sequence[Route]
+    seeds: Sequence[int]
+    rollout: RolloutConfig
+    factories: Mapping[str, Any]
+
+
+def evaluate_stage(ev: Evaluation, path: Path, *, executor: Any, progress: bool) -> dict[str, Any]:
+    """Every row on routes x seeds, closed loop; the records go to ``path``."""
+    rows = evaluate(
+        ev.factories, ev.routes, ev.seeds, ev.rollout, executor=executor, progress=progress
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, rows)
+    return {"episodes": sum(len(v) for v in rows.values())}
+
+
+def read_records(path: Path) -> dict[str, list[dict[str, Any]]]:
+    """The per-episode records the evaluate stage wrote."""
+    return json.loads(path.read_text())

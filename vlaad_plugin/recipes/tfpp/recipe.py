@@ -1,0 +1,171 @@
+"""The TF++ recipe: the TF++-style policy in the pipeline.
+
+- ``demos``: expert demonstrations on the *training* scenario configurations with hindsight
+  labels (`vlaad_plugin.recipes.tfpp.demos`);
+- ``pretrain``: behaviour cloning -> the pretrained checkpoint;
+- ``finetune_data``: fresh expert demonstrations + DAgger states driven by the pretrained policy
+  and labelled by the expert's plan;
+- ``finetune``: 5 epochs at lr 1e-4 from the pretrained checkpoint, without the token, with the
+  VLAAD token, with the VLAAD-MIL token (same data, epochs and lr).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from vlaad_plugin.closedloop.rollout import RolloutConfig
+from vlaad_plugin.closedloop.routes import interleave_scenarios, parse_config_name
+from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
+from vlaad_plugin.recipes.base import (
+    DEMO_SEED_BASE,
+    FINETUNE_ROWS,
+    Episode,
+    StageContext,
+    demo_episodes,
+    finetune_episodes,
+    finetune_set_sizes,
+    stored_rates,
+)
+from vlaad_plugin.recipes.tfpp.agent import TFPPAgentFactory
+from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
+from vlaad_plugin.recipes.tfpp.demos import DaggerTask, DemoTask, hindsight_demonstrations
+from vlaad_plugin.recipes.tfpp.training import BCConfig, finetune, pretrain
+from vlaad_plugin.scorer import VLAADScorer
+from vlaad_plugin.token import RiskToken
+
+__all__ = ["TFPPRecipe", "policy_config"]
+
+
+def policy_config(preset: Any, frame_size: int) -> TFPPConfig:
+    """The TF++-style policy of a preset (``preset.policy``: tiny, small or default)."""
+    # use_target_point: the route's target point 20 m ahead (sim.navigation.route_target_point)
+    # sets the GRU's h0, as TF++'s target point; highway-env frames are world-aligned, so the
+    # route's direction is hard to read from pixels alone.
+    if preset.policy == "tiny":
+        return TFPPConfig.tiny(image_size=frame_size, use_target_point=True)
+    if preset.policy == "small":
+        return TFPPConfig.default(
+            image_size=frame_size,
+            use_target_point=True,
+            encoder_channels=(16, 32, 48, 64),
+            d_model=64,
+            num_heads=4,
+            num_layers=2,
+            dim_feedforward=128,
+        )
+    return TFPPConfig.default(image_size=frame_size, use_target_point=True)
+
+
+def _demo_task(ctx: StageContext, ep: Episode) -> DemoTask:
+    scenario, variant = parse_config_name(ep.config_name)
+    return DemoTask(
+        scenario,
+        variant,
+        ep.seed,
+        duration_s=ep.seconds,
+        num_waypoints=policy_config(ctx.preset, ctx.frame_size).num_waypoints,
+        frame_size=ctx.frame_size,
+    )
+
+
+@dataclass(frozen=True)
+class TFPPRecipe:
+    """The TF++-style policy (`vlaad_plugin.policies.tfpp`) behind `recipes.base.Recipe`."""
+
+    name: str = "tfpp"
+    dir_suffix: str = ""
+
+    def demos(self, ctx: StageContext) -> dict[str, Any]:
+        p = ctx.preset
+        episodes = demo_episodes(
+            ctx.train_configs, p.demo_episodes, p.demo_seconds, ctx.seed, DEMO_SEED_BASE
+        )
+        tasks = [_demo_task(ctx, ep) for ep in episodes]
+        data, info = hindsight_demonstrations(tasks, executor=ctx.executor, progress=ctx.progress)
+        data.save(ctx.data_dir / "demos.safetensors")
+        return info
+
+    def pretrain(self, ctx: StageContext) -> dict[str, Any]:
+        data = DrivingDataset.load(ctx.data_dir / "demos.safetensors")
+        policy, result = pretrain(
+            data,
+            policy_config(ctx.preset, ctx.frame_size),
+            epochs=ctx.preset.pretrain_epochs,
+            config=BCConfig(seed=ctx.seed),
+            seed=ctx.seed,
+            log=ctx.epoch_log,
+        )
+        policy.save_pretrained(ctx.policy_dirs["baseline"])
+        return {"rows": len(data), "history": result.history, "steps": result.steps}
+
+    def finetune_data(self, ctx: StageContext) -> dict[str, Any]:
+        # The fine-tuning set draws its episodes from the front of this order: every scenario first.
+        episodes = finetune_episodes(
+            interleave_scenarios(ctx.train_configs),
+            **finetune_set_sizes(ctx.preset, ctx.seed),
+        )
+        # Expert episodes get hindsight labels; in the DAgger ones the pretrained policy drives.
+        experts = [_demo_task(ctx, ep) for ep in episodes if ep.beta == 1.0]
+        pretrained = str(ctx.policy_dirs["baseline"].resolve())
+        daggers = [DaggerTask(pretrained, _demo_task(ctx, ep)) for ep in episodes if ep.beta < 1.0]
+        parts, info = [], {}
+        for key, tasks in (("expert", experts), ("dagger", daggers)):
+            if tasks:
+                part, info[key] = hindsight_demonstrations(
+                    tasks, executor=ctx.executor, progress=ctx.progress
+                )
+                parts.append(part)
+        data = DrivingDataset.concat(parts)
+        data.save(ctx.data_dir / "finetune.safetensors")
+        info["rows"] = len(data)
+        info["policy_rows"] = int((data["source"] == 1).sum())
+        return info
+
+    def finetune(self, ctx: StageContext) -> dict[str, Any]:
+        data = DrivingDataset.load(ctx.data_dir / "finetune.safetensors")
+        pretrained = TFPPStylePolicy.from_pretrained(ctx.policy_dirs["baseline"])
+        out = {}
+        for row, scorer in FINETUNE_ROWS:
+            token = None
+            if scorer is not None:
+                # Rows are stored at the frame rate: one token step per row.
+                token = RiskToken(
+                    VLAADScorer.from_pretrained(ctx.scorer_dirs[scorer]),
+                    frame_stride=stored_rates(ctx.rates).frame_stride,
+                )
+            t0 = time.perf_counter()
+            policy, result = finetune(
+                pretrained,
+                data,
+                epochs=ctx.preset.finetune_epochs,
+                lr=ctx.preset.finetune_lr,
+                token=token,
+                log=ctx.epoch_log,
+            )
+            policy.save_pretrained(ctx.policy_dirs[row])
+            out[row] = {
+                "epochs": result.epochs,
+                "steps": result.steps,
+                "expected_steps": result.expected_steps,
+                "final_loss": result.history[-1]["loss"],
+                "seconds": time.perf_counter() - t0,
+            }
+        return out
+
+    def rollout_config(self, ctx: StageContext) -> RolloutConfig:
+        return RolloutConfig(frame_size=ctx.frame_size)
+
+    def agent_factory(self, policy_dir: str, scorer_dir: str | None) -> TFPPAgentFactory:
+        return TFPPAgentFactory(policy_dir, scorer_dir)
+
+    def describe(self, ctx: StageContext) -> tuple[dict[str, Any], list[str]]:
+        finfo = ctx.info("finetune_data")
+        notes = [
+            "Policy data: expert demonstrations (hindsight labels = the expert's plan) on the "
+            "train-split configurations; fine-tuning set shared by the three fine-tuned rows: "
+            f"{finfo.get('rows')} rows ({finfo.get('policy_rows')} DAgger states of the pretrained "
+            "policy labelled by the expert's plan).",
+        ]
+        return policy_config(ctx.preset, ctx.frame_size).to_dict(), notes

@@ -1,0 +1,311 @@
+"""Behaviour cloning of the TF++-style policy: pre-training and the 5-epoch fine-tune.
+
+The recipe (paper, appendix "Downstream Integration"): pre-train by behaviour cloning on the
+privileged expert's demonstrations -> the *pretrained checkpoint*; then fine-tune it for **5
+epochs at lr 1e-4** with all other hyperparameters unchanged, either with the risk token (policy
+patched by :func:`vlaad_plugin.adapters.tfpp.inject_risk`, risk computed causally by a
+``RiskToken`` over each episode's frames) or without it (the "fine-tuned w/o VLAAD" control).
+
+Unlike TF++'s train script (whose ``--continue_epoch`` default makes a resumed 5-epoch run do
+nothing), :func:`train_bc` counts the optimiser steps it actually took and raises if they differ
+from ``epochs * batches_per_epoch``.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from vlaad_plugin.adapters.tfpp import inject_risk, is_risk_injected
+from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
+from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset, compute_risk
+from vlaad_plugin.strict import StrictConfig, check_bool, check_float, check_int
+
+__all__ = ["BCConfig", "TrainResult", "train_bc", "pretrain", "finetune"]
+
+
+@dataclass(frozen=True)
+class BCConfig(StrictConfig):
+    """Behaviour-cloning hyperparameters, shared by pre-training and fine-tuning.
+
+    Attributes:
+        lr: AdamW learning rate for pre-training (fine-tuning overrides it with 1e-4).
+        batch_size: samples per optimiser step.
+        weight_decay: AdamW weight decay.
+        amsgrad: AdamW's amsgrad flag (TF++ uses it).
+        grad_clip: max gradient norm (0 disables clipping).
+        seed: shuffling seed.
+    """
+
+    lr: float = 3e-4
+    batch_size: int = 32
+    weight_decay: float = 0.01
+    amsgrad: bool = True
+    grad_clip: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_float(self, "lr", minimum=0.0, inclusive=False)
+        check_int(self, "batch_size", minimum=1)
+        check_float(self, "weight_decay", minimum=0.0)
+        check_bool(self, "amsgrad")
+        check_float(self, "grad_clip", minimum=0.0)
+        check_int(self, "seed")
+
+
+@dataclass
+class TrainResult:
+    """What a training run did: per-epoch records and the optimiser steps actually taken."""
+
+    history: list[dict[str, float]] = field(default_factory=list)
+    steps: int = 0
+    expected_steps: int = 0
+    config: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def epochs(self) -> int:
+        return len(self.history)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _checked_risk(policy, data: DrivingDataset, epochs: int, risk) -> np.ndarray | None:
+    """Validate `train_bc`'s inputs; returns ``risk`` as (N,) float32 (None: no risk input)."""
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
+        raise ValueError(f"epochs must be an int >= 1, got {epochs!r}")
+    n = len(data)
+    if n == 0:
+        raise ValueError("train_bc expected a non-empty dataset, got 0 rows")
+    pc = policy.config
+    if data["waypoints"].shape[1] != pc.num_waypoints:
+        raise ValueError(
+            f"dataset has {data['waypoints'].shape[1]} waypoints per row but the policy predicts "
+            f"{pc.num_waypoints} — collect with horizon/every matching num_waypoints"
+        )
+    if data["frames"].shape[1:3] != (pc.image_size, pc.image_size):
+        raise ValueError(
+            f"dataset frames are {data['frames'].shape[1:3]} but the policy expects "
+            f"{(pc.image_size, pc.image_size)} — collect with frame_size={pc.image_size}"
+        )
+    injected = is_risk_injected(policy)
+    if injected and risk is None:
+        raise ValueError("the policy is risk-injected: pass risk= (N,) or use finetune(token=...)")
+    if risk is not None:
+        if not injected:
+            raise ValueError("risk given but the policy has no risk input: apply inject_risk first")
+        risk = np.asarray(risk, dtype=np.float32).reshape(-1)
+        if risk.shape != (n,):
+            raise ValueError(f"risk must be (N,) = ({n},), got {risk.shape}")
+    if pc.use_target_point and "target_point" not in data:
+        raise ValueError(
+            "policy.config.use_target_point is True but the dataset has no target_point"
+        )
+    return risk
+
+
+def train_bc(
+    policy,
+    data: DrivingDataset,
+    *,
+    epochs: int,
+    config: BCConfig | None = None,
+    lr: float | None = None,
+    risk: np.ndarray | None = None,
+    log: Callable[[str], None] | None = print,
+    parallel=None,
+) -> TrainResult:
+    """Behaviour cloning (L1 waypoints + weighted CE speed classes) with AdamW, in place.
+
+    Args:
+        policy: a ``TFPPStylePolicy`` (risk-injected iff ``risk`` is given).
+        data: the samples; waypoint count must match ``policy.config.num_waypoints``.
+        epochs: full passes over ``data`` (>= 1); every one is run, and counted.
+        config: hyperparameters (default ``BCConfig()``); ``lr`` overrides ``config.lr``.
+        risk: (N,) risk per row for a risk-injected policy.
+        log: called with one line per epoch (None: silent).
+        parallel: optional data-parallel hooks (None: one process, unchanged behaviour), e.g.
+            ``vlaad_plugin.distributed.ddp_policy.RowShardedDDP``: ``setup(policy)`` returns the
+            module to run forward (a DDP wrapper), ``rows(idx)`` this process's rows of the
+            global batch ``idx``, ``loss(policy, out, waypoints, speed_class, idx, rows)`` the
+            loss to back-propagate and the global batch's parts, ``teardown(policy)``.
+
+    Returns:
+        A :class:`TrainResult` with per-epoch mean loss / l1 / ce / seconds / steps.
+    """
+    config = config or BCConfig()
+    if lr is not None:
+        config = dataclasses.replace(config, lr=lr)
+    risk = _checked_risk(policy, data, epochs, risk)
+    injected = risk is not None
+    n = len(data)
+    pc = policy.config
+
+    device = next(policy.parameters()).device
+    optimizer = torch.optim.AdamW(
+        policy.parameters(), lr=config.lr, weight_decay=config.weight_decay, amsgrad=config.amsgrad
+    )
+    batches_per_epoch = math.ceil(n / config.batch_size)
+    result = TrainResult(expected_steps=epochs * batches_per_epoch, config=config.to_dict())
+    gen = np.random.default_rng(config.seed)
+    cls_targets = policy.speed_to_class(torch.from_numpy(data["target_speed"])).cpu()
+    model = parallel.setup(policy) if parallel is not None else policy
+    policy.train()
+    for epoch in range(epochs):
+        t0 = time.perf_counter()
+        order = gen.permutation(n)
+        sums = {"loss": 0.0, "l1": 0.0, "ce": 0.0}
+        steps = 0
+        for b in range(batches_per_epoch):
+            idx = np.sort(order[b * config.batch_size : (b + 1) * config.batch_size])
+            rows = parallel.rows(idx) if parallel is not None else idx  # this process's rows
+            image = torch.from_numpy(data["frames"][rows]).to(device)
+            speed = torch.from_numpy(data["speed"][rows]).to(device)
+            command = torch.from_numpy(data["command"][rows]).to(device)
+            tp = (
+                torch.from_numpy(data["target_point"][rows]).to(device)
+                if pc.use_target_point
+                else None
+            )
+            kwargs = {"risk": torch.from_numpy(risk[rows]).to(device)} if injected else {}
+            out = model(image, speed, command, tp, **kwargs)
+            waypoints = torch.from_numpy(data["waypoints"][rows])
+            if parallel is None:
+                loss, parts = policy.loss(out, waypoints, cls_targets[rows])
+            else:
+                loss, parts = parallel.loss(policy, out, waypoints, cls_targets, idx, rows)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if config.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip)
+            optimizer.step()
+            steps += 1
+            for k in sums:
+                sums[k] += parts[k] * len(idx)
+        result.steps += steps
+        record = {k: v / n for k, v in sums.items()}
+        record.update(epoch=epoch + 1, steps=steps, seconds=time.perf_counter() - t0)
+        result.history.append(record)
+        if log is not None:
+            log(
+                f"epoch {epoch + 1}/{epochs}: loss {record['loss']:.4f} (l1 {record['l1']:.4f}, "
+                f"ce {record['ce']:.4f}) {steps} steps {record['seconds']:.2f}s"
+            )
+    if parallel is not None:
+        parallel.teardown(policy)
+    policy.eval()
+    if result.steps != result.expected_steps or result.epochs != epochs:
+        raise RuntimeError(
+            f"training ran {result.epochs} epochs / {result.steps} steps, expected {epochs} / "
+            f"{result.expected_steps}"
+        )
+    return result
+
+
+def pretrain(
+    data: DrivingDataset,
+    policy_config=None,
+    *,
+    epochs: int = 30,
+    config: BCConfig | None = None,
+    seed: int = 0,
+    log: Callable[[str], None] | None = print,
+    parallel=None,
+):
+    """Train a fresh ``TFPPStylePolicy`` by behaviour cloning -> the pretrained checkpoint.
+
+    The hyperparameters are recorded in ``policy.metadata["train_config"]`` (saved by
+    ``save_pretrained``) so :func:`finetune` reuses them with only the learning rate changed.
+
+    Returns:
+        ``(policy, TrainResult)``.
+    """
+    if policy_config is None:
+        frame = int(data["frames"].shape[1])
+        policy_config = TFPPConfig.default(
+            image_size=frame, num_waypoints=int(data["waypoints"].shape[1])
+        )
+    config = config or BCConfig(seed=seed)
+    policy = TFPPStylePolicy(policy_config, seed=seed)
+    result = train_bc(policy, data, epochs=epochs, config=config, log=log, parallel=parallel)
+    policy.metadata = {
+        "train_config": config.to_dict(),
+        "pretrain": {"epochs": epochs, "steps": result.steps, "rows": len(data), "seed": seed},
+    }
+    return policy, result
+
+
+def finetune(
+    policy,
+    data: DrivingDataset,
+    epochs: int = 5,
+    lr: float = 1e-4,
+    token=None,
+    *,
+    risk: np.ndarray | None = None,
+    config: BCConfig | None = None,
+    copy_policy: bool = True,
+    log: Callable[[str], None] | None = print,
+    parallel=None,
+):
+    """Fine-tune a pretrained policy for ``epochs`` (5) at ``lr`` (1e-4), other settings unchanged.
+
+    Args:
+        policy: the pretrained ``TFPPStylePolicy`` (patched or not).
+        data: fine-tuning rows (expert demonstrations + expert-relabelled policy states).
+        epochs: 5 in the paper.
+        lr: 1e-4 in the paper.
+        token: a ``RiskToken``: the policy is patched with ``inject_risk`` (if not already) and
+            the risk of every row is computed causally with ``compute_risk(data, token)``.
+            ``None`` (and no ``risk``) gives the "fine-tuned w/o VLAAD" control.
+        risk: precomputed (N,) risk instead of ``token`` (e.g. ``data["risk"]``).
+        config: hyperparameters; default: the ones the pretrained checkpoint recorded in
+            ``policy.metadata["train_config"]``, else ``BCConfig()``.
+        copy_policy: train a deep copy (default) so the pretrained policy stays untouched.
+        log: per-epoch log line sink.
+        parallel: data-parallel hooks passed to :func:`train_bc` (None: one process).
+
+    Returns:
+        ``(policy, TrainResult)``; ``result.steps == epochs * ceil(N / batch_size)`` is checked.
+    """
+    if token is not None and risk is not None:
+        raise ValueError("pass either token= or risk=, not both")
+    if config is None:
+        recorded = getattr(policy, "metadata", {}).get("train_config")
+        config = BCConfig.from_dict(recorded) if recorded else BCConfig()
+    if copy_policy:
+        policy = copy.deepcopy(policy)
+    with_risk = token is not None or risk is not None
+    if with_risk and not is_risk_injected(policy):
+        policy = inject_risk(policy, inplace=True)
+    if not with_risk and is_risk_injected(policy):
+        raise ValueError(
+            "the policy is risk-injected but no token/risk was given; the w/o-VLAAD control "
+            "fine-tunes the unpatched pretrained policy"
+        )
+    if token is not None:
+        t0 = time.perf_counter()
+        risk = compute_risk(data, token)
+        if log is not None:
+            log(f"risk computed causally for {len(data)} rows in {time.perf_counter() - t0:.2f}s")
+    result = train_bc(
+        policy, data, epochs=epochs, config=config, lr=lr, risk=risk, log=log, parallel=parallel
+    )
+    meta = dict(getattr(policy, "metadata", {}))
+    meta["finetune"] = {
+        "epochs": epochs,
+        "lr": lr,
+        "steps": result.steps,
+        "rows": len(data),
+        "with_risk": with_risk,
+    }
+    policy.metadata = meta
+    return policy, result

@@ -1,0 +1,217 @@
+"""Training the offline default backbone end to end (the paper's simulated-data setting).
+
+Without a backbone checkpoint, `vlaad_plugin.training.train_scorer` first trains the video encoder
+of `ScorerConfig.embedded()` on the training split with a temporary adapter + detector
+(:func:`train_backbone`), then freezes it and trains the heads on its cached embeddings.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from vlaad_plugin.data import load_clip
+from vlaad_plugin.strict import StrictConfig, check_float, check_int
+from vlaad_plugin.training import losses as L
+from vlaad_plugin.training.cache import LoadedManifest, clip_window_indices, pad_to_window
+from vlaad_plugin.windows import snippet_starts
+
+__all__ = ["BackboneTrainConfig", "train_backbone"]
+
+
+@dataclass(frozen=True)
+class BackboneTrainConfig(StrictConfig):
+    """Budget of the offline default backbone's training (the paper's simulated-data setting).
+
+    Attributes:
+        steps: optimiser steps (the budget knob: ~0.1 s per window forward+backward on 2 cores).
+        batch_clips: clips per step; each gives two windows (the clip window and one snippet).
+        lr: Adam learning rate of the video encoder (heads use 10x).
+        weight_decay: Adam weight decay.
+    """
+
+    steps: int = 150
+    batch_clips: int = 8
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+
+    def __post_init__(self) -> None:
+        check_int(self, "steps", minimum=0, maximum=1_000_000)
+        check_int(self, "batch_clips", minimum=1)
+        check_float(self, "lr", minimum=0.0, inclusive=False)
+        check_float(self, "lr", maximum=1.0)
+        check_float(self, "weight_decay", minimum=0.0, maximum=1.0)
+
+
+class _HeldClips:
+    """Training clips decoded when first drawn, resized once to the model input (uint8), and
+    kept in memory up to ``hold_bytes``; beyond that they are decoded again each time."""
+
+    def __init__(self, scorer, manifest, records, train_idx, skip_bad: bool, hold_bytes: int):
+        self.scorer, self.manifest, self.records, self.train_idx = (
+            scorer,
+            manifest,
+            records,
+            train_idx,
+        )
+        self.skip_bad, self.hold_bytes = skip_bad, hold_bytes
+        self.held: dict[int, tuple[torch.Tensor, np.ndarray]] = {}  # clip -> (frames, starts)
+        self.held_bytes = 0
+        self.bad: set[int] = set()
+
+    def get(self, j: int) -> tuple[torch.Tensor, np.ndarray] | None:
+        """Frames ``(L, S, S, 3)`` uint8 and snippet starts of clip ``j`` (None: unreadable)."""
+        if j in self.held:
+            return self.held[j]
+        scorer, cfg = self.scorer, self.scorer.config
+        k = cfg.num_frames
+        rec = self.records[self.train_idx[j]]
+        try:
+            frames = pad_to_window(load_clip(rec, self.manifest.root), k)
+        except (ValueError, OSError) as err:
+            line = self.manifest.lines.get(rec.clip_id)
+            msg = (
+                f"{self.manifest.path}: manifest line {line} (clip {rec.clip_id!r}, "
+                f"frames {rec.frames!r}): {err}"
+            )
+            if not self.skip_bad:
+                raise ValueError(msg + " (pass --skip-bad to skip unreadable clips)") from None
+            self.bad.add(j)
+            return None
+        t = torch.from_numpy(np.ascontiguousarray(frames))
+        if t.shape[1:3] != (
+            cfg.image_size,
+            cfg.image_size,
+        ):  # the preprocessor then only normalises
+            x = scorer.preprocess(t)  # (L, 3, S, S) normalised
+            x = (x - scorer.preprocess.shift) / scorer.preprocess.scale
+            t = x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+        starts = snippet_starts(len(frames), k, cfg.snippet_stride)
+        cf = rec.collision_frame
+        if rec.label == "collision" and cf is not None:
+            covering = starts[(starts <= cf) & (starts + k > cf)]
+            starts = covering if covering.size else starts
+        if self.held_bytes + t.numel() <= self.hold_bytes:  # keep in memory up to the budget
+            self.held[j] = (t, starts)
+            self.held_bytes += t.numel()
+        return t, starts
+
+
+def _draw_batch(clips: _HeldClips, rng: np.random.Generator, n: int, batch_clips: int, k: int):
+    """Two windows (clip window, one snippet) from each of up to ``batch_clips`` readable clips:
+    (windows, picked clip indices)."""
+    bad = clips.bad
+    pool = np.setdiff1d(np.arange(n), np.fromiter(bad, dtype=np.int64, count=len(bad)))
+    if pool.size == 0:
+        raise ValueError(f"{clips.manifest.path}: no readable training clips")
+    batch, picked = [], []
+    for j in rng.permutation(pool)[: 2 * batch_clips]:
+        got = clips.get(int(j))
+        if got is None:
+            continue
+        frames, starts = got
+        batch.append(frames[torch.as_tensor(clip_window_indices(len(frames), k))])
+        s = int(rng.choice(starts))
+        batch.append(frames[s : s + k])
+        picked.append(int(j))
+        if len(picked) == batch_clips:
+            break
+    return batch, picked
+
+
+def _optimizer(scorer, weighting, config: BackboneTrainConfig) -> torch.optim.Adam:
+    """Adam: the video encoder at ``lr``, the temporary heads and loss weights at 10x."""
+    heads = list(scorer.adapter.parameters()) + list(scorer.detector.parameters())
+    return torch.optim.Adam(
+        [
+            {"params": list(scorer.video_encoder.parameters()), "lr": config.lr},
+            {"params": heads, "lr": config.lr * 10},
+            {"params": list(weighting.parameters()), "lr": config.lr * 10, "weight_decay": 0.0},
+        ],
+        weight_decay=config.weight_decay,
+    )
+
+
+def train_backbone(
+    scorer,
+    manifest: LoadedManifest,
+    train_idx: np.ndarray,
+    records: list,
+    captions: torch.Tensor,
+    config: BackboneTrainConfig,
+    seed: int,
+    progress: bool = True,
+    skip_bad: bool = False,
+    hold_bytes: int = 1 << 30,
+) -> dict[str, Any]:
+    """Train the video encoder end to end (with a temporary adapter + detector), then freeze it.
+
+    Each step takes ``batch_clips`` training clips and, from each, two windows: the clip window
+    (K frames over the whole clip, with the clip label) and one snippet (K consecutive frames) —
+    for a collision clip with a known ``collision_frame`` a snippet that contains it, otherwise a
+    random one — labelled with the clip label. Loss: uncertainty-weighted BCE + in-batch cosine
+    alignment of the adapted embedding to the frozen caption embedding.
+
+    Clips are decoded when first drawn and kept in memory (resized to the model input) up to
+    ``hold_bytes``; beyond that they are decoded again each time they are drawn.
+
+    Returns:
+        ``{"steps", "seconds", "final_loss", "skipped"}``.
+    """
+    info = {"steps": 0, "seconds": 0.0, "final_loss": float("nan")}
+    if config.steps == 0:
+        return info
+    start = time.perf_counter()
+    k = scorer.config.num_frames
+    rng = np.random.default_rng(seed)
+    clips = _HeldClips(scorer, manifest, records, train_idx, skip_bad, hold_bytes)
+    labels = torch.tensor([1.0 if records[i].label == "collision" else 0.0 for i in train_idx])
+    caps = captions[torch.as_tensor(train_idx)]
+    ids: dict[str, int] = {}
+    cap_ids = torch.tensor([ids.setdefault(records[i].caption, len(ids)) for i in train_idx])
+    pos_weight = L.pos_weight_from_labels(labels)
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        scorer.set_backbone_trainable(True)
+        scorer.train()
+        weighting = L.UncertaintyWeighting()
+        opt = _optimizer(scorer, weighting, config)
+        bar = None
+        if progress:
+            bar = tqdm(total=config.steps, desc="training backbone", unit="step", leave=False)
+        loss_value = float("nan")
+        try:
+            for step in range(config.steps):
+                batch, picked = _draw_batch(clips, rng, len(train_idx), config.batch_clips, k)
+                if not picked:
+                    continue
+                x = torch.stack(batch)  # (2b, K, S, S, 3)
+                pj = torch.as_tensor(np.repeat(np.asarray(picked), 2))  # (2b,)
+                adapted, logit = scorer.head(scorer.encode_pixels(scorer.pixel_values(x)))
+                y = labels[pj]
+                cls = L.weighted_bce(logit, y, pos_weight)
+                sim = L.cosine_embedding_loss(adapted, caps[pj], caption_ids=cap_ids[pj])
+                loss = weighting(sim=sim, cls=cls)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                loss_value = float(loss.detach())
+                info["steps"] = step + 1
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{loss_value:.3f}")
+        finally:
+            if bar is not None:
+                bar.close()
+            scorer.set_backbone_trainable(False)
+            scorer.eval()
+    info["seconds"] = time.perf_counter() - start
+    info["final_loss"] = loss_value
+    info["skipped"] = sorted(records[train_idx[j]].clip_id for j in clips.bad)
+    return info
