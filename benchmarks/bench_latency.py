@@ -1,17 +1,23 @@
-"""Per-tick latency of RiskToken: torch eager vs ONNX Runtime fp32 vs ONNX Runtime int8, CPU.
+"""Per-tick latency of RiskToken in a 20 Hz loop: p50 / p99 / max, sync vs async, CPU.
 
-    ./run python benchmarks/bench_latency.py [--configs tiny base] [--streams 1 8] [--threads 2]
-        [--ticks 40] [--workdir /tmp/vlaad-bench-latency] [--out results.json]
+    ./run python benchmarks/bench_latency.py --quick            # tiny + embedded, 30 ticks
+    ./run python benchmarks/bench_latency.py [--configs tiny embedded base] [--streams 1 8]
+        [--backends torch ort_fp32 ort_int8] [--modes sync async] [--threads 2] [--ticks 100]
+        [--max-age 5 10] [--on-stale wait stale] [--workdir /tmp/vlaad-bench-latency] [--reuse]
+        [--out results.json]
         [--manifest runs/x/manifest.jsonl --checkpoint runs/x]   # int8's AUC cost on real clips
 
-20 Hz control ticks with a 4 Hz frame (stride 5): the backbone runs on one tick in five, the other
-four return the cached token; "ms/tick" is the amortised cost (total time / ticks) for all streams
-together (wall clock), and "CPU ms/tick" the CPU time of the same ticks (with `--threads 1`
-the calling thread's: robust to other load on a shared machine). The three backends step the same frames, alternating tick by tick, so machine noise
-hits them alike; ratios come from the same run. Random weights unless `--checkpoint` (timing does
-not depend on them). The int8 accuracy cost is the max abs difference of probabilities against
-ORT fp32 (random and smooth clips), and with `--manifest` the AUC difference on its clips.
-Exported models are written under `--workdir` (base size: ~0.5 GB fp32), never into the repo.
+The loop is paced like a real control loop: a tick starts every 50 ms (20 Hz; at once when the
+previous tick overran), a frame enters every 5th tick (stride 5, 4 Hz), and the time of each
+`token.step` call is recorded. "sync" scores within `step` (the default token); "async" is
+`RiskToken(..., asynchronous=True, max_age=..., on_stale=...)`, which scores in a worker thread
+and returns the newest finished score with its age (ticks since that score's newest frame
+arrived). Each case (config x backend x streams x mode) runs alone, one after the other, so a
+worker thread never competes with another case. Random weights (timing does not depend on them).
+The machine's load average is printed before and after (other jobs share the CPU). The int8
+accuracy cost is the max abs difference of probabilities against ORT fp32 (random and smooth
+clips), and with `--manifest` the AUC difference on its clips. Exported models are written under
+`--workdir` (base size: ~0.5 GB fp32), never into the repo.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -30,8 +37,11 @@ import torch
 from vlaad_plugin import RiskToken, ScorerConfig, VLAADScorer, __version__
 from vlaad_plugin.export.onnx import export_onnx, quantize_int8
 from vlaad_plugin.export.runtime import OnnxScorer
+from vlaad_plugin.rates import DEFAULT_RATES
 
 BACKENDS = ("torch", "ort_fp32", "ort_int8")
+MODES = ("sync", "async")
+QUICK = {"configs": ["tiny", "embedded"], "ticks": 30}
 
 
 def smooth_clips(batch: int, size: int, seed: int) -> np.ndarray:
@@ -53,17 +63,21 @@ def smooth_clips(batch: int, size: int, seed: int) -> np.ndarray:
     return out
 
 
-def measure(tokens: dict[str, RiskToken], frames: np.ndarray, cpu_clock) -> dict[str, np.ndarray]:
-    """Per-tick (wall, CPU) seconds for every token, stepping all of them on each tick in turn."""
-    wall = {name: np.zeros(len(frames)) for name in tokens}
-    cpu = {name: np.zeros(len(frames)) for name in tokens}
+def paced_run(token: RiskToken, frames: np.ndarray, tick_s: float) -> tuple[np.ndarray, ...]:
+    """Step `token` once per `tick_s` (20 Hz); per-tick `step` seconds `(T,)` and ages `(T, N)`."""
+    seconds = np.zeros(len(frames))
+    ages = np.zeros((len(frames), frames.shape[1]), dtype=np.int64)
+    deadline = time.perf_counter()
     for t, frame in enumerate(frames):
-        for name, token in tokens.items():
-            start, start_cpu = time.perf_counter(), cpu_clock()
-            token.step(frame)
-            wall[name][t] = time.perf_counter() - start
-            cpu[name][t] = cpu_clock() - start_cpu
-    return {"wall": wall, "cpu": cpu}
+        pause = deadline - time.perf_counter()
+        if pause > 0:
+            time.sleep(pause)
+        start = time.perf_counter()
+        token.step(frame)
+        seconds[t] = time.perf_counter() - start
+        ages[t] = token.age
+        deadline = max(deadline + tick_s, time.perf_counter())  # an overrun starts the next now
+    return seconds, ages
 
 
 def export_pair(scorer: VLAADScorer, workdir: Path, tag: str, frame_size, reuse: bool) -> dict:
@@ -82,16 +96,8 @@ def export_pair(scorer: VLAADScorer, workdir: Path, tag: str, frame_size, reuse:
     return info
 
 
-def bench_config(name: str, args) -> list[dict]:
-    config = getattr(ScorerConfig, name)()
-    scorer = VLAADScorer(config, seed=0).eval()
-    size = config.image_size
-    files = export_pair(scorer, args.workdir, name, size, args.reuse)
-    options = {"intra_op_num_threads": args.threads, "inter_op_num_threads": 1}
-    ort = {
-        "ort_fp32": OnnxScorer(files["fp32"], **options),
-        "ort_int8": OnnxScorer(files["int8"], **options),
-    }
+def accuracy(scorer: VLAADScorer, files: dict, size: int, options: dict) -> dict:
+    """Max abs probability differences: ORT fp32 vs torch, ORT int8 vs ORT fp32."""
     clips = np.concatenate(
         [
             np.random.default_rng(1).integers(0, 256, (4, 8, size, size, 3), dtype=np.uint8),
@@ -99,59 +105,99 @@ def bench_config(name: str, args) -> list[dict]:
         ]
     )
     p_torch = scorer.predict_proba(clips)
-    p_fp32 = ort["ort_fp32"].predict_proba(clips)
-    p_int8 = ort["ort_int8"].predict_proba(clips)
-    accuracy = {
+    p_fp32 = OnnxScorer(files["fp32"], **options).predict_proba(clips)
+    p_int8 = OnnxScorer(files["int8"], **options).predict_proba(clips)
+    return {
         "fp32_vs_torch_max_abs_diff": float(np.abs(p_fp32 - p_torch).max()),
         "int8_vs_fp32_max_abs_diff": float(np.abs(p_int8 - p_fp32).max()),
     }
-    del ort
+
+
+def modes(args) -> list[tuple[str, dict]]:
+    """(label, RiskToken options) per mode: sync, and async for every max_age x on_stale."""
+    out = [("sync", {})] if "sync" in args.modes else []
+    if "async" in args.modes:
+        for max_age in args.max_age:
+            for on_stale in args.on_stale:
+                options = {"asynchronous": True, "max_age": max_age, "on_stale": on_stale}
+                out.append((f"async {on_stale} max_age={max_age}", options))
+    return out
+
+
+def make_token(backend: str, mode: dict, scorer, files: dict, args, options: dict) -> RiskToken:
+    kwargs = {"frame_stride": args.stride, **mode}
+    if backend == "torch":
+        return RiskToken(scorer, **kwargs)
+    return RiskToken.from_onnx(files[backend.removeprefix("ort_")], **kwargs, **options)
+
+
+def summarise(seconds: np.ndarray, ages: np.ndarray, args) -> dict:
+    ms = 1e3 * seconds
+    frame_ticks = np.arange(len(ms)) % args.stride == 0
+    scored = (ages >= 0).all(axis=1)  # (T,) ticks where every stream had a score
+    worst_age = ages[scored].max(axis=1) if scored.any() else np.full(1, -1)  # the oldest stream
+    return {
+        "ms_mean": float(ms.mean()),
+        "ms_p50": float(np.percentile(ms, 50)),
+        "ms_p99": float(np.percentile(ms, 99)),
+        "ms_max": float(ms.max()),
+        "ms_frame_tick_mean": float(ms[frame_ticks].mean()),
+        "deadline_miss_fraction": float((ms > 1e3 * DEFAULT_RATES.tick_s).mean()),
+        "age_p50": float(np.percentile(worst_age, 50)),
+        "age_max": int(worst_age.max()),
+        "ticks_without_score": int((~scored).sum()),
+    }
+
+
+def bench_config(name: str, args) -> list[dict]:
+    config = getattr(ScorerConfig, name)()
+    scorer = VLAADScorer(config, seed=0).eval()
+    size = config.image_size
+    needs_onnx = any(b != "torch" for b in args.backends)
+    files = export_pair(scorer, args.workdir, name, size, args.reuse) if needs_onnx else {}
+    options = {"intra_op_num_threads": args.threads, "inter_op_num_threads": 1}
+    quality = accuracy(scorer, files, size, options) if needs_onnx else {}
     rows = []
-    stride, ticks = args.stride, args.ticks
     for streams in args.streams:
         frames = np.random.default_rng(streams).integers(
-            0, 256, (ticks, streams, size, size, 3), dtype=np.uint8
+            0, 256, (args.ticks, streams, size, size, 3), dtype=np.uint8
         )
-        tokens = {"torch": RiskToken(scorer, frame_stride=stride)}
-        tokens["ort_fp32"] = RiskToken.from_onnx(files["fp32"], frame_stride=stride, **options)
-        tokens["ort_int8"] = RiskToken.from_onnx(files["int8"], frame_stride=stride, **options)
-        # One thread: all work runs on the calling thread, so its CPU time (thread_time) is the
-        # compute cost whatever else the machine runs; with more threads, process CPU time.
-        cpu_clock = time.thread_time if args.threads == 1 else time.process_time
-        measure(tokens, frames[: 2 * stride], cpu_clock)  # warm-up: fill buffers, settle
-        for token in tokens.values():
-            token.reset()
-        timing = measure(tokens, frames, cpu_clock)
-        seconds = timing["wall"]
-        frame_ticks = np.arange(ticks) % stride == 0
-        row = {"config": name, "streams": streams, "ticks": ticks, "stride": stride}
-        for backend in BACKENDS:
-            s = seconds[backend]
-            row[f"{backend}_ms_per_tick"] = 1e3 * s.mean()
-            row[f"{backend}_ms_frame_tick"] = 1e3 * s[frame_ticks].mean()
-            row[f"{backend}_ms_cached_tick"] = 1e3 * s[~frame_ticks].mean()
-            row[f"{backend}_cpu_ms_per_tick"] = 1e3 * timing["cpu"][backend].mean()
-        row["fp32_over_torch"] = row["ort_fp32_ms_per_tick"] / row["torch_ms_per_tick"]
-        row["int8_over_torch"] = row["ort_int8_ms_per_tick"] / row["torch_ms_per_tick"]
-        row.update(accuracy)
-        row["export_s"] = files.get("export_s")
-        row["fp32_mb"], row["int8_mb"] = files["fp32_mb"], files["int8_mb"]
-        rows.append(row)
-        print(_row_text(row), flush=True)
-        del tokens
+        for backend in args.backends:
+            for mode, mode_options in modes(args):
+                with make_token(backend, mode_options, scorer, files, args, options) as token:
+                    paced_run(token, frames[: args.stride], DEFAULT_RATES.tick_s)  # warm-up
+                    token.reset()
+                    seconds, ages = paced_run(token, frames, DEFAULT_RATES.tick_s)
+                row = {"config": name, "backend": backend, "streams": streams, "mode": mode}
+                row.update(ticks=args.ticks, stride=args.stride, **summarise(seconds, ages, args))
+                row.update(quality, export_s=files.get("export_s"))
+                rows.append(row)
+                print(_row_text(row), flush=True)
     return rows
+
+
+HEADER = (
+    "| config | backend | streams | mode | mean ms | p50 ms | p99 ms | max ms | frame-tick ms "
+    "| ticks > 50 ms | age p50 | age max | ticks without a score |\n|" + "---|" * 13
+)
 
 
 def _row_text(row: dict) -> str:
     return (
-        f"| {row['config']} | {row['streams']} | "
-        + " | ".join(f"{row[f'{b}_ms_per_tick']:.2f}" for b in BACKENDS)
-        + f" | {row['fp32_over_torch']:.2f} | {row['int8_over_torch']:.2f} | "
-        + " | ".join(f"{row[f'{b}_cpu_ms_per_tick']:.2f}" for b in BACKENDS)
-        + " | "
-        + " | ".join(f"{row[f'{b}_ms_frame_tick']:.1f}" for b in BACKENDS)
-        + f" | {row['int8_vs_fp32_max_abs_diff']:.2g} |"
+        f"| {row['config']} | {row['backend']} | {row['streams']} | {row['mode']} | "
+        + " | ".join(
+            f"{row[k]:.2f}" for k in ("ms_mean", "ms_p50", "ms_p99", "ms_max", "ms_frame_tick_mean")
+        )
+        + f" | {100 * row['deadline_miss_fraction']:.0f} % | {row['age_p50']:.0f} | "
+        f"{row['age_max']} | {row['ticks_without_score']} |"
     )
+
+
+def _uptime() -> str:
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        return f"load average {os.getloadavg()}"
 
 
 def manifest_auc(args) -> dict:
@@ -198,10 +244,19 @@ def manifest_auc(args) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--configs", nargs="*", default=["tiny", "base"])
+    parser.add_argument("--quick", action="store_true", help="tiny + embedded, 40 ticks")
+    parser.add_argument("--configs", nargs="*", default=["tiny", "embedded"])
+    parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
+    parser.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     parser.add_argument("--streams", nargs="+", type=int, default=[1, 8])
-    parser.add_argument("--ticks", type=int, default=40, help="measured ticks per case")
-    parser.add_argument("--stride", type=int, default=5, help="ticks per frame (20 Hz / 4 Hz)")
+    parser.add_argument("--ticks", type=int, default=100, help="measured ticks per case")
+    parser.add_argument("--stride", type=int, default=DEFAULT_RATES.frame_stride)
+    parser.add_argument(
+        "--max-age", nargs="+", type=int, default=[5], help="async: RiskToken max_age values"
+    )
+    parser.add_argument(
+        "--on-stale", nargs="+", default=["wait"], choices=["wait", "stale"], help="async modes"
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
         "--workdir", type=Path, default=Path(tempfile.gettempdir()) / "vlaad-bench-latency"
@@ -212,41 +267,39 @@ def main() -> None:
     parser.add_argument("--split", default="val")
     parser.add_argument("--out", type=Path, default=None, help="write the results as JSON")
     args = parser.parse_args()
+    if args.quick:
+        args.configs, args.ticks = QUICK["configs"], QUICK["ticks"]
     if args.manifest is not None and args.checkpoint is None:
         parser.error(
             "--manifest needs --checkpoint (a trained scorer: AUC of random weights is noise)"
         )
     torch.set_num_threads(args.threads)
     args.workdir.mkdir(parents=True, exist_ok=True)
+    import onnxruntime  # the [onnx] extra
+
     conditions = {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
         "threads": args.threads,
-        "load_average_start": os.getloadavg(),
+        "uptime_start": _uptime(),
         "torch": torch.__version__,
+        "onnxruntime": onnxruntime.__version__,
         "vlaad_plugin": __version__,
         "device": "cpu",
+        "max_age": args.max_age,
+        "on_stale": args.on_stale,
     }
-    import onnxruntime
-
-    conditions["onnxruntime"] = onnxruntime.__version__
     print(f"conditions: {json.dumps(conditions)}", flush=True)
-    print(
-        "| config | streams | torch ms/tick | ORT fp32 ms/tick | ORT int8 ms/tick | fp32/torch | "
-        "int8/torch | torch CPU ms/tick | fp32 CPU ms/tick | int8 CPU ms/tick | "
-        "torch ms frame tick | fp32 ms frame tick | int8 ms frame tick | int8 max abs dp |\n|"
-        + "---|"
-        * 14,
-        flush=True,
-    )
+    print(HEADER, flush=True)
     rows = [row for name in args.configs for row in bench_config(name, args)]
-    conditions["load_average_end"] = os.getloadavg()
+    conditions["uptime_end"] = _uptime()
     result = {"conditions": conditions, "rows": rows}
     if args.manifest is not None:
         result["int8_auc"] = manifest_auc(args)
         print(f"int8 AUC cost: {json.dumps(result['int8_auc'])}")
-    print(f"load average at end: {conditions['load_average_end']}")
+    print(f"uptime at start: {conditions['uptime_start']}")
+    print(f"uptime at end:   {conditions['uptime_end']}")
     if args.out is not None:
         text = json.dumps(result, indent=2, default=str) + "\n"
         fd, tmp = tempfile.mkstemp(dir=args.out.parent or ".", suffix=".tmp")

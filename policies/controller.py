@@ -201,14 +201,13 @@ class TFPPAgent:
     """
 
     def __init__(self, policy, controller: WaypointController | None = None, token=None) -> None:
-        from vlaad_plugin.adapters.tfpp import is_risk_injected
-
-        if token is not None and not is_risk_injected(policy):
+        reads_risk = bool(getattr(policy, "reads_risk", False))  # set by adapters.tfpp
+        if token is not None and not reads_risk:
             raise ValueError(
                 "a RiskToken was given but the policy has no risk input: apply "
                 "vlaad_plugin.adapters.tfpp.inject_risk(policy) first"
             )
-        if token is None and is_risk_injected(policy):
+        if token is None and reads_risk:
             raise ValueError("the policy is risk-injected: pass token= (a RiskToken)")
         self.policy = policy.eval()
         self.controller = controller or WaypointController()

@@ -260,6 +260,10 @@ class TFPPStylePolicy(nn.Module):
     also takes ``risk`` (B,) in [0, 1].
     """
 
+    #: True for a risk-injected copy (`vlaad_plugin.adapters.tfpp.inject_risk`), whose forward
+    #: takes ``risk=``; agents read it without importing the adapter.
+    reads_risk: bool = False
+
     def __init__(self, config: TFPPConfig | None = None, seed: int | None = None) -> None:
         super().__init__()
         if config is None:
@@ -364,7 +368,10 @@ class TFPPStylePolicy(nn.Module):
     # ---- the decoder pattern ----------------------------------------------------------------------
     def encode_image(self, image: torch.Tensor) -> torch.Tensor:
         """(B, S, S, 3) uint8 -> image tokens (B, g*g, D) with sine positional encoding."""
-        x = image.permute(0, 3, 1, 2).float().div(255.0).sub(0.5).div(0.25)  # (B, 3, S, S)
+        # contiguous(): a bare permute of NHWC frames runs the convs channels-last, whose CPU
+        # fp32 weight gradients were off by up to 1.8e-2 (relative) from float64 (NOTES.md).
+        x = image.permute(0, 3, 1, 2).contiguous().float().div(255.0).sub(0.5).div(0.25)
+        # x: (B, 3, S, S), NCHW-contiguous
         fmap = self.image_encoder(x)  # (B, D, g, g)
         tokens = fmap.flatten(2).transpose(1, 2)  # (B, g*g, D)
         return tokens + self.image_pos_encoding

@@ -1,6 +1,6 @@
 """vlaad-plugin: collision-risk tokens for driving agents.
 
-    from vlaad_plugin import RiskToken, VLAADScorer, ScorerConfig
+    from vlaad_plugin import RiskToken, VLAADScorer, ScorerConfig, RiskShield
 
 `RiskToken` and `ScorerConfig` import no torch (an ONNX-backed token runs on numpy +
 onnxruntime); `VLAADScorer` is imported on first use.
@@ -8,9 +8,10 @@ onnxruntime); `VLAADScorer` is imported on first use.
 
 from ._version import __version__
 from .config import ScorerConfig
+from .shield import RiskShield, ShieldConfig
 from .token import RiskToken
 
-__all__ = ["RiskToken", "ScorerConfig", "VLAADScorer", "__version__"]
+__all__ = ["RiskShield", "RiskToken", "ScorerConfig", "ShieldConfig", "VLAADScorer", "__version__"]
 
 
 def __getattr__(name: str):

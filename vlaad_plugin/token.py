@@ -13,14 +13,21 @@ ONNX Runtime with numpy only (`RiskToken.from_onnx`).
 
 from __future__ import annotations
 
+import weakref
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ._checks import check_uint8_frames
+from .rates import DEFAULT_RATES
+from .token_async import ON_STALE, ScoringWorker
 
-__all__ = ["RiskToken"]
+__all__ = ["RiskToken", "score_windows"]
+
+TOKEN_OPTIONS = ("buffer_size", "cache", "asynchronous", "max_age", "on_stale")
+"""Keyword arguments of `RiskToken` itself (the rest of `from_onnx`'s go to the backend)."""
 
 
 class _NumpyOps:
@@ -44,21 +51,35 @@ class RiskToken:
         frame_stride: a frame enters every `frame_stride` ticks (tick 0 after a reset included).
         cache: False recomputes everything every tick (the paper's naive loop: preprocess all K
             frames and run the backbone on every tick); only for benchmarks and tests.
+        asynchronous: True runs the backbone in a worker thread (`vlaad_plugin.token_async`):
+            `step` returns at once with the newest finished score, `age` says how old it is.
+            False (the default, for training and evaluation) scores within `step`, deterministic.
+        max_age: asynchronous only: the oldest score (ticks since its newest frame arrived) that
+            `step` returns as fresh; default `frame_stride`; at least `frame_stride - 1` (the age
+            of a fully caught-up score just before the next frame).
+        on_stale: asynchronous only: beyond `max_age`, or before a stream's first score, "wait"
+            blocks until the worker catches up; "stale" returns at once (NaN before the first
+            score) and flags the stream in `stale`.
 
     Example:
         >>> token = RiskToken(VLAADScorer(ScorerConfig.tiny(), seed=0), frame_stride=5)
         >>> p = token.step(frame)          # (H, W, 3) uint8 -> float in [0, 1]
         >>> ps = token.step(frames)        # (N, H, W, 3) uint8 -> (N,) float32, one per stream
         >>> token.reset(streams=[2])       # stream 2's episode ended
+        >>> with RiskToken(scorer, asynchronous=True, max_age=5) as token:  # a control loop
+        ...     p = token.step(frame); age = token.age  # age (ticks) of the score p
     """
 
     def __init__(
         self,
         scorer: Any,
         buffer_size: int | None = None,
-        frame_stride: int = 5,
+        frame_stride: int = DEFAULT_RATES.frame_stride,
         *,
         cache: bool = True,
+        asynchronous: bool = False,
+        max_age: int | None = None,
+        on_stale: str = "wait",
     ) -> None:
         backend = scorer.token_backend() if hasattr(scorer, "token_backend") else scorer
         for name in ("num_frames", "prepare", "score", "zeros", "index"):
@@ -86,6 +107,16 @@ class RiskToken:
         self.buffer_size = int(buffer_size)
         self.frame_stride = int(frame_stride)
         self.cache = bool(cache)
+        self.asynchronous = _check_async(asynchronous, self.cache)
+        self.max_age = _check_max_age(max_age, self.frame_stride)
+        self.on_stale = on_stale
+        if on_stale not in ON_STALE:
+            raise ValueError(f"on_stale must be one of {list(ON_STALE)}, got {on_stale!r}")
+        self._worker = None
+        if self.asynchronous:
+            # The worker holds the backend, never the token, so a dropped token stops it too.
+            self._worker = ScoringWorker(partial(score_windows, backend), self.max_age, on_stale)
+            weakref.finalize(self, self._worker.close)
         self._ops = backend if self.cache else _NumpyOps
         self._stats = {
             "ticks": 0,
@@ -102,12 +133,14 @@ class RiskToken:
         cls,
         directory: str | Path,
         buffer_size: int | None = None,
-        frame_stride: int = 5,
+        frame_stride: int = DEFAULT_RATES.frame_stride,
         *,
         device: str = "cpu",
         cache: bool = True,
+        **options: Any,
     ) -> RiskToken:
-        """A token over a scorer directory (`VLAADScorer.save_pretrained`, or a `vlaad train` run)."""
+        """A token over a scorer directory (`VLAADScorer.save_pretrained`, or a `vlaad train` run);
+        `options`: `asynchronous`, `max_age`, `on_stale`."""
         from .scorer import VLAADScorer
 
         return cls(
@@ -115,16 +148,18 @@ class RiskToken:
             buffer_size,
             frame_stride,
             cache=cache,
+            **options,
         )
 
     @classmethod
-    def from_onnx(cls, path: str | Path, frame_stride: int = 5, **kwargs: Any) -> RiskToken:
-        """A token over an exported ONNX scorer, run by ONNX Runtime (numpy only, no torch)."""
+    def from_onnx(
+        cls, path: str | Path, frame_stride: int = DEFAULT_RATES.frame_stride, **kwargs: Any
+    ) -> RiskToken:
+        """A token over an exported ONNX scorer, run by ONNX Runtime (numpy only, no torch);
+        `kwargs` are RiskToken's (`TOKEN_OPTIONS`) or the backend's (e.g. `intra_op_num_threads`)."""
         from .export.runtime import OnnxTokenBackend
 
-        backend_kwargs = {
-            k: kwargs.pop(k) for k in list(kwargs) if k not in ("buffer_size", "cache")
-        }
+        backend_kwargs = {k: kwargs.pop(k) for k in list(kwargs) if k not in TOKEN_OPTIONS}
         return cls(OnnxTokenBackend(path, **backend_kwargs), frame_stride=frame_stride, **kwargs)
 
     # ------------------------------------------------------------------ state
@@ -142,6 +177,12 @@ class RiskToken:
                 0, dtype=np.int64
             )  # ring position of the oldest frame / next write
             self._logits = np.zeros(0, dtype=np.float64)
+            self._now = 0  # ticks since the full reset (the clock of arrival ticks and ages)
+            self._arrived = np.zeros(0, dtype=np.int64)  # tick of each stream's newest frame
+            self._age = np.zeros(0, dtype=np.int64)
+            self._stale = np.zeros(0, dtype=bool)
+            if self._worker is not None:
+                self._worker.restart(0)
             return
         idx = np.atleast_1d(np.asarray(streams))
         if idx.dtype == bool or not np.issubdtype(idx.dtype, np.integer):
@@ -156,15 +197,31 @@ class RiskToken:
         self._filled[idx] = 0
         self._slot[idx] = 0
         self._logits[idx] = np.nan
+        self._arrived[idx] = -1
+        self._age[idx] = -1
+        if self._worker is not None:
+            self._worker.reset_streams(idx)
 
     def reset_stats(self) -> None:
         for key in self._stats:
             self._stats[key] = 0
 
+    def close(self) -> None:
+        """Stop the asynchronous worker (idempotent; nothing to stop for a synchronous token)."""
+        if self._worker is not None:
+            self._worker.close()
+
+    def __enter__(self) -> RiskToken:
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        self.close()
+
     @property
     def stats(self) -> dict[str, int]:
         """Counters since construction (or `reset_stats`): ticks (step calls), stream_ticks,
-        backbone_calls (clips scored), forward_passes (batched calls), frames_preprocessed."""
+        backbone_calls (clips scored; asynchronous: clips handed to the worker),
+        forward_passes (batched calls), frames_preprocessed."""
         return dict(self._stats)
 
     @property
@@ -184,6 +241,18 @@ class RiskToken:
     def probability(self) -> np.ndarray:
         """Last collision probability per stream `(N,)` float32."""
         return _sigmoid(self._logits).astype(np.float32)
+
+    @property
+    def age(self) -> np.ndarray:
+        """Per stream `(N,)` int64: ticks between the arrival of the newest frame the returned
+        score saw and the last step (0 on a frame tick when caught up; -1: no score yet)."""
+        return self._age.copy()
+
+    @property
+    def stale(self) -> np.ndarray:
+        """Per stream: the last returned score is older than `max_age` or missing (only with
+        `asynchronous=True, on_stale="stale"`; otherwise all False)."""
+        return self._stale.copy()
 
     @property
     def ready(self) -> np.ndarray:
@@ -232,13 +301,24 @@ class RiskToken:
             if single:
                 frames = frames[None]
             self._check_streams(frames, single)
+        if self._worker is not None and self._worker.closed:
+            raise RuntimeError("this RiskToken is closed; create a new one to keep scoring")
         arriving = np.flatnonzero(self.needs_frame)
         if arriving.size:
             self._push(frames, arriving)
+            self._arrived[arriving] = self._now
         dirty = arriving if self.cache else np.arange(self._num_streams)
-        if dirty.size:
-            self._score(dirty)
+        if self._worker is not None:
+            if dirty.size:
+                self._worker.submit(self._windows(dirty), dirty, self._now)
+                self._count_scored(len(dirty))
+            self._logits, self._age, self._stale = self._worker.collect(self._now)
+        else:
+            if dirty.size:
+                self._score(dirty)
+            self._age = np.where(self._arrived >= 0, self._now - self._arrived, -1)
         self._ticks += 1
+        self._now += 1
         self._stats["ticks"] += 1
         self._stats["stream_ticks"] += self._num_streams
         probs = _sigmoid(self._logits).astype(np.float32)
@@ -257,6 +337,11 @@ class RiskToken:
             self._filled = np.zeros(count, dtype=np.int64)
             self._slot = np.zeros(count, dtype=np.int64)
             self._logits = np.full(count, np.nan)
+            self._arrived = np.full(count, -1, dtype=np.int64)
+            self._age = np.full(count, -1, dtype=np.int64)
+            self._stale = np.zeros(count, dtype=bool)
+            if self._worker is not None:
+                self._worker.restart(count)
             return
         if count != self._num_streams:
             raise ValueError(
@@ -287,25 +372,64 @@ class RiskToken:
         self._slot[arriving] = (self._slot[arriving] + 1) % size
         self._filled[arriving] += 1
 
-    def _score(self, dirty: np.ndarray) -> None:
+    def _windows(self, dirty: np.ndarray) -> Any:
+        """The causal windows of the `dirty` streams, a copy `(M, K, *item)`, oldest frame first."""
         ops, size = self._ops, self.buffer_size
         order = (
             self._slot[dirty][:, None] + np.arange(size)[None, :]
         ) % size  # (M, K), oldest first
-        windows = self._buffer[ops.index(dirty[:, None]), ops.index(order)]  # (M, K, *item)
+        return self._buffer[ops.index(dirty[:, None]), ops.index(order)]  # (M, K, *item)
+
+    def _count_scored(self, clips: int) -> None:
+        self._stats["backbone_calls"] += clips
+        self._stats["forward_passes"] += 1
+
+    def _score(self, dirty: np.ndarray) -> None:
+        size = self.buffer_size
+        windows = self._windows(dirty)  # (M, K, *item)
         if not self.cache:
             flat = windows.reshape(-1, *windows.shape[2:])  # (M*K, H, W, 3)
             prepared = self.backend.prepare(flat)
             windows = prepared.reshape(len(dirty), size, *prepared.shape[1:])
             self._stats["frames_preprocessed"] += len(flat)
-        logits = np.asarray(self.backend.score(windows), dtype=np.float64).reshape(-1)
-        if logits.shape != (len(dirty),):
-            raise RuntimeError(f"backend returned {logits.shape} logits for {len(dirty)} windows")
-        if not np.isfinite(logits).all():
-            raise ValueError("the scorer produced a non-finite logit; its weights may be corrupt")
-        self._logits[dirty] = logits
-        self._stats["backbone_calls"] += len(dirty)
-        self._stats["forward_passes"] += 1
+        self._logits[dirty] = score_windows(self.backend, windows)
+        self._count_scored(len(dirty))
+
+
+def score_windows(backend: Any, windows: Any) -> np.ndarray:
+    """A token backend's float64 logits `(M,)` for windows `(M, K, *item)`, checked.
+
+    Shared by the synchronous path and the asynchronous worker (which raises the same errors).
+    """
+    logits = np.asarray(backend.score(windows), dtype=np.float64).reshape(-1)
+    if logits.shape != (len(windows),):
+        raise RuntimeError(f"backend returned {logits.shape} logits for {len(windows)} windows")
+    if not np.isfinite(logits).all():
+        raise ValueError("the scorer produced a non-finite logit; its weights may be corrupt")
+    return logits
+
+
+def _check_async(asynchronous: Any, cache: bool) -> bool:
+    if not isinstance(asynchronous, bool):
+        raise TypeError(f"asynchronous must be a bool, got {asynchronous!r}")
+    if asynchronous and not cache:
+        raise ValueError(
+            "asynchronous=True needs cache=True (the uncached loop is only for benchmarks)"
+        )
+    return asynchronous
+
+
+def _check_max_age(max_age: Any, frame_stride: int) -> int:
+    if max_age is None:
+        return frame_stride
+    if isinstance(max_age, bool) or not isinstance(max_age, int | np.integer):
+        raise TypeError(f"max_age must be an int (ticks), got {max_age!r}")
+    if max_age < frame_stride - 1:
+        raise ValueError(
+            f"max_age must be >= frame_stride - 1 = {frame_stride - 1} (a caught-up score is that "
+            f"old just before the next frame, so a smaller bound could never be met); got {max_age}"
+        )
+    return int(max_age)
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
