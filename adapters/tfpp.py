@@ -128,6 +128,7 @@ def inject_risk(
     d_model: int | None = None,
     batch_first: bool | None = None,
     inplace: bool = False,
+    seed: int = 0,
 ) -> nn.Module:
     """Return ``policy`` patched to consume the risk token (outputs identical at init).
 
@@ -140,6 +141,9 @@ def inject_risk(
         d_model: memory token width; inferred when omitted.
         batch_first: memory layout; inferred from ``nn.TransformerDecoder`` layers when omitted.
         inplace: patch ``policy`` itself instead of a deep copy.
+        seed: seeds the risk MLP's first layer, drawn from a generator of its own: the global
+            torch RNG is neither read nor advanced, so injecting the token changes nothing else
+            of a training run (its data order, its dropout masks).
 
     Returns:
         The patched module; call it as before plus ``risk=`` (see the module docstring).
@@ -178,7 +182,9 @@ def inject_risk(
         device = next(policy.parameters()).device
     except StopIteration:
         device = torch.device("cpu")
-    risk_encoder = nn.Sequential(nn.Linear(1, hidden), nn.ReLU(), nn.Linear(hidden, d_model))
+    with torch.random.fork_rng(devices=[]):  # the global RNG state is restored afterwards
+        torch.manual_seed(int(seed))
+        risk_encoder = nn.Sequential(nn.Linear(1, hidden), nn.ReLU(), nn.Linear(hidden, d_model))
     # Zero only the last connection: Δ = 0 at init, and dL/dW_last = grad * hidden != 0.
     nn.init.zeros_(risk_encoder[2].weight)
     nn.init.zeros_(risk_encoder[2].bias)
@@ -196,6 +202,7 @@ def inject_risk(
         "hidden": hidden,
         "d_model": d_model,
         "batch_first": batch_first,
+        "seed": int(seed),
     }
     return policy
 
@@ -252,6 +259,8 @@ _INT_DTYPES = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
 
 class _RiskPolicyMixin:
     """Forward with ``risk=``: computes Δ(risk) and hands it to the patched decoder."""
+
+    reads_risk = True
 
     def forward(self, *args, risk=None, **kwargs):
         r = _risk_tensor(risk, self.risk_encoder[0].weight.device)  # (B,)

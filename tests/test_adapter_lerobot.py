@@ -17,6 +17,7 @@ from _backends import tiny_lerobot_policy  # noqa: E402
 from lerobot.processor import make_default_pre_post_processors  # noqa: E402
 
 from vlaad_plugin.adapters import lerobot as adapter  # noqa: E402
+from vlaad_plugin.recipes.lerobot.data import STATE_NAMES  # noqa: E402
 
 torch.set_num_threads(1)
 N_STATE, IMG = 4, 32
@@ -304,7 +305,7 @@ def _episodes(n_ep=2, length=10, seed=0):
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n_ep):
-        state = rng.normal(size=(length, 5)).astype(np.float32)
+        state = rng.normal(size=(length, len(STATE_NAMES))).astype(np.float32)
         out.append(
             {
                 "image": rng.integers(0, 256, (length, IMG, IMG, 3), dtype=np.uint8),
@@ -329,7 +330,7 @@ def test_dataset_writer_round_trip(demo_dataset):
     ds, episodes = demo_dataset
     assert ds.meta.total_episodes == 2 and len(ds) == 20
     names = ds.meta.features["observation.state"]["names"]
-    assert names[-1] == "risk" and len(names) == 6
+    assert names[-1] == "risk" and len(names) == len(STATE_NAMES) + 1
     item = ds[13]  # episode 1, frame 3
     ep, t = episodes[1], 3
     assert int(item["episode_index"]) == 1 and int(item["frame_index"]) == t
@@ -348,14 +349,15 @@ def test_use_policy_stats_for_lerobot_train(tmp_path):
     from vlaad_plugin.recipes.lerobot.data import use_policy_stats, write_lerobot_dataset
 
     ds = write_lerobot_dataset(tmp_path / "ds", _episodes(1, 4, seed=3), fps=4, with_risk=True)
-    base = _tiny("act", n_state=5)
+    n = len(STATE_NAMES)
+    base = _tiny("act", n_state=n)
     pre, post = ft.make_processors(base, ds)
-    pre_r, _ = adapter.inject_risk_processors(pre, post, state_dim=5)
+    pre_r, _ = adapter.inject_risk_processors(pre, post, state_dim=n)
     # a "pretrained" normaliser that differs from the dataset's stats
-    pre_r.steps[-1].stats["observation.state"]["mean"] = np.arange(6, dtype=np.float32)
+    pre_r.steps[-1].stats["observation.state"]["mean"] = np.arange(n + 1, dtype=np.float32)
     use_policy_stats(ds.root, pre_r)
     stats = load_stats(ds.root)
-    np.testing.assert_array_equal(stats["observation.state"]["mean"], np.arange(6))
+    np.testing.assert_array_equal(stats["observation.state"]["mean"], np.arange(n + 1))
     assert stats["observation.state"]["std"][-1] == 1.0  # DEFAULT_RISK_STATS
     assert stats["action"]["count"][0] == 4  # the dataset's other stats are kept
     with pytest.raises(ValueError, match="width"):
@@ -373,7 +375,8 @@ def test_highway_expert_episode():
     np.testing.assert_array_equal(episode["risk"], np.full(4, 0.25, np.float32))
     # the project's scenario + privileged expert (vlaad_plugin.sim, policies.expert)
     (episode,) = collect_episodes(DemoConfig(scenario="highway", episodes=1, max_steps=2))
-    assert episode["image"].shape == (2, 64, 64, 3) and episode["state"].shape == (2, 5)
+    # the ego's own state only (speed, heading, lane offset): no other actor's ground truth
+    assert episode["image"].shape == (2, 64, 64, 3) and episode["state"].shape == (2, 3)
     with pytest.raises(ValueError, match="whole multiple"):
         DemoConfig(policy_frequency=5, simulation_frequency=12)
 
@@ -382,7 +385,7 @@ def test_finetune_moves_risk_weights_and_loss_falls(demo_dataset, tmp_path):
     from vlaad_plugin.recipes.lerobot import finetune as ft
 
     ds, _ = demo_dataset
-    base = _tiny("act", n_state=5)  # the dataset's STATE_NAMES
+    base = _tiny("act", n_state=len(STATE_NAMES))  # the dataset's STATE_NAMES
     pre, post = ft.make_processors(base, ft.open_dataset(ds, base.config))
     cfg = ft.FinetuneConfig(epochs=5, lr=1e-3, batch_size=20)  # one step per epoch: fast
     with_risk = ft.finetune(base, pre, post, ds, cfg, with_risk=True, output_dir=tmp_path / "ft")
@@ -403,7 +406,7 @@ def test_sample_every_trains_on_the_query_frames_only(demo_dataset):
     from vlaad_plugin.recipes.lerobot import finetune as ft
 
     ds, _ = demo_dataset  # 2 episodes x 10 frames: frames 0 and 5 of each are query frames
-    base = _tiny("act", n_state=5)
+    base = _tiny("act", n_state=len(STATE_NAMES))
     train = ft.open_dataset(ds, base.config)
     pre, post = ft.make_processors(base, train)
     cfg = ft.FinetuneConfig(epochs=2, lr=1e-4, batch_size=1, sample_every=5)

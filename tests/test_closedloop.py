@@ -165,13 +165,14 @@ def test_routes_cycle_configs_with_distinct_seeds():
     routes = make_routes(["merge/v3", "intersection/v3"], 5, duration_s=10.0)
     assert [r.config_name for r in routes] == ["merge/v3", "intersection/v3"] * 2 + ["merge/v3"]
     assert len({r.seed for r in routes}) == 5
-    assert routes[0].length_m == pytest.approx(160.0)  # 16 m/s x 10 s
+    assert routes[0].duration_s == 10.0 and routes[0].goal.kind == "road"  # past the barrier
+    assert routes[1].goal.kind == "exit"  # the planned exit
     assert Route.from_dict(routes[1].to_dict()) == routes[1]
     assert episode_seed(5, 0) == 5 and episode_seed(5, 1) != episode_seed(5, 2)
     with pytest.raises(ValueError, match="'<scenario>/v<variant>'"):
         make_routes(["merge"], 1)
     with pytest.raises(ValueError, match="variant"):
-        Route("merge", 9, 0, 10.0, 100.0)
+        Route("merge", 9, 0, 10.0)
 
 
 @settings(max_examples=50, deadline=None)
@@ -210,10 +211,11 @@ def test_rollout_constant_agent_on_a_real_route():
         assert rec["frames"].shape[1:] == (32, 32, 3) and rec["frames"].dtype == np.uint8
         assert rec["route"] == routes[0].name
     assert brake["km"] < idle["km"]  # braking drives less far
-    assert (
-        idle["route_completion"]
-        == pytest.approx(min(100.0, 100 * idle["km"] * 1000 / routes[0].length_m))
-        or idle["outcome"] == "completed"
+    assert brake["progress_m"] < idle["progress_m"]
+    # On the ramp, driving straight on is progress along the planned route.
+    assert idle["progress_m"] == pytest.approx(1000.0 * idle["km"], rel=1e-2)
+    assert idle["route_completion"] == pytest.approx(
+        100.0 * idle["progress_m"] / idle["route_length_m"]
     )
 
 
@@ -259,7 +261,9 @@ def test_results_json_schema_and_recompute(tmp_path):
             assert again[name][key] == pytest.approx(loaded["summary"][name][key])
     assert {t["b"] for t in loaded["wilcoxon"]} >= {"baseline", "finetune_no_token"}
     md = R.results_markdown(loaded)
-    assert "| Method | km (↑) | Col/km (↓) | RC (↑) | IS (↑) | DS (↑)" in md
+    assert "| Method | km ↑ | Col/km ↓ | RC ↑ | IS ↑ | DS ↑ |" in md
+    assert "| comparison (one-sided) | routes (non-zero) | ΔDS | 95 % CI of ΔDS |" in md
+    assert "All 4 rows tie on" in md and "ties" in loaded
     ds = loaded["summary"]["finetune_vlaad_mil"]["ds"]
     assert f"{ds:.2f}" in md
     broken = dict(loaded, rows={k: v for k, v in loaded["rows"].items() if k != "baseline"})

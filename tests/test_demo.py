@@ -98,6 +98,30 @@ def test_smoke_finetunes_every_row_for_five_epochs(smoke_run):
     assert is_risk_injected(from_pretrained(out / "policies/finetune_vlaad_mil"))
 
 
+def test_report_command_publishes_the_smoke_run_and_prints_its_tables(smoke_run, tmp_path, capsys):
+    from vlaad_plugin.cli import main
+    from vlaad_plugin.closedloop import tables
+
+    out, _ = smoke_run
+    assert main(["report", str(out / "results.json"), "--write", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    published = json.loads((tmp_path / "tfpp-smoke.json").read_text())
+    R.validate_results(published)
+    assert printed == tables.readme_tables(published)
+    assert tables.method_table(published) in printed
+    assert "| VLAAD-MIL > w/o VLAAD | 2 (" in printed and "| exact |" in printed
+    assert "Open loop: VLAAD-MIL AUC" in printed and "collision events" in printed
+    results = json.loads((out / "results.json").read_text())
+    assert published["rows"].keys() == results["rows"].keys()
+    for row, records in published["rows"].items():
+        assert all("risk" not in rec and "timing_ms" not in rec for rec in records)
+        assert [r["driving_score"] for r in records] == [
+            r["driving_score"] for r in results["rows"][row]
+        ]
+    assert published["wilcoxon"] == results["wilcoxon"] and published["ties"] == results["ties"]
+    assert results["config"]["open_loop"]["vlaad_mil"]["split_counts"]["collision_events"] >= 1
+
+
 def test_rerun_skips_finished_stages(smoke_run):
     out, _ = smoke_run
     before = (out / "eval/records.json").read_text()

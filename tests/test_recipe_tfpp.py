@@ -160,6 +160,7 @@ def test_finetune_with_token_moves_risk_weights_and_lowers_loss(pretrained, toke
         "steps": 25,
         "rows": len(data),
         "with_risk": True,
+        "cross_attention_dropout": 0.0,  # same dropout masks in every row
     }
 
 

@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 
+from vlaad_plugin.closedloop.progress import RouteGoal
 from vlaad_plugin.closedloop.rollout import RolloutConfig, run_episode
 from vlaad_plugin.closedloop.routes import Route
 from vlaad_plugin.sim.actors import Pedestrian
@@ -20,7 +21,7 @@ from vlaad_plugin.sim.env import CollideEnv
 
 PAPER_COEFFICIENT = {"pedestrian": 1.0, "vehicle": 0.70, "layout": 0.60, "offroad": 0.60}
 CONFIG = RolloutConfig(frame_size=32, record_risk=False)
-LONG = 1000.0  # route length no scripted agent completes
+LONG = RouteGoal("ahead", 1000.0)  # a motorway route no scripted agent completes
 
 
 def steer_towards(ego, point) -> float:
@@ -116,13 +117,19 @@ def expected_penalty(infractions) -> float:
 def test_a_scripted_crash_is_one_infraction_with_the_papers_penalty(
     agent, scenario, kind, other_class
 ):
-    route = Route(scenario, 0, 1, duration_s=20.0, length_m=LONG)
+    goal = LONG if scenario.startswith("highway") else None  # intersection: its planned exit
+    route = Route(scenario, 0, 1, duration_s=20.0, goal=goal)
     rec = run_episode(agent, route, 0, CONFIG)
     assert rec["outcome"] == "collision"
     assert [(i["type"], i["other_class"]) for i in rec["infractions"]] == [(kind, other_class)]
     assert not rec["infractions"][0].get("inferred", False)
     assert rec["infraction_penalty"] == pytest.approx(expected_penalty(rec["infractions"]))
-    assert rec["route_completion"] == pytest.approx(100.0 * 1000.0 * rec["km"] / LONG)
+    # RC is the progress along the planned route over the plan's length: never more than the
+    # distance driven (less when the ego swerves off the road).
+    assert rec["route_completion"] == pytest.approx(
+        100.0 * rec["progress_m"] / rec["route_length_m"]
+    )
+    assert 0.0 < rec["progress_m"] <= 1000.0 * rec["km"] + 1e-6
     assert 0.0 < rec["route_completion"] < 100.0
     assert rec["driving_score"] == pytest.approx(
         rec["route_completion"] * rec["infraction_penalty"]

@@ -2,7 +2,10 @@
 
 uint8 frames go in; preprocessing is a submodule, so training, streaming and ONNX export share it.
 A scorer saves to a directory: `config.json` (config, decision threshold, provenance, format
-version) and `model.safetensors` (every weight, backbone included). Loading is strict.
+version and, when trained here, `frame_stats`: the frames it was trained on, see
+`vlaad_plugin.frames`) and `model.safetensors` (every weight, backbone included). Loading is
+strict: unknown keys are refused; a checkpoint without `frame_stats` (older ones) loads, and its
+token then has nothing to check frames against.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from ._io import atomic_write_bytes
 from ._version import __version__
 from .backbone import VideoEncoder, freeze, load_xclip
 from .config import ScorerConfig
+from .frames import FRAME_STATS_KEY, FrameStats
 from .preprocess import FramePreprocessor
 
 __all__ = ["VLAADScorer", "lse_pool", "FORMAT", "FORMAT_VERSION"]
@@ -30,6 +34,16 @@ FORMAT = "vlaad-scorer"
 FORMAT_VERSION = 1
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
+CHECKPOINT_KEYS = (
+    "format",
+    "format_version",
+    "vlaad_plugin_version",
+    "config",
+    "threshold",
+    "provenance",
+    FRAME_STATS_KEY,
+)
+"""The keys a `config.json` may hold (anything else is refused)."""
 
 
 def lse_pool(snippet_logits: torch.Tensor, gamma: float, dim: int = -1) -> torch.Tensor:
@@ -87,6 +101,7 @@ class VLAADScorer(nn.Module):
             )
         self.threshold = 0.5
         self.provenance: dict[str, Any] = {}
+        self.frame_stats: FrameStats | None = None  # the training frames (None: not recorded)
         self.set_backbone_trainable(train_backbone)
 
     # ------------------------------------------------------------------ construction
@@ -236,6 +251,8 @@ class VLAADScorer(nn.Module):
             "threshold": float(self.threshold),
             "provenance": self.provenance,
         }
+        if self.frame_stats is not None:
+            document[FRAME_STATS_KEY] = self.frame_stats.to_dict()
         atomic_write_bytes(
             directory / CONFIG_NAME, (json.dumps(document, indent=2) + "\n").encode()
         )
@@ -267,6 +284,9 @@ class VLAADScorer(nn.Module):
         missing = [k for k in ("config", "threshold") if k not in document]
         if missing:
             raise ValueError(f"{path}: missing keys {missing}")
+        unknown = sorted(set(document) - set(CHECKPOINT_KEYS))
+        if unknown:
+            raise ValueError(f"{path}: unknown keys {unknown}; valid keys: {list(CHECKPOINT_KEYS)}")
         return document
 
     @classmethod
@@ -313,4 +333,9 @@ class VLAADScorer(nn.Module):
             )
         scorer.threshold = float(threshold)
         scorer.provenance = dict(document.get("provenance") or {})
+        if document.get(FRAME_STATS_KEY) is not None:
+            try:
+                scorer.frame_stats = FrameStats.from_dict(document[FRAME_STATS_KEY])
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"{directory / CONFIG_NAME}: {FRAME_STATS_KEY}: {err}") from err
         return scorer.to(device)

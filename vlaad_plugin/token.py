@@ -7,7 +7,9 @@ cached value. Warm-up is causal: before K frames have arrived, the window is lef
 earliest frame (`vlaad_plugin.windows.causal_window`). A token at tick t never depends on a frame
 that arrives after t.
 
-This module imports no torch: the scorer's backend does the tensor work, so the same class runs on
+Arriving frames are checked against the frames the scorer was trained on (`vlaad_plugin.frames`:
+on the first frames after a reset, then every 20th), with one `ForeignFramesWarning` per token
+(``on_foreign``). This module imports no torch: the scorer's backend does the tensor work, so the same class runs on
 ONNX Runtime with numpy only (`RiskToken.from_onnx`).
 """
 
@@ -21,12 +23,13 @@ from typing import Any
 import numpy as np
 
 from ._checks import check_uint8_frames
+from .frames import FrameCheck
 from .rates import DEFAULT_RATES
 from .token_async import ON_STALE, ScoringWorker
 
 __all__ = ["RiskToken", "score_windows"]
 
-TOKEN_OPTIONS = ("buffer_size", "cache", "asynchronous", "max_age", "on_stale")
+TOKEN_OPTIONS = ("buffer_size", "cache", "asynchronous", "max_age", "on_stale", "on_foreign")
 """Keyword arguments of `RiskToken` itself (the rest of `from_onnx`'s go to the backend)."""
 
 
@@ -60,6 +63,11 @@ class RiskToken:
         on_stale: asynchronous only: beyond `max_age`, or before a stream's first score, "wait"
             blocks until the worker catches up; "stale" returns at once (NaN before the first
             score) and flags the stream in `stale`.
+        on_foreign: frames unlike the scorer's training frames (`vlaad_plugin.frames`; checked on
+            the first frames after a reset, then sparsely): "warn" once per token with a
+            `ForeignFramesWarning`, "error" raises ValueError, "ignore" skips the check. A scorer
+            without recorded frame statistics (an old checkpoint) is not checked. The asynchronous
+            mode checks pixels only (an embedding would cost a backbone call on the control thread).
 
     Example:
         >>> token = RiskToken(VLAADScorer(ScorerConfig.tiny(), seed=0), frame_stride=5)
@@ -80,6 +88,7 @@ class RiskToken:
         asynchronous: bool = False,
         max_age: int | None = None,
         on_stale: str = "wait",
+        on_foreign: str = "warn",
     ) -> None:
         backend = scorer.token_backend() if hasattr(scorer, "token_backend") else scorer
         for name in ("num_frames", "prepare", "score", "zeros", "index"):
@@ -118,6 +127,10 @@ class RiskToken:
             self._worker = ScoringWorker(partial(score_windows, backend), self.max_age, on_stale)
             weakref.finalize(self, self._worker.close)
         self._ops = backend if self.cache else _NumpyOps
+        self.on_foreign = on_foreign
+        self._frame_check = FrameCheck.for_backend(
+            backend, on_foreign, embeddings=self.cache and not self.asynchronous
+        )
         self._stats = {
             "ticks": 0,
             "stream_ticks": 0,
@@ -140,7 +153,7 @@ class RiskToken:
         **options: Any,
     ) -> RiskToken:
         """A token over a scorer directory (`VLAADScorer.save_pretrained`, or a `vlaad train` run);
-        `options`: `asynchronous`, `max_age`, `on_stale`."""
+        `options`: `asynchronous`, `max_age`, `on_stale`, `on_foreign`."""
         from .scorer import VLAADScorer
 
         return cls(
@@ -183,6 +196,8 @@ class RiskToken:
             self._stale = np.zeros(0, dtype=bool)
             if self._worker is not None:
                 self._worker.restart(0)
+            if self._frame_check is not None:
+                self._frame_check.restart()
             return
         idx = np.atleast_1d(np.asarray(streams))
         if idx.dtype == bool or not np.issubdtype(idx.dtype, np.integer):
@@ -304,6 +319,8 @@ class RiskToken:
         if self._worker is not None and self._worker.closed:
             raise RuntimeError("this RiskToken is closed; create a new one to keep scoring")
         arriving = np.flatnonzero(self.needs_frame)
+        if self._frame_check is not None and arriving.size:
+            self._frame_check.observe(frames, arriving, self._full_windows)  # O(1) unless due
         if arriving.size:
             self._push(frames, arriving)
             self._arrived[arriving] = self._now
@@ -379,6 +396,11 @@ class RiskToken:
             self._slot[dirty][:, None] + np.arange(size)[None, :]
         ) % size  # (M, K), oldest first
         return self._buffer[ops.index(dirty[:, None]), ops.index(order)]  # (M, K, *item)
+
+    def _full_windows(self, count: int) -> Any:
+        """Up to `count` buffered windows of streams whose window holds K real frames, or None."""
+        full = np.flatnonzero(self.ready)[:count]
+        return self._windows(full) if full.size and self._buffer is not None else None
 
     def _count_scored(self, clips: int) -> None:
         self._stats["backbone_calls"] += clips

@@ -1,17 +1,24 @@
 """Closed-loop evaluation: routes, rollouts, CARLA-style metrics, Wilcoxon tests and reports.
 
 ```python
-from vlaad_plugin.closedloop import metrics, routes, rollout, stats, report
+from vlaad_plugin.closedloop import metrics, progress, routes, rollout, stats, tables, report
 ```
 
 - :mod:`~vlaad_plugin.closedloop.metrics`: route completion RC, infraction penalty IS (CARLA
   Leaderboard 2.1's ``1 / (1 + sum c_j n_j)`` and the older product form ``prod p_j ** n_j``),
   driving score DS = RC x IS, km and collisions per km.
-- :mod:`~vlaad_plugin.closedloop.routes`: evaluation routes = (held-out scenario, seed) pairs.
+- :mod:`~vlaad_plugin.closedloop.routes`: evaluation routes = (held-out scenario, seed) pairs,
+  each with a goal and a time budget from the scenario's geometry.
+- :mod:`~vlaad_plugin.closedloop.progress`: the planned route of an episode and the ego's
+  progress along it (what RC measures).
 - :mod:`~vlaad_plugin.closedloop.rollout`: one closed-loop episode of an agent on a route, and
   routes x seeds in worker processes behind a pluggable executor.
-- :mod:`~vlaad_plugin.closedloop.stats`: the route-paired one-sided Wilcoxon signed-rank test.
+- :mod:`~vlaad_plugin.closedloop.stats`: the route-paired one-sided Wilcoxon signed-rank test
+  (exact or normal approximation, said which), the bootstrap interval of ΔDS, the ties.
+- :mod:`~vlaad_plugin.closedloop.tables`: the Markdown tables, recomputed from the records.
 - :mod:`~vlaad_plugin.closedloop.report`: ``results.md``, ``results.json`` and the plots.
+- :mod:`~vlaad_plugin.closedloop.published`: ``vlaad report``, a run's results under
+  ``docs/results/`` and the README's tables from them.
 
 The evaluator knows no policy stack: agents arrive as factories (each recipe in
 `vlaad_plugin.recipes` has one). Submodules are imported on first use, so importing this package
@@ -22,7 +29,7 @@ from __future__ import annotations
 
 import importlib
 
-__all__ = ["metrics", "routes", "rollout", "stats", "report"]
+__all__ = ["metrics", "progress", "routes", "rollout", "stats", "tables", "report", "published"]
 
 
 def __getattr__(name: str):

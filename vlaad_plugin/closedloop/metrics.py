@@ -2,8 +2,11 @@
 
 The paper's appendix ("CARLA Leaderboard Scoring System") defines, per route *i*:
 
-- **route completion** ``R_i``: the percentage (0-100) of the route's length driven. A collision
-  ends the route (our env terminates on it); getting stuck ends it too ("agent blocked").
+- **route completion** ``R_i``: the percentage (0-100) of the route's length driven, measured
+  along the planned route (`vlaad_plugin.closedloop.progress`: the ego's projection onto the
+  planned roads, so weaving, driving back and forth or taking another exit earn nothing). A
+  collision ends the route (our env terminates on it); getting stuck ends it too ("agent
+  blocked"), and so does leaving the planned route (CARLA's route deviation).
 - **infraction penalty** ``P_i``. Two forms exist:
 
   * Leaderboard **2.1** (the paper's main metric, :func:`infraction_penalty`):
@@ -151,9 +154,9 @@ def route_completion(distance_m: float, route_length_m: float, *, completed: boo
     """Percentage (0-100) of the route driven: ``100 * min(1, distance / length)``.
 
     Args:
-        distance_m: metres driven along the route.
+        distance_m: metres of progress along the planned route.
         route_length_m: the route's length (> 0).
-        completed: the route ended by reaching its goal (e.g. an intersection exit): 100.
+        completed: the route ended by reaching its goal (the planned exit, the goal point): 100.
     """
     if not (math.isfinite(route_length_m) and route_length_m > 0):
         raise ValueError(f"route_length_m: expected a finite number > 0, got {route_length_m!r}")
@@ -184,18 +187,23 @@ def episode_record(
     route_length_m: float,
     infractions: list[dict[str, Any]],
     completed: bool = False,
+    progress_m: float | None = None,
     **extra: Any,
 ) -> dict[str, Any]:
-    """One results.json record: route, seed, km, route_completion (0-100), infractions,
-    infraction_penalty (LB 2.1), infraction_penalty_product (LB 1.0/2.0), driving_score, plus
-    ``extra`` keys (outcome, ticks, timings, ...)."""
-    rc = route_completion(distance_m, route_length_m, completed=completed)
+    """One results.json record: route, seed, km (``distance_m`` driven), route_completion
+    (0-100, from ``progress_m`` along the planned route; None: the distance driven is the
+    progress, as on a straight road), infractions, infraction_penalty (LB 2.1),
+    infraction_penalty_product (LB 1.0/2.0), driving_score, plus ``extra`` keys (outcome, ticks,
+    timings, ...)."""
+    progress = float(distance_m if progress_m is None else progress_m)
+    rc = route_completion(progress, route_length_m, completed=completed)
     penalty = infraction_penalty(infractions)
     return {
         "route": str(route),
         "seed": int(seed),
         "km": float(distance_m) / 1000.0,
         "route_length_m": float(route_length_m),
+        "progress_m": progress,
         "route_completion": rc,
         "infractions": [dict(i) for i in infractions],
         "infraction_penalty": penalty,

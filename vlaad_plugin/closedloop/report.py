@@ -6,13 +6,16 @@
      "rows": {"baseline": [record, ...], "finetune_no_token": [...], "finetune_vlaad": [...],
               "finetune_vlaad_mil": [...]},
      "summary": {row: metrics.aggregate(records)},
-     "wilcoxon": [{"a", "b", "alternative", "W", "p", "n", "n_nonzero", "mean_diff", ...}],
+     "wilcoxon": [{"a", "b", "alternative", "W", "p", "method", "n", "n_nonzero", "mean_diff",
+                   "ci95", ...}],
+     "ties": {"routes": [...], "episodes": [[route, seed], ...]},
      "routes": [route dicts], "seeds": [...], "config": {...}, "versions": {...},
      "timings": {...}}
 
 Each record has at least ``route``, ``seed``, ``km``, ``route_completion`` (0-100),
 ``infractions`` (a list, each with a ``type``), ``infraction_penalty`` and ``driving_score``:
-enough to recompute every number of the table (`recompute_summary` does).
+enough to recompute every number of the table (`recompute_summary` does; `closedloop.tables`
+renders the tables from the records, and ``vlaad report`` publishes a run under docs/results/).
 """
 
 from __future__ import annotations
@@ -26,7 +29,10 @@ from typing import Any
 import numpy as np
 
 from vlaad_plugin._io import atomic_write, atomic_write_json
+from vlaad_plugin.closedloop import tables
 from vlaad_plugin.closedloop.metrics import aggregate
+from vlaad_plugin.closedloop.stats import route_means, ties
+from vlaad_plugin.closedloop.tables import ROW_LABELS
 
 __all__ = [
     "ROWS",
@@ -45,12 +51,6 @@ __all__ = [
 
 FORMAT = "vlaad-closedloop-results"
 ROWS = ("baseline", "finetune_no_token", "finetune_vlaad", "finetune_vlaad_mil")
-ROW_LABELS = {
-    "baseline": "pretrained (baseline)",
-    "finetune_no_token": "fine-tuned 5 ep, w/o VLAAD",
-    "finetune_vlaad": "fine-tuned 5 ep, w/ VLAAD",
-    "finetune_vlaad_mil": "fine-tuned 5 ep, w/ VLAAD-MIL",
-}
 RECORD_KEYS = (
     "route",
     "seed",
@@ -103,6 +103,7 @@ def build_results(
             "rows": clean_rows,
             "summary": {name: aggregate(records) for name, records in clean_rows.items()},
             "wilcoxon": list(wilcoxon),
+            "ties": ties(clean_rows),
             "routes": list(routes),
             "seeds": list(seeds),
             "config": dict(config),
@@ -163,7 +164,8 @@ def _fmt(v: float | None, digits: int) -> str:
 
 
 def results_markdown(results: Mapping[str, Any], *, command: str | None = None) -> str:
-    """The results.md text: the table in the paper's columns, the tests, and an honest verdict."""
+    """The results.md text: the tables (`tables.readme_tables`), the product-form IS, an honest
+    verdict per comparison, per-tick and stage timings, notes and versions."""
     summary = results["summary"]
     rows = [r for r in ROWS if r in summary] + [r for r in summary if r not in ROWS]
     any_row = summary[rows[0]]
@@ -173,36 +175,24 @@ def results_markdown(results: Mapping[str, Any], *, command: str | None = None) 
         "",
         f"{any_row['routes']} held-out routes x {len(any_row['seeds'])} evaluation seed(s) "
         f"(seeds {any_row['seeds']}) per configuration; {any_row['episodes']} episodes per row. "
-        "km: total over the routes, mean over seeds; Col/km: collisions per km; RC, IS (CARLA "
-        "LB 2.1, 1 / (1 + sum c_j n_j)) and DS = RC x IS: means over episodes.",
+        "km: total over the routes, mean over seeds; Col/km: collisions per km; RC (along the "
+        "planned route), IS (CARLA LB 2.1, 1 / (1 + sum c_j n_j)) and DS = RC x IS: means over "
+        "episodes. Tests: one-sided Wilcoxon signed-rank, route-paired on the mean DS over seeds "
+        "(W = sum of ranks of the routes where A is better; zero differences dropped); ΔDS with a "
+        "percentile bootstrap 95 % interval over routes.",
         "",
-        "| Method | km (↑) | Col/km (↓) | RC (↑) | IS (↑) | DS (↑) | IS, product form |",
-        "|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    for name in rows:
-        s = summary[name]
-        lines.append(
-            f"| {ROW_LABELS.get(name, name)} | {_fmt(s['km'], 3)} | {_fmt(s['col_per_km'], 3)} | "
-            f"{_fmt(s['rc'], 2)} | {_fmt(s['is'], 3)} | {_fmt(s['ds'], 2)} | "
-            f"{_fmt(s.get('is_product'), 3)} |"
-        )
-    lines += [
+        tables.readme_tables(results).rstrip("\n"),
         "",
-        "One-sided Wilcoxon signed-rank tests, route-paired on the mean DS over seeds "
-        "(`scipy.stats.wilcoxon(a, b, alternative='greater')`; W = sum of ranks of the routes "
-        "where A is better):",
+        "IS in the product form (LB 1.0 / 2.0): "
+        + ", ".join(f"{ROW_LABELS.get(n, n)} {_fmt(summary[n].get('is_product'), 3)}" for n in rows)
+        + ".",
         "",
-        "| A > B | mean ΔDS | W | p | routes (non-zero) |",
-        "|---|---:|---:|---:|---:|",
+        "## Verdict (computed from the numbers above)",
+        "",
     ]
     for t in results.get("wilcoxon", []):
-        lines.append(
-            f"| {ROW_LABELS.get(t['a'], t['a'])} > {ROW_LABELS.get(t['b'], t['b'])} | "
-            f"{t['mean_diff']:+.2f} | {t['W']:g} | {t['p']:.3f} | {t['n']} ({t['n_nonzero']}) |"
-        )
-    lines += ["", "## Verdict (computed from the numbers above)", ""]
-    for t in results.get("wilcoxon", []):
-        a, b = ROW_LABELS.get(t["a"], t["a"]), ROW_LABELS.get(t["b"], t["b"])
+        a = ROW_LABELS.get(t["a"], t["a"])
+        b = ROW_LABELS.get(t["b"], t["b"])
         if t["p"] < 0.05 and t["mean_diff"] > 0:
             verdict = "significantly better (p < 0.05)"
         elif t["mean_diff"] > 0:
@@ -211,13 +201,33 @@ def results_markdown(results: Mapping[str, Any], *, command: str | None = None) 
             verdict = "no difference"
         else:
             verdict = "lower mean DS: no improvement"
-        lines.append(f"- {a} vs {b}: ΔDS {t['mean_diff']:+.2f}, {verdict}.")
+        ci = t.get("ci95")
+        interval = f" (95 % CI [{ci[0]:+.2f}, {ci[1]:+.2f}])" if ci else ""
+        lines.append(
+            f"- {a} vs {b}: ΔDS {t['mean_diff']:+.2f}{interval} over {t['n']} routes "
+            f"({t['n_nonzero']} non-zero), {verdict}."
+        )
     n_routes = any_row["routes"]
     if n_routes < 6:
         lines.append(
             f"- With {n_routes} routes the smallest possible one-sided p is 1/2^{n_routes} = "
             f"{0.5**n_routes:.3f}: this run cannot show significance at 0.05; use --preset full."
         )
+    lines += _timing_lines(results, rows)
+    notes = results.get("config", {}).get("notes")
+    if notes:
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in notes]
+    if command:
+        lines += ["", f"Command: `{command}`"]
+    versions = results.get("versions")
+    if versions:
+        lines += ["", "Versions: " + ", ".join(f"{k} {v}" for k, v in versions.items())]
+    return "\n".join(lines) + "\n"
+
+
+def _timing_lines(results: Mapping[str, Any], rows: Sequence[str]) -> list[str]:
+    """The per-tick and per-stage timing sections of results.md."""
+    lines: list[str] = []
     timings = results.get("timings", {})
     per_tick = timings.get("per_tick_ms")
     if per_tick:
@@ -232,22 +242,14 @@ def results_markdown(results: Mapping[str, Any], *, command: str | None = None) 
             t = per_tick.get(name)
             if t:
                 lines.append(
-                    f"| {ROW_LABELS.get(name, name)} | {t['policy']:.2f} | {t['token']:.2f} | "
-                    f"{t['sim']:.2f} | {t['render']:.2f} |"
+                    f"| {ROW_LABELS.get(name, name)} | {t['policy']:.2f} | "
+                    f"{t['token']:.2f} | {t['sim']:.2f} | {t['render']:.2f} |"
                 )
     stages = timings.get("stages_s")
     if stages:
         lines += ["", "## Stage timings (s)", ""]
         lines += [f"- {k}: {v:.1f}" for k, v in stages.items()]
-    notes = results.get("config", {}).get("notes")
-    if notes:
-        lines += ["", "## Notes", ""] + [f"- {n}" for n in notes]
-    if command:
-        lines += ["", f"Command: `{command}`"]
-    versions = results.get("versions")
-    if versions:
-        lines += ["", "Versions: " + ", ".join(f"{k} {v}" for k, v in versions.items())]
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def write_results_json(results: Mapping[str, Any], path: str | os.PathLike) -> Path:
@@ -267,8 +269,6 @@ def plot_ds_per_route(results: Mapping[str, Any], path: str | os.PathLike) -> Pa
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from vlaad_plugin.closedloop.stats import route_means
 
     rows = [r for r in ROWS if r in results["rows"]]
     means = {r: route_means(results["rows"][r]) for r in rows}

@@ -33,6 +33,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from tqdm.auto import tqdm
 
 from vlaad_plugin.closedloop.metrics import episode_record
+from vlaad_plugin.closedloop.progress import RouteProgress, plan_route
 from vlaad_plugin.closedloop.routes import Route, episode_seed
 from vlaad_plugin.executors import LocalExecutor
 from vlaad_plugin.policies.expert import PrivilegedExpert
@@ -79,6 +80,9 @@ class RolloutConfig(StrictConfig):
         stuck_speed_mps: below this speed the ego counts as standing still.
         stuck_seconds: standing still this long ends the route with a ``stuck`` infraction
             (CARLA's "agent blocked").
+        off_route_seconds: this long off the planned route (another exit, off the road) ends
+            the route, without an infraction of its own: RC charges it (CARLA's route
+            deviation).
         frame_stride: ticks between recorded frames (the token's stride: 4 Hz at 20 Hz ticks).
         record_risk: store the token's per-tick risk in the record (``risk`` list).
         record_frames: store the 4 Hz frames in the record (``frames`` array; for plots / GIFs,
@@ -89,6 +93,7 @@ class RolloutConfig(StrictConfig):
     frame_size: int = 128
     stuck_speed_mps: float = 0.5
     stuck_seconds: float = 6.0
+    off_route_seconds: float = 3.0
     frame_stride: int = DEFAULT_RATES.frame_stride
     record_risk: bool = True
     record_frames: bool = False
@@ -99,6 +104,7 @@ class RolloutConfig(StrictConfig):
         check_int(self, "frame_stride", minimum=1, maximum=200)
         check_float(self, "stuck_speed_mps", minimum=0.0, inclusive=False)
         check_float(self, "stuck_seconds", minimum=0.0, inclusive=False)
+        check_float(self, "off_route_seconds", minimum=0.0, inclusive=False)
         check_bool(self, "record_risk")
         check_bool(self, "record_frames")
 
@@ -214,6 +220,86 @@ def _timed_token(agent: Any) -> TimedToken | None:
     return timed
 
 
+def _stuck(ticks: int, dt: float, seconds: float) -> dict[str, Any]:
+    """The ``stuck`` infraction (CARLA's "agent blocked"): it ends the route."""
+    return {
+        "type": "stuck",
+        "tick": ticks,
+        "time_s": round(ticks * dt, 4),
+        "message": f"Agent stood still for {seconds:g} s",
+    }
+
+
+def _route_end(progress: RouteProgress, terminated: bool, off_route_ticks: int) -> str | None:
+    """How the route ends after this tick (None: it goes on), collisions aside."""
+    if progress.completed:
+        return "completed"
+    # The env ends an episode itself at any exit or the end of the road: short of the goal, the
+    # ego left the planned route (e.g. another intersection exit).
+    if terminated or progress.off_route_ticks >= off_route_ticks:
+        return "off_route"
+    return None
+
+
+@dataclass
+class _Drive:
+    """What the tick loop of one episode accumulates."""
+
+    infractions: list[dict[str, Any]] = field(default_factory=list)
+    frames: list[np.ndarray] = field(default_factory=list)
+    distance: float = 0.0
+    ticks: int = 0
+    outcome: str = "timeout"
+    t_act: float = 0.0
+    t_sim: float = 0.0
+    t_render: float = 0.0
+
+
+def _drive(env, act, route: Route, config: RolloutConfig, progress: RouteProgress) -> _Drive:
+    """Tick the episode ``env`` was reset to until the route ends (see `run_episode`)."""
+    d = _Drive()
+    dt = 1.0 / config.control_hz
+    stuck_ticks = int(math.ceil(config.stuck_seconds * config.control_hz))
+    off_route_ticks = int(math.ceil(config.off_route_seconds * config.control_hz))
+    still = 0
+    last_pos = np.array(env.unwrapped.vehicle.position, dtype=np.float64)
+    progress.update(last_pos)
+    for tick in range(int(round(route.duration_s * config.control_hz))):
+        t0 = time.perf_counter()
+        frame = render_frame(env)
+        t1 = time.perf_counter()
+        if config.record_frames and tick % config.frame_stride == 0:
+            d.frames.append(frame)
+        action = act(env, frame)
+        t2 = time.perf_counter()
+        _, _, terminated, truncated, info = env.step(action)
+        t3 = time.perf_counter()
+        d.t_render, d.t_act, d.t_sim = d.t_render + t1 - t0, d.t_act + t2 - t1, d.t_sim + t3 - t2
+        d.ticks += 1
+        ego = env.unwrapped.vehicle
+        pos = np.array(ego.position, dtype=np.float64)
+        d.distance += float(np.linalg.norm(pos - last_pos))
+        last_pos = pos
+        progress.update(pos)
+        new = _tick_infractions(env, info, d.ticks, dt)
+        d.infractions.extend(new)
+        if new or info.get("crashed"):
+            d.outcome = "collision"
+            break
+        end = _route_end(progress, terminated, off_route_ticks)
+        if end is not None:
+            d.outcome = end
+            break
+        still = still + 1 if float(ego.speed) < config.stuck_speed_mps else 0
+        if still >= stuck_ticks:
+            d.outcome = "stuck"
+            d.infractions.append(_stuck(d.ticks, dt, config.stuck_seconds))
+            break
+        if truncated:
+            break
+    return d
+
+
 def run_episode(
     agent: Any,
     route: Route,
@@ -222,13 +308,16 @@ def run_episode(
 ) -> dict[str, Any]:
     """Drive one closed-loop episode of ``agent`` on ``route``.
 
-    The episode ends when the route is complete (``route.length_m`` driven, or the env's own goal
-    reached, e.g. an intersection exit), on a collision (the env terminates), when the ego is
-    stuck (``stuck_seconds`` below ``stuck_speed_mps``), or when the time budget runs out.
+    The route is planned from the ego's start to ``route.goal`` (`progress.plan_route`) and the
+    ego's progress along the plan is measured every tick. The episode ends when the goal is
+    reached, on a collision (the env terminates), when the ego is stuck (``stuck_seconds`` below
+    ``stuck_speed_mps``), when it has left the planned route (``off_route_seconds`` off it, or
+    the env ended the episode at another exit), or when the time budget runs out.
 
     Returns:
         A results.json record (`metrics.episode_record`) with ``outcome`` (completed | collision |
-        stuck | timeout), ``ticks``, ``sim_seconds``, ``timing_ms`` (per-tick means of policy,
+        stuck | off_route | timeout), ``progress_m`` and ``route_length_m`` (the plan's),
+        ``route_plan``, ``ticks``, ``sim_seconds``, ``timing_ms`` (per-tick means of policy,
         token, sim step, render), ``token_stats``, optionally ``risk`` (per tick) and ``frames``
         ((F, S, S, 3) uint8 at ``frame_stride``).
     """
@@ -236,63 +325,12 @@ def run_episode(
     seed = episode_seed(route.seed, eval_seed)
     env = _route_env(route, config)
     timed = _timed_token(agent)
-    act = agent.act if hasattr(agent, "act") else agent
-    dt = 1.0 / config.control_hz
-    max_ticks = int(round(route.duration_s * config.control_hz))
-    stuck_ticks = int(math.ceil(config.stuck_seconds * config.control_hz))
-    infractions: list[dict[str, Any]] = []
-    frames: list[np.ndarray] = []
-    t_act = t_sim = t_render = 0.0
-    distance, still, ticks, outcome, completed = 0.0, 0, 0, "timeout", False
     try:
         env.reset(seed=seed)
         if hasattr(agent, "reset"):
             agent.reset()
-        ego = env.unwrapped.vehicle
-        last_pos = np.array(ego.position, dtype=np.float64)
-        for tick in range(max_ticks):
-            t0 = time.perf_counter()
-            frame = render_frame(env)
-            t1 = time.perf_counter()
-            if config.record_frames and tick % config.frame_stride == 0:
-                frames.append(frame)
-            action = act(env, frame)
-            t2 = time.perf_counter()
-            _, _, terminated, truncated, info = env.step(action)
-            t3 = time.perf_counter()
-            t_render += t1 - t0
-            t_act += t2 - t1
-            t_sim += t3 - t2
-            ticks += 1
-            ego = env.unwrapped.vehicle
-            pos = np.array(ego.position, dtype=np.float64)
-            distance += float(np.linalg.norm(pos - last_pos))
-            last_pos = pos
-            new = _tick_infractions(env, info, ticks, dt)
-            infractions.extend(new)
-            if new or info.get("crashed"):
-                outcome = "collision"
-                break
-            if distance >= route.length_m:
-                outcome, completed = "completed", True
-                break
-            if terminated:  # the env's goal (intersection exit, end of the merge road)
-                outcome, completed = "completed", True
-                break
-            still = still + 1 if float(ego.speed) < config.stuck_speed_mps else 0
-            if still >= stuck_ticks:
-                outcome = "stuck"
-                infractions.append(
-                    {
-                        "type": "stuck",
-                        "tick": ticks,
-                        "time_s": round(ticks * dt, 4),
-                        "message": f"Agent stood still for {config.stuck_seconds:g} s",
-                    }
-                )
-                break
-            if truncated:
-                break
+        progress = RouteProgress(plan_route(env, route.goal), env.unwrapped.road.network)
+        d = _drive(env, agent.act if hasattr(agent, "act") else agent, route, config, progress)
     finally:
         env.close()
         if timed is not None:
@@ -301,24 +339,26 @@ def run_episode(
     extra: dict[str, Any] = {
         "scenario": route.config_name,
         "episode_seed": seed,
-        "outcome": outcome,
-        "ticks": ticks,
-        "sim_seconds": round(ticks * dt, 4),
-        "timing_ms": _timing_ms(ticks, t_act, t_token, t_sim, t_render),
+        "outcome": d.outcome,
+        "route_plan": progress.plan.to_dict(),
+        "ticks": d.ticks,
+        "sim_seconds": round(d.ticks / config.control_hz, 4),
+        "timing_ms": _timing_ms(d.ticks, d.t_act, t_token, d.t_sim, d.t_render),
     }
     if timed is not None:
         extra["token_stats"] = dict(getattr(timed.inner, "stats", {}) or {})
         if config.record_risk:
             extra["risk"] = [round(r, 5) for r in timed.trace]
     if config.record_frames:
-        extra["frames"] = np.stack(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8)
+        extra["frames"] = np.stack(d.frames) if d.frames else np.zeros((0, 1, 1, 3), np.uint8)
     return episode_record(
         route=route.name,
         seed=eval_seed,
-        distance_m=distance,
-        route_length_m=route.length_m,
-        infractions=infractions,
-        completed=completed,
+        distance_m=d.distance,
+        route_length_m=progress.plan.length_m,
+        progress_m=progress.best_m,
+        infractions=d.infractions,
+        completed=d.outcome == "completed",
         **extra,
     )
 

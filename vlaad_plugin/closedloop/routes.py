@@ -1,15 +1,36 @@
 """Evaluation routes: (held-out scenario configuration, seed) pairs — the Town 13 analogue.
 
 A *route* is one scenario configuration (``"<scenario>/v<variant>"``, the unit of the dataset's
-train/val split) reset with one seed, with a time budget ``duration_s`` and a length ``length_m``
-to complete. It is complete when the ego has driven ``length_m`` metres (or reached its goal, e.g.
-an intersection exit); a collision or getting stuck ends it early, and the time budget running out
-ends it with the share driven so far (CARLA's route timeout).
+train/val split) reset with one seed, with a goal in the road network and a time budget
+``duration_s``. Each episode plans the roads from the ego's start to the goal
+(`vlaad_plugin.closedloop.progress`) and measures route completion as the progress of the ego's
+projection onto them. The route is complete when the ego reaches the goal; a collision, getting
+stuck or leaving the planned route (another exit, off the road) ends it early, and the time
+budget running out ends it with the share driven so far (CARLA's route timeout).
 
-``length_m = reference_speed(scenario) * duration_s``: `REFERENCE_SPEED_MPS` is a traffic-flow
-speed below the road's free-flow speed (motorway traffic in highway-env drives 20-30 m/s; the
-urban scenes ~8-10 m/s with yielding), so an agent that keeps up with traffic completes the
-route, and one that stalls or crawls does not.
+**Goals, from the scenario geometry** (`ROUTE_GOALS`; each reaches the scenario's hard part):
+
+- ``highway``: 250 m along the motorway from the start (dense traffic, lane changes; there is no
+  fixed hard part, so the length is the old 12 s budget's 216 m rounded up);
+- ``highway-blocked``: 330 m: past the second stalled object, which `sim.env` places 250-310 m
+  ahead of the start (the first one 90-150 m; s0 + 120 + 160 k +- 30);
+- ``merge``: 40 m into the road after the merge (x = 350): the ramp ends in a barrier at
+  x = 310, so an ego starting on the ramp (x = 52-90) must merge to get there; the env itself
+  ends the episode at x > 370;
+- ``roundabout``: 40 m from the start of the planned exit lane (28 m long): through the entry,
+  round the ring to the drawn exit, and 12 m onto the road beyond, past the exit's pedestrian
+  crossing (~6 m);
+- ``intersection``: 25 m along the planned exit road (highway-env's own arrival distance): across
+  the junction by the drawn exit, past its pedestrian crossing. Any other exit does not count.
+
+**Time budgets** (`route_duration_s`): ``ceil(TIME_SLACK * NOMINAL_LENGTH_M / reference
+speed)``: `NOMINAL_LENGTH_M` is the scenario's longest plan (measured over 40 seeds of every
+variant: highway 250, highway-blocked 330, merge 320 from the main-road start at x = 30, 272-297
+from the ramp; roundabout 160 by the left exit of the 24 m ring, 84-148 otherwise; intersection
+95, 62-95), `REFERENCE_SPEED_MPS` a traffic-flow speed below the road's free-flow speed (motorway
+traffic in highway-env drives 20-30 m/s; the urban scenes ~8-10 m/s with yielding), and
+`TIME_SLACK` = 1.25 lets an agent that keeps up with traffic finish, with time to yield. Budgets:
+highway 18 s, highway-blocked 26 s, merge 25 s, roundabout 29 s, intersection 20 s.
 
 Evaluation seeds: each route is driven under several *evaluation seeds* (the paper's 3 runs). The
 env is reset with ``episode_seed(route.seed, eval_seed)``: seed 0 is the route's own seed, others
@@ -23,26 +44,54 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, fields
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any
+from typing import Any, Self
+
+from vlaad_plugin._io import atomic_write_json
+from vlaad_plugin.closedloop.progress import RouteGoal
+from vlaad_plugin.data.manifest import read_manifest
+from vlaad_plugin.sim.scenarios import get_scenario
+from vlaad_plugin.strict import StrictConfig, check_float, check_int
 
 __all__ = [
+    "NOMINAL_LENGTH_M",
     "REFERENCE_SPEED_MPS",
+    "ROUTE_GOALS",
     "ROUTE_SEED_BASE",
+    "TIME_SLACK",
     "Route",
     "episode_seed",
     "held_out_configs",
     "interleave_scenarios",
     "make_routes",
     "parse_config_name",
+    "route_duration_s",
     "save_routes",
     "load_routes",
 ]
 
-REFERENCE_SPEED_MPS = MappingProxyType(
+ROUTE_GOALS: Mapping[str, RouteGoal] = MappingProxyType(
+    {
+        "highway": RouteGoal("ahead", 250.0),
+        "highway-blocked": RouteGoal("ahead", 330.0),
+        "merge": RouteGoal("road", 40.0, ("c", "d")),
+        "roundabout": RouteGoal("exit", 40.0),
+        "intersection": RouteGoal("exit", 25.0),
+    }
+)
+NOMINAL_LENGTH_M: Mapping[str, float] = MappingProxyType(
+    {
+        "highway": 250.0,
+        "highway-blocked": 330.0,
+        "merge": 320.0,
+        "roundabout": 160.0,
+        "intersection": 95.0,
+    }
+)
+REFERENCE_SPEED_MPS: Mapping[str, float] = MappingProxyType(
     {
         "highway": 18.0,
         "highway-blocked": 16.0,
@@ -51,10 +100,22 @@ REFERENCE_SPEED_MPS = MappingProxyType(
         "intersection": 6.0,
     }
 )
+TIME_SLACK = 1.25
 ROUTE_SEED_BASE = (
     9_000_000  # disjoint from `vlaad collect` seeds (< 8e6 for seed 0) and the policy data
 )
 _EVAL_SEED_STRIDE = 7_919
+
+
+def route_duration_s(scenario: str, reference_speed: Mapping[str, float] | None = None) -> float:
+    """The time budget of a scenario's routes (see the module docstring), whole seconds."""
+    speeds = {**REFERENCE_SPEED_MPS, **(reference_speed or {})}
+    if scenario not in speeds or scenario not in NOMINAL_LENGTH_M:
+        raise ValueError(
+            f"no reference speed / nominal route length for scenario {scenario!r}; known: "
+            f"{sorted(NOMINAL_LENGTH_M)} (pass duration_s= for another one)"
+        )
+    return float(math.ceil(TIME_SLACK * NOMINAL_LENGTH_M[scenario] / speeds[scenario] - 1e-9))
 
 
 def episode_seed(route_seed: int, eval_seed: int) -> int:
@@ -66,7 +127,7 @@ def episode_seed(route_seed: int, eval_seed: int) -> int:
 
 
 @dataclass(frozen=True)
-class Route:
+class Route(StrictConfig):
     """One evaluation route.
 
     Attributes:
@@ -74,36 +135,31 @@ class Route:
         variant: the scenario variant (``scenario/v<variant>`` is the held-out configuration).
         seed: the route's env reset seed.
         duration_s: time budget; the route times out after it.
-        length_m: metres to drive to complete the route.
+        goal: where the route ends (`progress.RouteGoal`); None takes the scenario's
+            `ROUTE_GOALS` entry, so a route always names its goal.
     """
 
     scenario: str
     variant: int
     seed: int
     duration_s: float
-    length_m: float
+    goal: RouteGoal | None = None
 
     def __post_init__(self) -> None:
-        from vlaad_plugin.sim.scenarios import get_scenario
-
         spec = get_scenario(self.scenario)
-        if isinstance(self.variant, bool) or not isinstance(self.variant, int):
-            raise TypeError(f"Route.variant: expected an int, got {type(self.variant).__name__}")
-        if not 0 <= self.variant < len(spec.variants):
-            raise ValueError(
-                f"Route.variant: expected in [0, {len(spec.variants) - 1}] for {self.scenario!r}, "
-                f"got {self.variant}"
-            )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"Route.seed: expected an int >= 0, got {self.seed!r}")
-        for name in ("duration_s", "length_m"):
-            v = getattr(self, name)
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float)
-                or not (math.isfinite(v) and v > 0)
-            ):
-                raise ValueError(f"Route.{name}: expected a finite number > 0, got {v!r}")
+        check_int(self, "variant", minimum=0, maximum=len(spec.variants) - 1)
+        check_int(self, "seed", minimum=0)
+        check_float(self, "duration_s", minimum=0.0, inclusive=False)
+        goal = self.goal
+        if goal is None:
+            if self.scenario not in ROUTE_GOALS:
+                raise ValueError(f"Route.goal: no default goal for {self.scenario!r}; pass goal=")
+            goal = ROUTE_GOALS[self.scenario]
+        elif isinstance(goal, Mapping):
+            goal = RouteGoal.from_dict(goal)
+        if not isinstance(goal, RouteGoal):
+            raise TypeError(f"Route.goal: expected a RouteGoal, got {type(goal).__name__}")
+        object.__setattr__(self, "goal", goal)
 
     @property
     def config_name(self) -> str:
@@ -116,16 +172,13 @@ class Route:
         return f"{self.config_name}@{self.seed}"
 
     def to_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "name": self.name}
+        """The fields (the goal as a dict) and ``name``."""
+        return {**super().to_dict(), "name": self.name}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> Route:
-        known = {f.name for f in fields(cls)}
-        data = {k: v for k, v in data.items() if k != "name"}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"Route got unknown keys {unknown}; valid keys: {sorted(known)}")
-        return cls(**data)
+    def from_dict(cls, data: Mapping[str, Any]) -> Self:
+        """Rebuild from `to_dict` (its ``name`` is derived, so it is dropped)."""
+        return super().from_dict({k: v for k, v in data.items() if k != "name"})
 
 
 def parse_config_name(name: str) -> tuple[str, int]:
@@ -148,8 +201,6 @@ def held_out_configs(
             (``"<scenario>/v<variant>"``) and ``split``.
         splits: which splits count as held out.
     """
-    from vlaad_plugin.data.manifest import read_manifest
-
     configs = set()
     for rec in read_manifest(manifest):
         if rec.split in splits and rec.scenario:
@@ -181,46 +232,41 @@ def make_routes(
     *,
     duration_s: float | None = None,
     seed_base: int = ROUTE_SEED_BASE,
-    reference_speed: dict[str, float] | None = None,
+    reference_speed: Mapping[str, float] | None = None,
 ) -> list[Route]:
-    """``n_routes`` routes cycling over the held-out ``configs``, each with its own seed.
+    """``n_routes`` routes cycling over the held-out ``configs``, each with its own seed and the
+    scenario's goal (`ROUTE_GOALS`).
 
     Args:
         configs: scenario configurations ``"<scenario>/v<variant>"``.
         n_routes: how many routes (the paper: 20).
-        duration_s: time budget per route (default: the scenario's episode duration).
+        duration_s: time budget per route (default: the scenario's `route_duration_s`).
         seed_base: route ``k`` resets with seed ``seed_base + k``.
-        reference_speed: overrides of `REFERENCE_SPEED_MPS`.
+        reference_speed: overrides of `REFERENCE_SPEED_MPS` (for the default budgets).
     """
-    from vlaad_plugin.sim.scenarios import get_scenario
-
     configs = [parse_config_name(c) for c in configs]
     if not configs:
         raise ValueError("make_routes expected at least one scenario configuration, got none")
     if isinstance(n_routes, bool) or not isinstance(n_routes, int) or n_routes < 1:
         raise ValueError(f"n_routes: expected an int >= 1, got {n_routes!r}")
-    speeds = {**REFERENCE_SPEED_MPS, **(reference_speed or {})}
     routes = []
     for k in range(n_routes):
         scenario, variant = configs[k % len(configs)]
-        spec = get_scenario(scenario)
-        duration = float(duration_s if duration_s is not None else spec.duration_s)
-        if scenario not in speeds:
-            raise ValueError(f"no reference speed for scenario {scenario!r}; pass reference_speed=")
-        routes.append(
-            Route(scenario, variant, seed_base + k, duration, round(speeds[scenario] * duration, 3))
-        )
+        if duration_s is None:
+            duration = route_duration_s(scenario, reference_speed)
+        else:
+            duration = float(duration_s)
+        routes.append(Route(scenario, variant, seed_base + k, duration))
     return routes
 
 
 def save_routes(routes: Sequence[Route], path: str | os.PathLike) -> Path:
     """Write routes as JSON (atomically)."""
-    from vlaad_plugin._io import atomic_write_json
-
     return atomic_write_json(path, [r.to_dict() for r in routes], indent=2)
 
 
 def load_routes(path: str | os.PathLike) -> list[Route]:
+    """Read routes written by `save_routes`."""
     data = json.loads(Path(path).read_text())
     if not isinstance(data, list):
         raise ValueError(f"{path}: expected a JSON list of routes, got {type(data).__name__}")

@@ -15,16 +15,19 @@ __all__ = ["card_table", "write_card"]
 
 
 def card_table(records) -> list[dict]:
-    """Rows (train, val, total) with the paper's Table 1 columns, plus normal-clip counts."""
+    """Rows (train, val, test when present, total) with the paper's Table 1 columns, plus normal-clip counts."""
     rows = []
-    for split in ("train", "val", None):
+    test = ("test",) if any(r.split == "test" for r in records) else ()
+    for split in ("train", "val", *test, None):
         recs = [r for r in records if split is None or r.split == split]
         col = [r for r in recs if r.label == "collision"]
         types = Counter(r.infraction["type"] for r in col if r.infraction)
         normal = [r for r in recs if r.label == "normal"]
         rows.append(
             {
-                "split": {"train": "Training", "val": "Validation", None: "Total"}[split],
+                "split": {"train": "Training", "val": "Validation", "test": "Test", None: "Total"}[
+                    split
+                ],
                 "vehicle": types.get("vehicle", 0),
                 "pedestrian": types.get("pedestrian", 0),
                 "layout": types.get("layout", 0) + types.get("offroad", 0),
@@ -59,13 +62,21 @@ def write_card(out_dir: str | os.PathLike, config: CollectConfig, shard_entries:
     expert_crashes = sum(1 for s in expert_eps if s.get("collision"))
     train_sc = sorted({r.scenario for r in records if r.split == "train"})
     val_sc = sorted({r.scenario for r in records if r.split == "val"})
+    test_sc = sorted({r.scenario for r in records if r.split == "test"})
     lines = [
         f"# highway-Collide ({config.name})",
         "",
         "Collision and normal driving clips collected in highway-env by `vlaad collect` "
         "(vlaad-plugin), the highway-env analogue of CARLA-Collide. Collision clips are the "
         f"naturally occurring failures of the failing agent (`{config.failing_agent}`); normal "
-        "clips are driven by the privileged expert. Frames are top-down RGB "
+        "clips are driven by the privileged expert"
+        + (
+            f" and cut from the failing agent's collision-free stretches (up to "
+            f"{config.failing_normal_clips} per episode, ending >= 2 s before any collision)"
+            if config.failing_normal_clips
+            else ""
+        )
+        + ". Frames are top-down RGB "
         f"{config.frame_size}x{config.frame_size} at {config.frame_hz:g} Hz (control ticks at "
         f"{config.control_hz} Hz, physics at {config.simulation_hz} Hz), {config.clip_frames} frames "
         "per clip, stored losslessly.",
@@ -99,13 +110,21 @@ def write_card(out_dir: str | os.PathLike, config: CollectConfig, shard_entries:
         "",
         "## Collection",
         "",
-        f"- collision events: {rows[2]['events']} ({crashed} from {len(fail)} failing-agent "
+        f"- collision events: {rows[-1]['events']} ({crashed} from {len(fail)} failing-agent "
         f"episodes, {expert_crashes} from expert episodes); {dropped} cuts dropped at episode "
         "boundaries",
         f"- expert episodes: {len(expert_eps)} ({expert_crashes} ended in a collision; their clips stop 2 s before it)",
         f"- simulated: {sim_s:.0f} s of driving, {frames} frames rendered",
         f"- training scenario configurations: {', '.join(train_sc) or '-'}",
         f"- validation scenario configurations (never in training): {', '.join(val_sc) or '-'}",
+        *(
+            [
+                f"- test scenario configurations (never in training; seeds disjoint from "
+                f"validation): {', '.join(test_sc)}"
+            ]
+            if test_sc
+            else []
+        ),  # fmt: skip
         "- splits are by scenario configuration and seed, never by clip",
         "",
         "## Exact collection config",

@@ -21,6 +21,7 @@ _TUPLE_FIELDS = (
     "aug_range",
     "ollama_models",
     "multi_agent_scenarios",
+    "test_variants",
 )
 _INT_BOUNDS = (
     ("failure_episodes", 0, 100_000),
@@ -38,6 +39,9 @@ _INT_BOUNDS = (
     ("multi_agent_episodes", 0, 100_000),
     ("val_multi_agent_episodes", 0, 100_000),
     ("multi_agents", 2, 8),
+    ("test_failure_episodes", 0, 100_000),
+    ("test_normal_episodes", 0, 100_000),
+    ("failing_normal_clips", 0, 10_000),
 )
 _MULTI_AGENT_SCENARIOS = (
     "highway",
@@ -79,6 +83,13 @@ class CollectConfig(StrictConfig):
             PettingZoo wrapper (`vlaad_plugin.adapters.pettingzoo`); each vehicle gets its own
             clip stream (frames centred on it, its own infractions). Custom failing agents must
             then accept ``act(env, agent_index)``.
+        test_variants / test_failure_episodes / test_normal_episodes: a test split (none by
+            default): scenario variants disjoint from training (they may be the validation
+            variants: the seeds never overlap), for thresholds picked on val and numbers
+            reported on test.
+        failing_normal_clips: normal clips per failing-agent episode, cut from its
+            collision-free stretch (ending >= 2 s before a collision); 0 (default): normal
+            clips come from the expert only, and the driving agent predicts the label.
     """
 
     name: str = "custom"
@@ -117,6 +128,10 @@ class CollectConfig(StrictConfig):
     val_multi_agent_episodes: int = 0
     multi_agents: int = 2
     multi_agent_scenarios: tuple[str, ...] = ("highway", "intersection")
+    test_variants: tuple[int, ...] = ()
+    test_failure_episodes: int = 0
+    test_normal_episodes: int = 0
+    failing_normal_clips: int = 0
 
     def __post_init__(self) -> None:
         for name in _TUPLE_FIELDS:  # from_dict / JSON give lists
@@ -158,9 +173,15 @@ class CollectConfig(StrictConfig):
                 f"CollectConfig: train_variants and val_variants must be disjoint (validation "
                 f"configurations never appear in training), got both containing {sorted(overlap)}"
             )
+        overlap = set(self.train_variants) & set(self.test_variants)
+        if overlap:
+            raise ValueError(
+                f"CollectConfig: train_variants and test_variants must be disjoint, got both "
+                f"containing {sorted(overlap)}"
+            )
         for s in self.scenarios:
             n = len(SCENARIOS[s].variants)
-            for v in (*self.train_variants, *self.val_variants):
+            for v in (*self.train_variants, *self.val_variants, *self.test_variants):
                 if not (isinstance(v, int) and 0 <= v < n):
                     raise ValueError(
                         f"CollectConfig variants: expected ints in [0, {n - 1}] for {s!r}, "
@@ -225,6 +246,27 @@ PRESETS: dict[str, CollectConfig] = {
         normal_stride_frames=20,
         normal_clips_per_episode=4,
         # 4 Hz control / 8 Hz physics: frames look the same at 4 Hz and the sim costs ~2x less
+        control_hz=4,
+        simulation_hz=8,
+    ),
+    # between quick and full (~2x quick's episodes): a test split (variant 3, seeds disjoint
+    # from val) for thresholds on val and numbers on test, and normal clips from the failing
+    # agent's collision-free stretches (de-confounded; balance with `vlaad train
+    # --balance-agents`).
+    "medium": CollectConfig(
+        name="medium",
+        failure_episodes=3,
+        val_failure_episodes=2,
+        normal_episodes=2,
+        val_normal_episodes=1,
+        test_variants=(3,),
+        test_failure_episodes=2,
+        test_normal_episodes=1,
+        failing_normal_clips=2,
+        failure_max_s=25.0,
+        normal_episode_s=25.0,
+        normal_stride_frames=20,
+        normal_clips_per_episode=4,
         control_hz=4,
         simulation_hz=8,
     ),

@@ -28,7 +28,8 @@ from vlaad_plugin.sim import get_scenario, make_env, render_frame
 __all__ = ["Shard", "ShardResult", "make_shards", "collect_shard", "run_shard", "make_agent"]
 
 ROLES = ("failure", "normal")
-_SPLIT_SEED = {"train": 0, "val": 5_000_000}
+# test seeds sit in ranges no other split or role uses (val normal: 7.5 M, closed loop: 9 M)
+_SPLIT_SEED = {"train": 0, "val": 5_000_000, "test": 3_000_000}
 _ROLE_SEED = {"failure": 0, "normal": 2_500_000}
 
 
@@ -75,6 +76,13 @@ def make_shards(config: CollectConfig) -> list[Shard]:
             config.val_failure_episodes,
             config.val_normal_episodes,
             config.val_multi_agent_episodes,
+        ),
+        (
+            "test",
+            config.test_variants,
+            config.test_failure_episodes,
+            config.test_normal_episodes,
+            0,
         ),
     ):
         for scenario in config.scenarios:
@@ -262,8 +270,13 @@ def run_shard(
         usable = len(frames)
         if collision is not None:
             usable = max(0, int(collision["frame"]) - 2 * int(fps))
-        if shard.role == "normal":
-            clips.normal_clips(k, frames, facts, usable)
+        # normal clips: the expert's drives and (failing_normal_clips) the failing agent's
+        # collision-free stretches, so the driving agent does not give the label away
+        limit = config.normal_clips_per_episode
+        if shard.role != "normal":
+            limit = config.failing_normal_clips
+        if limit:
+            clips.normal_clips(k, frames, facts, usable, limit)
     stats["clips"] = len(clips.records)
     stats["llm_captions"] = clips.captioner.llm_captions
     return ShardResult(shard.shard_id, clips.records, stats)
@@ -346,14 +359,14 @@ class _ShardClips:
                        parent_id=f"{base}-c0", infraction=infraction)  # fmt: skip
         return dropped
 
-    def normal_clips(self, k: int, frames, facts, usable: int) -> None:
-        """Normal windows of vehicle ``k`` in its first ``usable`` frames."""
+    def normal_clips(self, k: int, frames, facts, usable: int, limit: int) -> None:
+        """Up to ``limit`` normal windows of vehicle ``k`` in its first ``usable`` frames."""
         config, base = self.config, self._base(k)
         for cut in normal_windows(
             usable,
             clip_frames=config.clip_frames,
             stride=config.normal_stride_frames,
-            limit=config.normal_clips_per_episode,
+            limit=limit,
         ):
             window = facts[cut.start : cut.start + config.clip_frames]
             caption = self.captioner.normal(window, self.road_type, self.cap_rng)

@@ -53,4 +53,5 @@ META = {
     "image_size": "vlaad.image_size",
     "opset": "vlaad.opset",
     "quantization": "vlaad.quantization",  # "none" or "int8-dynamic"
+    "frame_stats": "vlaad.frame_stats",  # JSON: the training frames (vlaad_plugin.frames), if any
 }

@@ -295,7 +295,7 @@ def _metadata(scorer, frame_hw: tuple[int, int], size: int, num_frames: int, ops
         "opset": opset,
         "frame_size": [height, width],
     }
-    return {
+    entries = {
         META["format"]: FORMAT,
         META["format_version"]: str(FORMAT_VERSION),
         META["version"]: __version__,
@@ -309,6 +309,9 @@ def _metadata(scorer, frame_hw: tuple[int, int], size: int, num_frames: int, ops
         META["quantization"]: "none",
         META["provenance"]: json.dumps(provenance, default=str),
     }
+    if getattr(scorer, "frame_stats", None) is not None:  # RiskToken's foreign-frame check
+        entries[META["frame_stats"]] = json.dumps(scorer.frame_stats.to_dict())
+    return entries
 
 
 def _quantize_model(model, workdir: Path):

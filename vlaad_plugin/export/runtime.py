@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from .._checks import check_uint8_frames, describe
+from ..frames import FrameStats
 from ._format import (
     FORMAT,
     FORMAT_VERSION,
@@ -260,13 +261,18 @@ class _Loaded:
         self.config = json.loads(self.metadata.get(META["config"], "{}"))
         self.provenance = json.loads(self.metadata.get(META["provenance"], "{}"))
         self.quantization = self.metadata.get(META["quantization"], "none")
+        stats = self.metadata.get(META["frame_stats"])
+        try:  # None: exported before frame statistics were recorded (no foreign-frame check)
+            self.frame_stats = FrameStats.from_dict(json.loads(stats)) if stats else None
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{self.path}: metadata {META['frame_stats']}: {err}") from err
 
     def describe(self, obj: Any) -> None:
         """Give ``obj`` (a scorer or backend over this file) the model's public facts."""
         obj._info = self
         for name in (
             "path", "metadata", "threshold", "num_frames", "frame_size", "image_size", "config",
-            "provenance", "quantization",
+            "provenance", "quantization", "frame_stats",
         ):  # fmt: skip
             setattr(obj, name, getattr(self, name))
 

@@ -43,7 +43,8 @@ class PipelinePreset(StrictConfig):
         finetune_lr: 1e-4 (the paper).
         n_routes: evaluation routes (the paper: 20).
         n_seeds: evaluation seeds per route (the paper: 3).
-        route_seconds: time budget of a route (None: the scenario's episode length).
+        route_seconds: time budget of a route (None: the scenario's budget from its geometry,
+            `vlaad_plugin.closedloop.routes.route_duration_s`).
         workers: default worker processes.
         notes: free-form notes.
     """
@@ -123,8 +124,10 @@ PRESETS: dict[str, PipelinePreset] = {
         route_seconds=3.0,
         workers=1,
     ),
-    # The README's run: the paper's 20 routes x 3 seeds with small models; ~10 minutes on 2 idle
-    # CPU cores (measured), within ~20 minutes on a busy one.
+    # The README's run: 20 routes x 5 seeds with small models, routes long enough to reach each
+    # scenario's hard part (budgets 18-29 s). Estimated ~17 minutes on 2 idle CPU cores (12.5 of
+    # them evaluating 400 episodes; 8.1 minutes measured with 3 seeds of 12 s routes), ~23 at most
+    # if every episode ran its whole budget.
     "quick": PipelinePreset(
         name="quick",
         collect="quick",
@@ -138,8 +141,8 @@ PRESETS: dict[str, PipelinePreset] = {
         dagger_episodes=5,
         dagger_seconds=6.0,
         n_routes=20,
-        n_seeds=3,
-        route_seconds=12.0,
+        n_seeds=5,
+        route_seconds=None,
         workers=2,
     ),
     # Paper scale: the full collection, full-length routes (20 x 3), the default policy.

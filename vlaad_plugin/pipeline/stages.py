@@ -20,6 +20,7 @@ from vlaad_plugin.data.video import load_clip
 from vlaad_plugin.pipeline.presets import PipelinePreset
 from vlaad_plugin.recipes.base import POLICY_STAGES
 from vlaad_plugin.training import BackboneTrainConfig, train_scorer
+from vlaad_plugin.training.streaming_eval import StreamingConfig
 
 __all__ = [
     "STAGES",
@@ -31,6 +32,7 @@ __all__ = [
     "scorer_config",
     "scorer_dirs",
     "scorers_stage",
+    "split_counts",
 ]
 
 STAGES = ("collect", "scorers", *POLICY_STAGES, "evaluate", "report")
@@ -132,6 +134,7 @@ def scorers_stage(
         plots=preset.name != "smoke",
         progress=progress,
         cache_dir=root / "cache",
+        streaming=StreamingConfig(),
     )
     train_scorer(
         manifest,
@@ -151,11 +154,45 @@ def scorers_stage(
         **common,
     )
     out = {}
+    records = read_manifest(manifest)
     for name, d in dirs.items():
         path = d / "metrics.json"
         m = json.loads(path.read_text()) if path.is_file() else {}
         out[name] = {k: m.get(k) for k in ("auc", "f1", "accuracy", "threshold", "split")}
+        if m.get("split"):  # beside every AUC: how many collision events it rests on
+            out[name]["split_counts"] = split_counts(records, str(m["split"]))
+        out[name]["streaming"] = _streaming_summary(m.get("streaming"), m.get("variant"))
     return {"open_loop": out}
+
+
+def _streaming_summary(stream: Mapping[str, Any] | None, variant: str | None) -> dict | None:
+    """The main head's streaming means (the token as the policies read it: causal, every frame,
+    whole held-out episodes; `vlaad_plugin.training.streaming`) and what they rest on."""
+    if not stream or variant not in stream.get("variants", {}):
+        return None
+    means = stream["variants"][variant]["mean_std"]
+    keys = ("window_auc", "window_ap", "episode_auc", "mtta_s", "tta_at_recall_s",
+            "false_alarms_per_min", "threshold")  # fmt: skip
+    return {
+        **{k: means[k]["mean"] for k in keys},
+        "split": stream["report_split"],
+        "episodes": stream["report_episodes"],
+        "collision_events": stream["report_collision_events"],
+        "horizon_s": stream["horizon_s"],
+        "note": stream["note"],
+    }
+
+
+def split_counts(records: Sequence[Any], split: str) -> dict[str, int]:
+    """Clips, collision clips and collision *events* of one split of a manifest: an event is one
+    collision, however many clips (re-cuts, ``parent_id``) were cut from it."""
+    clips = [r for r in records if r.split == split]
+    collisions = [r for r in clips if r.label == "collision"]
+    return {
+        "clips": len(clips),
+        "collision_clips": len(collisions),
+        "collision_events": len({r.parent_id or r.clip_id for r in collisions}),
+    }
 
 
 @dataclass(frozen=True)

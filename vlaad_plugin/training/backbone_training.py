@@ -16,7 +16,7 @@ import torch
 from tqdm.auto import tqdm
 
 from vlaad_plugin.data import load_clip
-from vlaad_plugin.strict import StrictConfig, check_float, check_int
+from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
 from vlaad_plugin.training import losses as L
 from vlaad_plugin.training.cache import LoadedManifest, clip_window_indices, pad_to_window
 from vlaad_plugin.windows import snippet_starts
@@ -33,12 +33,19 @@ class BackboneTrainConfig(StrictConfig):
         batch_clips: clips per step; each gives two windows (the clip window and one snippet).
         lr: Adam learning rate of the video encoder (heads use 10x).
         weight_decay: Adam weight decay.
+        objective: which snippet of a collision clip is its positive: ``"detect"`` (the
+            paper's: one containing the collision frame) or ``"anticipate"`` (one ending within
+            ``horizon_s`` before it, `vlaad_plugin.training.anticipation`); normal clips and
+            the clip window are the same for both.
+        horizon_s: H for ``"anticipate"``.
     """
 
     steps: int = 150
     batch_clips: int = 8
     lr: float = 1e-4
     weight_decay: float = 1e-4
+    objective: str = "detect"
+    horizon_s: float = 2.0
 
     def __post_init__(self) -> None:
         check_int(self, "steps", minimum=0, maximum=1_000_000)
@@ -46,13 +53,17 @@ class BackboneTrainConfig(StrictConfig):
         check_float(self, "lr", minimum=0.0, inclusive=False)
         check_float(self, "lr", maximum=1.0)
         check_float(self, "weight_decay", minimum=0.0, maximum=1.0)
+        check_choice(self, "objective", ("detect", "anticipate"))
+        check_float(self, "horizon_s", minimum=0.0, inclusive=False)
 
 
 class _HeldClips:
     """Training clips decoded when first drawn, resized once to the model input (uint8), and
     kept in memory up to ``hold_bytes``; beyond that they are decoded again each time."""
 
-    def __init__(self, scorer, manifest, records, train_idx, skip_bad: bool, hold_bytes: int):
+    def __init__(
+        self, scorer, manifest, records, train_idx, skip_bad: bool, hold_bytes: int, horizon=None
+    ):
         self.scorer, self.manifest, self.records, self.train_idx = (
             scorer,
             manifest,
@@ -60,6 +71,7 @@ class _HeldClips:
             train_idx,
         )
         self.skip_bad, self.hold_bytes = skip_bad, hold_bytes
+        self.horizon_s = horizon  # None: positives contain the collision (detect)
         self.held: dict[int, tuple[torch.Tensor, np.ndarray]] = {}  # clip -> (frames, starts)
         self.held_bytes = 0
         self.bad: set[int] = set()
@@ -94,7 +106,11 @@ class _HeldClips:
         starts = snippet_starts(len(frames), k, cfg.snippet_stride)
         cf = rec.collision_frame
         if rec.label == "collision" and cf is not None:
-            covering = starts[(starts <= cf) & (starts + k > cf)]
+            if self.horizon_s is None:
+                covering = starts[(starts <= cf) & (starts + k > cf)]
+            else:  # anticipate: the window ends within the horizon before the collision
+                lead = cf - (starts + k - 1)
+                covering = starts[(lead > 0) & (lead <= self.horizon_s * (rec.fps or 4.0))]
             starts = covering if covering.size else starts
         if self.held_bytes + t.numel() <= self.hold_bytes:  # keep in memory up to the budget
             self.held[j] = (t, starts)
@@ -169,7 +185,8 @@ def train_backbone(
     start = time.perf_counter()
     k = scorer.config.num_frames
     rng = np.random.default_rng(seed)
-    clips = _HeldClips(scorer, manifest, records, train_idx, skip_bad, hold_bytes)
+    horizon = config.horizon_s if config.objective == "anticipate" else None
+    clips = _HeldClips(scorer, manifest, records, train_idx, skip_bad, hold_bytes, horizon)
     labels = torch.tensor([1.0 if records[i].label == "collision" else 0.0 for i in train_idx])
     caps = captions[torch.as_tensor(train_idx)]
     ids: dict[str, int] = {}

@@ -2,8 +2,12 @@
 
 ```
 vlaad train --manifest FILE --out RUN_DIR [--mil | --no-mil] [--backbone DIR] [--epochs N] [--seed S]
-vlaad evaluate --run RUN_DIR --manifest FILE [--split held-out|train|val|test|all]
+            [--variants full,no_mil,anticipation,...] [--main anticipation] [--horizon S]
+vlaad evaluate --run RUN_DIR --manifest FILE [--split held-out|train|val|test|all] [--no-streaming]
 ```
+
+Both run every head causally over the manifest's whole validation and test episodes unless
+``--no-streaming`` (AP, mTTA, false alarms per minute: `vlaad_plugin.training.streaming`).
 """
 
 from __future__ import annotations
@@ -60,7 +64,30 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--variants",
         default="zero_shot,no_text,no_adapter,no_mil,full",
-        help="comma-separated rows of the table to train",
+        help="comma-separated rows of the table to train (also: anticipation, anticipation_mil)",
+    )
+    parser.add_argument(
+        "--main",
+        default=None,
+        help="the variant saved as the run's scorer (default: full, or no_mil with --no-mil)",
+    )
+    parser.add_argument(
+        "--after-impact",
+        choices=("ignore", "positive"),
+        default="ignore",
+        help="anticipation rows: windows ending at / after the collision (default: left out)",
+    )
+    parser.add_argument(
+        "--backbone-objective",
+        choices=("detect", "anticipate"),
+        default="detect",
+        help="positive snippet of the backbone training: containing the collision (detect, the "
+        "paper's) or ending within the horizon before it (anticipate)",
+    )
+    parser.add_argument(
+        "--balance-agents",
+        action="store_true",
+        help="subsample normal clips so the driving agent does not predict the label",
     )
     parser.add_argument(
         "--preset",
@@ -79,9 +106,40 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="skip unreadable clips / bad manifest lines (counted) instead of failing",
     )
+    _add_streaming_arguments(parser)
     parser.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _add_streaming_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--horizon",
+        type=float,
+        default=None,
+        help="H in seconds: a window is positive iff a collision follows within H (anticipation "
+        "rows and streaming metrics; default: from the data, at most 2 s)",
+    )
+    parser.add_argument(
+        "--no-streaming",
+        action="store_true",
+        help="skip the streaming evaluation over whole validation / test episodes",
+    )
+    parser.add_argument(
+        "--threshold-rule",
+        choices=("youden", "recall"),
+        default="youden",
+        help="streaming thresholds on validation episodes: Youden's J over windows, or the "
+        "highest threshold warning 80%% of the collisions",
+    )
+
+
+def _streaming_config(args: argparse.Namespace):
+    from vlaad_plugin.training.streaming_eval import StreamingConfig  # torch: as in run_train
+
+    if args.no_streaming:
+        return None
+    return StreamingConfig(horizon_s=args.horizon, rule=args.threshold_rule)
 
 
 def _setup_threads(n: int | None) -> None:
@@ -91,15 +149,17 @@ def _setup_threads(n: int | None) -> None:
         torch.set_num_threads(max(1, n))
 
 
-def _print_summary(run_dir: Path) -> None:
-    table = (run_dir / "table.md").read_text()
-    print(table)
+def _print_summary(run_dir: Path, streaming: bool = False) -> None:
+    print((run_dir / "table.md").read_text())
+    if streaming and (run_dir / "streaming.md").is_file():
+        print((run_dir / "streaming.md").read_text())
     print(f"run directory: {run_dir}")
 
 
 def run_train(args: argparse.Namespace) -> int:
     # Import-time cost (torch + transformers, ~2 s): loaded when training runs, not for --help.
     from vlaad_plugin.training import BackboneTrainConfig, TrainConfig, train_scorer
+    from vlaad_plugin.training.anticipation import AnticipationConfig
 
     _setup_threads(args.threads)
     try:
@@ -119,17 +179,24 @@ def run_train(args: argparse.Namespace) -> int:
                 batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay
             ),
             backbone_config=BackboneTrainConfig(
-                steps=args.backbone_steps, batch_clips=args.backbone_batch
+                steps=args.backbone_steps,
+                batch_clips=args.backbone_batch,
+                objective=args.backbone_objective,
+                **({"horizon_s": args.horizon} if args.horizon else {}),
             ),
             cache_dir=args.cache_dir,
             skip_bad=args.skip_bad,
             plots=not args.no_plots,
             progress=not args.quiet,
+            main=args.main,
+            anticipation=AnticipationConfig(horizon_s=args.horizon, after_impact=args.after_impact),
+            streaming=_streaming_config(args),
+            balance_agents=args.balance_agents,
         )
     except (ValueError, FileNotFoundError) as err:
         print(f"vlaad train: error: {err}", file=sys.stderr)
         return 2
-    _print_summary(run_dir)
+    _print_summary(run_dir, not args.no_streaming)
     return 0
 
 
@@ -144,6 +211,7 @@ def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--cache-dir", type=Path, default=None, help="embedding cache folder")
     parser.add_argument("--skip-bad", action="store_true", help="skip unreadable clips")
+    _add_streaming_arguments(parser)
     parser.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -162,11 +230,12 @@ def run_evaluate(args: argparse.Namespace) -> int:
             skip_bad=args.skip_bad,
             plots=not args.no_plots,
             progress=not args.quiet,
+            streaming=_streaming_config(args),
         )
     except (ValueError, FileNotFoundError) as err:
         print(f"vlaad evaluate: error: {err}", file=sys.stderr)
         return 2
-    _print_summary(Path(args.run))
+    _print_summary(Path(args.run), not args.no_streaming)
     keys = ("auc", "f1", "accuracy", "threshold", "split", "n_clips")
     print(json.dumps({k: metrics[k] for k in keys}))
     return 0

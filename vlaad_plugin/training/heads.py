@@ -30,6 +30,8 @@ from vlaad_plugin.training.cache import CachedEmbeddings, LoadedManifest
 
 __all__ = [
     "ALL_VARIANTS",
+    "ANTICIPATION_VARIANTS",
+    "PAPER_VARIANTS",
     "ROW_NAMES",
     "VARIANTS",
     "ZERO_SHOT_PROMPT",
@@ -38,6 +40,7 @@ __all__ = [
     "TrainConfig",
     "align_data",
     "head_logits",
+    "head_state",
     "load_heads",
     "make_head",
     "save_head",
@@ -55,13 +58,23 @@ VARIANTS: dict[str, tuple[bool, bool, bool]] = {
     "no_mil": (False, True, True),
     "full": (True, True, True),
 }
-ALL_VARIANTS = ("zero_shot", *VARIANTS)
+# Beyond the paper: windows labelled by a collision within H after them
+# (`vlaad_plugin.training.anticipation`, which trains them); same (mil, text, adapter) layout.
+ANTICIPATION_VARIANTS: dict[str, tuple[bool, bool, bool]] = {
+    "anticipation": (False, True, True),
+    "anticipation_mil": (True, True, True),
+}
+PAPER_VARIANTS = ("zero_shot", *VARIANTS)
+"""The rows of the paper's tables (what `train_scorer` trains by default)."""
+ALL_VARIANTS = (*PAPER_VARIANTS, *ANTICIPATION_VARIANTS)
 ROW_NAMES = {
     "zero_shot": "X-CLIP zero-shot",
     "no_text": "VLAAD (w/o Text)",
     "no_adapter": "VLAAD (w/o Adapter)",
     "no_mil": "VLAAD (w/o MIL)",
     "full": "**VLAAD (Full Model, MIL)**",
+    "anticipation": "Anticipation (windows, H)",
+    "anticipation_mil": "Anticipation-MIL (bags within H)",
 }
 
 
@@ -174,7 +187,8 @@ def make_head(scorer, use_adapter: bool, seed: int):
     return VLAADScorer(config, seed=seed, video_encoder=scorer.video_encoder)
 
 
-def _head_state(head) -> dict[str, torch.Tensor]:
+def head_state(head) -> dict[str, torch.Tensor]:
+    """The trainable head weights (adapter + detector) of a scorer, detached, on the CPU."""
     return {
         k: v.detach().cpu().contiguous()
         for k, v in head.state_dict().items()
@@ -349,7 +363,7 @@ def train_heads(
         mil=mil,
         use_adapter=use_adapter,
         threshold=threshold,
-        state=_head_state(head),
+        state=head_state(head),
         losses=history,
         loss_weights=weighting.weights() if weighting is not None else {},
         seconds=time.perf_counter() - start,

@@ -15,6 +15,7 @@ from vlaad_plugin.training import metrics as M
 from vlaad_plugin.training import plots as P
 from vlaad_plugin.training.heads import (
     ALL_VARIANTS,
+    ANTICIPATION_VARIANTS,
     ROW_NAMES,
     HeadData,
     HeadResult,
@@ -83,11 +84,21 @@ def _fmt(stat: dict[str, float] | None) -> str:
 
 
 def results_table(
-    variants: dict[str, Any], n_eval: int, split: str, n_seeds: int, note: str
+    variants: dict[str, Any],
+    n_eval: int,
+    split: str,
+    n_seeds: int,
+    note: str,
+    events: int | None = None,
 ) -> str:
-    """The run's ``table.md``: the paper's rows (AUC/F1/accuracy) and the localisation table."""
+    """The run's ``table.md``: the paper's rows (AUC/F1/accuracy) and the localisation table.
+
+    Anticipation rows appear only when trained; ``events`` (collision events, not clips: the
+    re-cuts of one collision are one event) is printed beside the clip count.
+    """
+    counted = f"{n_eval} clips" + (f", {events} collision events" if events is not None else "")
     lines = [
-        f"Evaluation on split `{split}` ({n_eval} clips), mean ± std over {n_seeds} seed(s); "
+        f"Evaluation on split `{split}` ({counted}), mean ± std over {n_seeds} seed(s); "
         "F1 and accuracy at the validation-chosen threshold (Youden's J).",
         "",
         "| Model | AUC (↑) | F1 (↑) | Acc. (↑) |",
@@ -96,6 +107,8 @@ def results_table(
     for name in ALL_VARIANTS:
         v = variants.get(name)
         row = ROW_NAMES[name]
+        if v is None and name in ANTICIPATION_VARIANTS:
+            continue
         if v is None:
             lines.append(f"| {row} | n/a | n/a | n/a |")
         else:
@@ -108,7 +121,7 @@ def results_table(
         "false-alarm rate on normal snippets (↓) |",
         "|---|---|---|---|---|",
     ]
-    for name in ("no_mil", "full"):
+    for name in ("no_mil", "full", *ANTICIPATION_VARIANTS):
         v = variants.get(name)
         if v is None:
             continue
@@ -161,6 +174,8 @@ def write_outputs(
     """
     variants = evaluate_heads(scorer, results, data, idx, batch)
     main = variants[main_variant]
+    hits = [data.records[i] for i in idx if data.records[i].label == "collision"]
+    events = len({r.parent_id or r.clip_id for r in hits})
     metrics = {
         "auc": main["auc"]["mean"],
         "f1": main["f1"]["mean"],
@@ -170,6 +185,7 @@ def write_outputs(
         "split": split,
         "n_clips": int(idx.size),
         "n_collision": int(data.labels[idx].sum()),
+        "n_collision_events": events,
         "seeds": sorted({r.seed for r in results if r.variant != "zero_shot"}),
         "variants": variants,
         **extra,
@@ -177,7 +193,8 @@ def write_outputs(
     n_seeds = len(metrics["seeds"])
     write_json(run_dir / "metrics.json", metrics)
     atomic_write_text(
-        run_dir / "table.md", results_table(variants, int(idx.size), split, n_seeds, note)
+        run_dir / "table.md",
+        results_table(variants, int(idx.size), split, n_seeds, note, events),
     )
     if plots:
         P.write_all(

@@ -35,7 +35,9 @@ from vlaad_plugin._version import __version__
 from vlaad_plugin.backbone import MiniLMTextEncoder, XCLIPTextEncoder
 from vlaad_plugin.config import ScorerConfig
 from vlaad_plugin.scorer import VLAADScorer
+from vlaad_plugin.training.anticipation import AnticipationConfig, train_anticipation_variants
 from vlaad_plugin.training.backbone_training import BackboneTrainConfig, train_backbone
+from vlaad_plugin.training.balance import agent_confound, balance_by_agent
 from vlaad_plugin.training.cache import (
     CachedEmbeddings,
     LoadedManifest,
@@ -43,8 +45,12 @@ from vlaad_plugin.training.cache import (
     embedding_cache,
     load_manifest,
 )
+from vlaad_plugin.training.frame_stats import training_frame_stats
 from vlaad_plugin.training.heads import (
     ALL_VARIANTS,
+    ANTICIPATION_VARIANTS,
+    PAPER_VARIANTS,
+    ROW_NAMES,
     VARIANTS,
     ZERO_SHOT_PROMPT,
     HeadData,
@@ -59,6 +65,12 @@ from vlaad_plugin.training.heads import (
     zero_shot_head,
 )
 from vlaad_plugin.training.outputs import write_json, write_outputs
+from vlaad_plugin.training.streaming_eval import (
+    StreamingConfig,
+    resolve_horizon,
+    run_streaming,
+    write_streaming,
+)
 
 __all__ = [
     "ParallelHooks",
@@ -198,18 +210,24 @@ def save_final_scorer(
         "backbone_trained": backbone_trained,
         **extra_provenance,
     }
+    final.frame_stats = training_frame_stats(manifest, cache)  # RiskToken's camera check
     final.save_pretrained(run_dir)
     for res in results:
         save_head(run_dir, res)
     return final
 
 
-def _main_variants(variants: tuple[str, ...], mil: bool) -> tuple[tuple[str, ...], str]:
+def _main_variants(
+    variants: tuple[str, ...], mil: bool, main: str | None = None
+) -> tuple[tuple[str, ...], str]:
     """(the variants to run in table order, with the main one; the main variant)."""
     unknown = sorted(set(variants) - set(ALL_VARIANTS))
     if unknown or not variants:
         raise ValueError(f"unknown variants {unknown}; valid: {list(ALL_VARIANTS)}")
-    main_variant = "full" if mil else "no_mil"
+    trainable = [v for v in ALL_VARIANTS if v != "zero_shot"]
+    if main is not None and main not in trainable:
+        raise ValueError(f"main: expected one of {trainable}, got {main!r}")
+    main_variant = main or ("full" if mil else "no_mil")
     return tuple(v for v in ALL_VARIANTS if v in set(variants) | {main_variant}), main_variant
 
 
@@ -257,6 +275,24 @@ def _train_all_heads(scorer, data, splits, variants, seeds, tcfg, progress, hook
             bar.close()
 
 
+def _anticipation_heads(scorer, data, splits, variants, seeds, tcfg, acfg, horizon):
+    """The anticipation rows asked for in ``variants`` (none: an empty list)."""
+    wanted = [v for v in variants if v in ANTICIPATION_VARIANTS]
+    if not wanted:
+        return []
+    return train_anticipation_variants(scorer, data, splits, wanted, seeds, tcfg, acfg, horizon)
+
+
+def _streaming_stage(run_dir, scorer, results, man, cache_dir, streaming, plots, progress):
+    """``{"streaming": summary}`` for metrics.json (``streaming.md`` and its plot written), or
+    ``{}`` when ``streaming`` is None."""
+    if streaming is None:
+        return {}
+    summary, traces = run_streaming(scorer, results, man, cache_dir, streaming, progress=progress)
+    write_streaming(run_dir, summary, traces, ROW_NAMES, plots)
+    return {"streaming": summary}
+
+
 def _backbone_stage(scorer, man, captions, tcfg, bcfg, seed, progress, skip_bad, run_dir):
     """Train the backbone on the training split; save it under ``run_dir/backbone`` (if given)."""
     if captions is None:
@@ -273,7 +309,7 @@ def _backbone_stage(scorer, man, captions, tcfg, bcfg, seed, progress, skip_bad,
 def _run_info(t0, manifest, man, cache, splits, seeds, variants, main_variant, scorer, tcfg,
               bcfg, backbone_info, enc_id, results) -> dict[str, Any]:  # fmt: skip
     """The run's ``run.json`` (argv, inputs, configs, versions, timings, training curves)."""
-    head_seconds = [r.seconds for r in results if r.variant in VARIANTS]
+    head_seconds = [r.seconds for r in results if r.variant != "zero_shot"]
     return {
         "argv": sys.argv,
         "manifest": str(Path(manifest).resolve()),
@@ -316,7 +352,7 @@ def train_scorer(
     epochs: int = 50,
     seed: int = 0,
     n_seeds: int = 5,
-    variants: tuple[str, ...] = ALL_VARIANTS,
+    variants: tuple[str, ...] = PAPER_VARIANTS,
     scorer_config=None,
     train_config: TrainConfig | None = None,
     backbone_config: BackboneTrainConfig | None = None,
@@ -326,6 +362,10 @@ def train_scorer(
     progress: bool = True,
     export_counterpart: bool = True,
     parallel: ParallelHooks | None = None,
+    main: str | None = None,
+    anticipation: AnticipationConfig | None = None,
+    streaming: StreamingConfig | None = None,
+    balance_agents: bool = False,
 ) -> Path:
     """Train VLAAD / VLAAD-MIL (+ ablations over ``n_seeds`` seeds) and write a run directory.
 
@@ -340,7 +380,8 @@ def train_scorer(
         epochs: head-training epochs (overrides ``train_config.epochs``).
         seed: first seed (backbone training, split and the first head seed).
         n_seeds: head seeds ``seed, seed + 1, ...``.
-        variants: which of ``zero_shot, no_text, no_adapter, no_mil, full`` to train.
+        variants: which of ``zero_shot, no_text, no_adapter, no_mil, full`` (the paper's rows,
+            the default) and ``anticipation, anticipation_mil`` to train.
         scorer_config: architecture for the default backbone (tests pass `ScorerConfig.tiny(...)`).
         train_config: head hyperparameters (paper defaults).
         backbone_config: backbone-training budget.
@@ -352,6 +393,12 @@ def train_scorer(
             ``out_dir/no_mil`` (clip-level VLAAD) when ``mil``, else ``out_dir/full``.
         parallel: data-parallel hooks (None: this one process does everything); only the main
             process writes the run directory.
+        main: the variant saved as the run's scorer (default ``full`` / ``no_mil`` by ``mil``).
+        anticipation: the anticipation rows' labels (default `AnticipationConfig()`).
+        streaming: also run every head causally over whole validation / test episodes
+            (`streaming_eval`): ``metrics.json["streaming"]``, ``streaming.md``, a plot.
+        balance_agents: subsample normal clips so the driving agent does not predict the label
+            (`balance.balance_by_agent`, per split).
 
     Returns:
         The run directory.
@@ -360,7 +407,7 @@ def train_scorer(
     hooks = parallel or ParallelHooks()
     if isinstance(n_seeds, bool) or not isinstance(n_seeds, int) or not 1 <= n_seeds <= 100:
         raise ValueError(f"n_seeds must be an int in [1, 100], got {n_seeds!r}")
-    variants, main_variant = _main_variants(tuple(variants), mil)
+    variants, main_variant = _main_variants(tuple(variants), mil, main)
     tcfg = replace(train_config or TrainConfig(), epochs=epochs)
     bcfg = backbone_config or BackboneTrainConfig()
     run_dir = Path(out_dir)
@@ -385,6 +432,8 @@ def train_scorer(
     cache = hooks.embedding_cache(scorer, man, cache_dir, skip_bad=skip_bad, progress=progress)
     data = align_data(man, cache, captions_all)
     splits = split_indices(data.records, seed, tcfg.val_fraction)
+    if balance_agents:
+        splits = {k: balance_by_agent(data.records, v, seed) for k, v in splits.items()}
     seeds = list(range(seed, seed + n_seeds))
 
     results: list[HeadResult] = []
@@ -395,6 +444,9 @@ def train_scorer(
     results += _train_all_heads(scorer, data, splits, variants, seeds, tcfg, progress, hooks)
     if not hooks.is_main:
         return run_dir
+    acfg = anticipation or AnticipationConfig()
+    horizon = resolve_horizon(acfg.horizon_s, man.records)
+    results += _anticipation_heads(scorer, data, splits, variants, seeds, tcfg, acfg, horizon)
 
     final = save_final_scorer(
         run_dir, scorer, results, main_variant, seed, manifest, cache, tcfg,
@@ -410,9 +462,15 @@ def train_scorer(
                          tcfg, bcfg, backbone_info, enc_id, results)  # fmt: skip
     if cache.skipped:
         warnings.warn(f"skipped {len(cache.skipped)} unreadable clip(s)", stacklevel=2)
+    extra = {
+        "skipped": len(cache.skipped) + len(man.skipped_lines),
+        "anticipation": {**acfg.to_dict(), "horizon_s": horizon},
+        "agent_confound": {k: agent_confound(data.records, v) for k, v in splits.items() if v.size},
+        **_streaming_stage(run_dir, scorer, results, man, cache_dir, streaming, plots, progress),
+    }
+    run_info["balance_agents"] = balance_agents
     write_outputs(run_dir, final, results, data, splits[eval_split], eval_split,
-                  tcfg.eval_batch_size, main_variant, note,
-                  {"skipped": len(cache.skipped) + len(man.skipped_lines)}, plots)  # fmt: skip
+                  tcfg.eval_batch_size, main_variant, note, extra, plots)  # fmt: skip
     run_info["timings_s"]["total"] = time.perf_counter() - t0
     write_json(run_dir / "run.json", run_info)
     return run_dir
@@ -432,15 +490,17 @@ def export_variant(
 
     Args:
         run_dir: written by :func:`train_scorer`.
-        variant: ``full``, ``no_mil``, ``no_text`` or ``no_adapter``.
+        variant: ``full``, ``no_mil``, ``no_text``, ``no_adapter``, ``anticipation`` or
+            ``anticipation_mil``.
         out_dir: destination (default ``run_dir / variant``).
         seed: which seed's head (default: the run's first seed).
 
     Returns:
         The scorer directory.
     """
-    if variant not in VARIANTS:
-        raise ValueError(f"variant must be one of {list(VARIANTS)}, got {variant!r}")
+    trainable = (*VARIANTS, *ANTICIPATION_VARIANTS)
+    if variant not in trainable:
+        raise ValueError(f"variant must be one of {list(trainable)}, got {variant!r}")
     run_dir = Path(run_dir)
     root = VLAADScorer.from_pretrained(run_dir)
     heads = [r for r in load_heads(run_dir) if r.variant == variant]
@@ -457,6 +517,7 @@ def export_variant(
     scorer.load_state_dict({**scorer.state_dict(), **res.state})
     scorer.threshold = res.threshold
     scorer.provenance = {**root.provenance, "variant": variant, "mil": res.mil, "seed": seed}
+    scorer.frame_stats = root.frame_stats
     out = Path(out_dir) if out_dir is not None else run_dir / variant
     scorer.save_pretrained(out)
     return out
@@ -471,6 +532,7 @@ def evaluate_run(
     skip_bad: bool = False,
     plots: bool = True,
     progress: bool = True,
+    streaming: StreamingConfig | None = None,
 ) -> dict[str, Any]:
     """Evaluate every head of a run directory on a manifest; rewrite its metrics, table, plots.
 
@@ -483,6 +545,8 @@ def evaluate_run(
         skip_bad: skip unreadable clips.
         plots: write PNG plots.
         progress: tqdm bars.
+        streaming: also run every head causally over the manifest's whole episodes
+            (thresholds on its ``threshold_split``, metrics on its ``report_split``).
 
     Returns:
         The metrics dict written to ``run_dir/metrics.json``.
@@ -514,6 +578,7 @@ def evaluate_run(
     note = ""
     if not any(r.variant == "zero_shot" for r in results):
         note = "X-CLIP zero-shot: n/a (not trained in this run; needs an X-CLIP text tower)."
+    extra = _streaming_stage(run_dir, scorer, results, man, cache_dir, streaming, plots, progress)
     return write_outputs(
         run_dir,
         scorer,
@@ -528,6 +593,7 @@ def evaluate_run(
             "manifest": str(Path(manifest).resolve()),
             "skipped": len(cache.skipped) + len(man.skipped_lines),
             "cache_hit": cache.hit,
+            **extra,
         },
         plots,
     )

@@ -59,7 +59,7 @@ def policy_image(frame: np.ndarray, max_side: int = MAX_IMAGE) -> np.ndarray:
 
 
 def route_state(env: Any) -> np.ndarray:
-    """``(7,)`` float32 `STATE_NAMES`: ego state + route target point (ego frame, metres)."""
+    """``(5,)`` float32 `STATE_NAMES`: ego state + route target point (ego frame, metres)."""
     return np.concatenate([ego_state(env), route_target_point(env)]).astype(np.float32)
 
 

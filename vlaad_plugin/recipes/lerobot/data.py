@@ -5,7 +5,9 @@ Layout (LeRobot v3 format, ``use_videos=False``, one frame per policy step):
 
 * ``observation.image`` — ``(H, W, 3)`` uint8 top-down render centred on the ego vehicle;
 * ``observation.state`` — :data:`STATE_NAMES` (speed m/s, heading relative to the lane rad, lateral
-  lane offset m, front gap m, front relative speed m/s), plus ``risk`` in [0, 1] as the last entry
+  lane offset m: the ego's own state, localised on the map as a route planner does; no other
+  actor's ground truth, which a camera-driven agent would not have), plus ``risk`` in [0, 1] as the
+  last entry
   when a ``RiskToken`` is given (the token is stepped causally with the same frames);
 * ``action`` — highway-env ``ContinuousAction`` ``(acceleration, steering)`` in [-1, 1].
 
@@ -49,9 +51,8 @@ __all__ = [
     "write_lerobot_dataset",
 ]
 
-STATE_NAMES: tuple[str, ...] = ("speed", "heading", "lane_offset", "front_gap", "front_rel_speed")
+STATE_NAMES: tuple[str, ...] = ("speed", "heading", "lane_offset")
 ACTION_NAMES: tuple[str, ...] = ("acceleration", "steering")
-_MAX_GAP = 100.0  # m: front gap when nobody is ahead
 _ACC_RANGE = 5.0  # m/s², highway-env ContinuousAction default [-5, 5]
 _STEER_RANGE = math.pi / 4  # rad, highway-env ContinuousAction default [-pi/4, pi/4]
 
@@ -155,19 +156,13 @@ def render_frame(env: Any) -> np.ndarray:
 
 
 def ego_state(env: Any) -> np.ndarray:
-    """``(5,)`` float32: :data:`STATE_NAMES` of the controlled vehicle."""
+    """``(3,)`` float32: :data:`STATE_NAMES` of the controlled vehicle (its own state only)."""
     base = env.unwrapped
     ego, road = base.vehicle, base.road
     lane = road.network.get_lane(ego.lane_index)
     s, lateral = lane.local_coordinates(ego.position)
     heading = (ego.heading - lane.heading_at(s) + math.pi) % (2 * math.pi) - math.pi
-    front, _ = road.neighbour_vehicles(ego, ego.lane_index)
-    if front is None:
-        gap, rel = _MAX_GAP, 0.0
-    else:
-        gap = min(float(lane.local_coordinates(front.position)[0] - s), _MAX_GAP)
-        rel = float(front.speed - ego.speed)
-    return np.array([ego.speed, heading, lateral, gap, rel], dtype=np.float32)
+    return np.array([ego.speed, heading, lateral], dtype=np.float32)
 
 
 class IDMShadowExpert:

@@ -30,10 +30,12 @@ from vlaad_plugin.strict import StrictConfig, check_float, check_int, check_opti
 
 __all__ = [
     "FinetuneConfig",
+    "RowInputs",
     "TrainResult",
     "finetune",
     "make_processors",
     "open_dataset",
+    "prepare_row",
     "save_policy",
     "train_policy",
 ]
@@ -166,6 +168,7 @@ def train_policy(
     *,
     drop_risk: bool = False,
     log: Any = None,
+    on_step: Any = None,
 ) -> TrainResult:
     """Behaviour cloning with the policy's own loss (``policy.forward``) for ``cfg.epochs``.
 
@@ -179,8 +182,9 @@ def train_policy(
         drop_risk: remove the last ``observation.state`` entry (a dataset written with risk,
             used by a policy without the token).
         log: ``print``-like callable for one line per epoch, or ``None``.
+        on_step: called with each optimiser step's loss, or ``None``.
     """
-    torch.manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed)  # every row starts from the same random stream (VAE, dropout)
     device = torch.device(cfg.device)
     policy.to(device)
     policy.train()
@@ -215,6 +219,8 @@ def train_policy(
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip_norm)
             optimizer.step()
+            if on_step is not None:
+                on_step(float(loss.detach()))
             total, count = total + float(loss.detach()), count + 1
         result.steps += count
         result.epoch_losses.append(total / count)
@@ -228,6 +234,50 @@ def train_policy(
         raise RuntimeError(f"ran {result.steps} steps, expected every epoch to run")
     policy.eval()
     return result
+
+
+@dataclass
+class RowInputs:
+    """What one row trains: the policy (patched for a token row), its pipelines, the dataset and
+    whether its risk column is dropped (the control reads the token rows' dataset)."""
+
+    policy: Any
+    preprocessor: Any
+    postprocessor: Any
+    dataset: Any
+    drop_risk: bool
+
+
+def prepare_row(
+    policy: Any, preprocessor: Any, postprocessor: Any, dataset: Any, *, with_risk: bool
+) -> RowInputs:
+    """The inputs of one fine-tuned row from the pretrained policy (not modified) and a dataset
+    written with risk: a token row gets `adapters.lerobot.inject_risk` copies (risk stats from
+    the dataset), the control plain copies and the risk column dropped."""
+    if adapter.is_risk_injected(policy):
+        raise ValueError("expected the pretrained policy without the token; got a patched one")
+    ds = open_dataset(dataset, policy.config)
+    has_risk = _dataset_has_risk(ds)
+    n = policy.config.input_features[OBS_STATE].shape[0]
+    width = ds.meta.features[OBS_STATE]["shape"][0]
+    if width != n + int(has_risk):
+        raise ValueError(
+            f"dataset observation.state has {width} entries (risk: {has_risk}); the policy expects "
+            f"{n} (+1 risk) — was the dataset written with the same STATE_NAMES?"
+        )
+    if with_risk and not has_risk:
+        raise ValueError(
+            "with_risk=True needs a dataset written with risk (write_lerobot_dataset(..., "
+            "with_risk=True, token=...)); got one without"
+        )
+    if with_risk:
+        trained = adapter.inject_risk(policy)
+        pre, post = adapter.inject_risk_processors(
+            preprocessor, postprocessor, state_dim=n, stats=_risk_stats_from_meta(ds)
+        )
+    else:
+        trained, pre, post = (copy.deepcopy(x) for x in (policy, preprocessor, postprocessor))
+    return RowInputs(trained, pre, post, ds, drop_risk=has_risk and not with_risk)
 
 
 def finetune(
@@ -255,31 +305,15 @@ def finetune(
         log: ``print``-like callable, or ``None``.
     """
     cfg = FinetuneConfig() if cfg is None else cfg
-    if adapter.is_risk_injected(policy):
-        raise ValueError("expected the pretrained policy without the token; got a patched one")
-    ds = open_dataset(dataset, policy.config)
-    has_risk = _dataset_has_risk(ds)
-    n = policy.config.input_features[OBS_STATE].shape[0]
-    width = ds.meta.features[OBS_STATE]["shape"][0]
-    if width != n + int(has_risk):
-        raise ValueError(
-            f"dataset observation.state has {width} entries (risk: {has_risk}); the policy expects "
-            f"{n} (+1 risk) — was the dataset written with the same STATE_NAMES?"
-        )
-    if with_risk and not has_risk:
-        raise ValueError(
-            "with_risk=True needs a dataset written with risk (write_lerobot_dataset(..., "
-            "with_risk=True, token=...)); got one without"
-        )
-    if with_risk:
-        trained = adapter.inject_risk(policy)
-        pre, post = adapter.inject_risk_processors(
-            preprocessor, postprocessor, state_dim=n, stats=_risk_stats_from_meta(ds)
-        )
-    else:
-        trained, pre, post = (copy.deepcopy(x) for x in (policy, preprocessor, postprocessor))
+    row = prepare_row(policy, preprocessor, postprocessor, dataset, with_risk=with_risk)
     result = train_policy(
-        trained, pre, post, ds, cfg, drop_risk=has_risk and not with_risk, log=log
+        row.policy,
+        row.preprocessor,
+        row.postprocessor,
+        row.dataset,
+        cfg,
+        drop_risk=row.drop_risk,
+        log=log,
     )
     result.with_risk = with_risk
     if output_dir is not None:

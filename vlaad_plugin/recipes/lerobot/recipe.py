@@ -16,6 +16,7 @@ from vlaad_plugin.recipes.base import (
     finetune_episodes,
     finetune_set_sizes,
 )
+from vlaad_plugin.recipes.diagnosis import row_dir
 from vlaad_plugin.recipes.lerobot import stages
 from vlaad_plugin.recipes.lerobot.agent import (
     CHUNK_SIZE,
@@ -42,8 +43,9 @@ _ACT_FIELDS = (
 
 
 def _roots(ctx: StageContext) -> dict[str, Any]:
-    """The fine-tuning set, written once per token (with that token's risk)."""
-    return {name: ctx.data_dir / f"finetune_{name}" for name in ("vlaad", "vlaad_mil")}
+    """The fine-tuning set, written once per risk (each token's, the oracle's, the placebo's)."""
+    names = ("vlaad", "vlaad_mil", "oracle", "placebo")
+    return {name: ctx.data_dir / f"finetune_{name}" for name in names}
 
 
 @dataclass(frozen=True)
@@ -89,6 +91,7 @@ class LeRobotRecipe:
             executor=ctx.executor,
             progress=ctx.progress,
             rates=ctx.rates,
+            seed=ctx.seed,
         )
 
     def finetune(self, ctx: StageContext) -> dict[str, Any]:
@@ -101,6 +104,28 @@ class LeRobotRecipe:
             seed=ctx.seed,
             log=ctx.epoch_log,
             rates=ctx.rates,
+        )
+
+    def finetune_diagnosis(self, ctx: StageContext, rows) -> dict[str, Any]:
+        """The diagnosis rows (`vlaad_plugin.recipes.diagnosis`), trained as the token rows on
+        the set's oracle / placebo copies."""
+        roots = _roots(ctx)
+        missing = [kind for _, kind in rows if not roots[kind].is_dir()]
+        if missing:
+            raise FileNotFoundError(
+                f"no {missing} copy of the fine-tuning set (collected before the diagnosis rows); "
+                "re-run it: vlaad demo --redo finetune_data"
+            )
+        return stages.act_finetune_rows(
+            ctx.policy_dirs["baseline"],
+            roots,
+            {row: row_dir(ctx, row) for row, _ in rows},
+            epochs=ctx.preset.finetune_epochs,
+            lr=ctx.preset.finetune_lr,
+            seed=ctx.seed,
+            log=ctx.epoch_log,
+            rates=ctx.rates,
+            rows=list(rows),
         )
 
     def rollout_config(self, ctx: StageContext) -> RolloutConfig:
@@ -128,6 +153,9 @@ class LeRobotRecipe:
             f"policy, DAgger beta 0.5 per {frame_hz} Hz chunk); token rows: "
             "adapters.lerobot.inject_risk, each token's causal risk on the same states as the last "
             "observation.state entry.",
+            "Inputs: the camera image, the ego's own speed, heading and lane offset (relative to "
+            "its lane, as a route planner localises it) and the route's target point; no ground "
+            "truth of other actors (the front gap and relative speed are no longer in the state).",
         ]
         config = {
             "policy": self.name,

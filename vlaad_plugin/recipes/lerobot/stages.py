@@ -67,6 +67,8 @@ from vlaad_plugin.recipes.lerobot.agent import (
 from vlaad_plugin.recipes.lerobot.data import write_lerobot_dataset
 from vlaad_plugin.sim.env import make_env, render_frame
 from vlaad_plugin.token import RiskToken
+from vlaad_plugin.recipes.diagnosis import ORACLE_COLUMN, diagnosis_risk
+from vlaad_plugin.sim.oracle import oracle_risk
 
 __all__ = [
     "BATCH_SIZE",
@@ -122,7 +124,8 @@ def collect_episode(task: ACTEpisodeTask) -> dict[str, np.ndarray]:
     Returns:
         ``{"image": (T, s, s, 3) uint8 policy images, "state": (T, 7) float32, "action": (T, 2)
         float32 expert labels, "frames": (ceil(T / stride), S, S, 3) uint8 token frames (ticks 0,
-        stride, ...), "policy_ticks": () int (ticks the policy drove), "crashed": () bool}``.
+        stride, ...), "oracle_risk": (T,) float32 (the diagnosis rows' risk of each state),
+        "policy_ticks": () int (ticks the policy drove), "crashed": () bool}``.
     """
     control_hz, stride = int(task.rates.control_hz), task.rates.frame_stride
     driver = None
@@ -141,7 +144,7 @@ def collect_episode(task: ACTEpisodeTask) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(task.seed)
     expert = PrivilegedExpert()
     side = min(task.frame_size, MAX_IMAGE)
-    images, states, actions, frames = [], [], [], []
+    images, states, actions, frames, oracle = [], [], [], [], []
     policy_ticks, crashed, expert_drives = 0, False, True
     try:
         env.reset(seed=int(task.seed))
@@ -155,6 +158,7 @@ def collect_episode(task: ACTEpisodeTask) -> dict[str, np.ndarray]:
                 expert_drives = task.beta >= 1.0 or bool(rng.random() < task.beta)
             images.append(policy_image(frame, side))
             states.append(route_state(env))
+            oracle.append(oracle_risk(env))  # reads the state, never steps it
             label = np.asarray(expert.act(env), np.float32).reshape(2)  # every tick: its own clock
             actions.append(label)
             action = label
@@ -174,6 +178,7 @@ def collect_episode(task: ACTEpisodeTask) -> dict[str, np.ndarray]:
         "state": np.stack(states),
         "action": np.stack(actions),
         "frames": np.stack(frames),
+        ORACLE_COLUMN: np.asarray(oracle, np.float32),
         "policy_ticks": np.array(policy_ticks),
         "crashed": np.array(crashed),
     }
@@ -310,10 +315,13 @@ def act_finetune_data(
     executor: Any = None,
     progress: bool = False,
     rates: Rates = DEFAULT_RATES,
+    seed: int = 0,
 ) -> dict[str, Any]:
     """The shared fine-tuning states (`recipes.base.finetune_episodes`: expert episodes + DAgger
     episodes where the pretrained policy drives a share ``1 - beta`` of the chunks), written once
-    per token (``roots["vlaad"]``, ``roots["vlaad_mil"]``) with that token's causal risk."""
+    per token (``roots["vlaad"]``, ``roots["vlaad_mil"]``) with that token's causal risk, and, for
+    the diagnosis rows, with the oracle risk (``roots["oracle"]``) and the VLAAD-MIL risk of
+    another episode (``roots["placebo"]``, `vlaad_plugin.recipes.diagnosis`)."""
     policy_dir = str(Path(pretrained_dir).resolve())
     tasks = [
         ACTEpisodeTask(
@@ -329,9 +337,20 @@ def act_finetune_data(
     ]
     eps = _collect(tasks, executor, progress, "ACT fine-tuning episodes")
     info = _summary(eps, rates.frame_stride)
+    risks = {}
     for name in ("vlaad", "vlaad_mil"):
         token = RiskToken.from_pretrained(scorer_dirs[name], frame_stride=rates.frame_stride)
-        risk = [risk_for_episode(token, e, rates) for e in eps]
+        risks[name] = [risk_for_episode(token, e, rates) for e in eps]
+    if "oracle" in roots:
+        risks["oracle"] = [e[ORACLE_COLUMN] for e in eps]
+    if "placebo" in roots and len(eps) >= 2:
+        lengths = [len(r) for r in risks["vlaad_mil"]]
+        ids = np.repeat(np.arange(len(eps)), lengths)
+        flat = diagnosis_risk(
+            "placebo", {"episode": ids}, mil_risk=np.concatenate(risks["vlaad_mil"]), seed=seed
+        )
+        risks["placebo"] = np.split(flat, np.cumsum(lengths)[:-1])
+    for name, risk in risks.items():
         _write(Path(roots[name]), eps, risk, rates)
         info[f"mean_risk_{name}"] = float(np.concatenate(risk).mean())
     return info
@@ -347,16 +366,20 @@ def act_finetune_rows(
     seed: int,
     log: Any = None,
     rates: Rates = DEFAULT_RATES,
+    rows: Sequence[tuple[str, str | None]] = FINETUNE_ROWS,
 ) -> dict[str, Any]:
     """The three fine-tuned rows from one pretrained ACT and one set of states (same epochs, lr,
-    seed, data order); the control row reads the VLAAD copy with its risk column dropped."""
+    seed, data order); the control row reads the VLAAD copy with its risk column dropped.
+
+    ``rows``: ``(row, dataset)`` pairs; the diagnosis rows pass ``("finetune_oracle", "oracle")``
+    / ``("finetune_placebo", "placebo")`` (their datasets in ``roots``)."""
     pretrained = load_policy(pretrained_dir, with_token=False)
     pre, post = adapter.load_processors(pretrained_dir)
     cfg = ft.FinetuneConfig(
         epochs=epochs, lr=lr, batch_size=BATCH_SIZE, seed=seed, sample_every=rates.frame_stride
     )
     out = {}
-    for row, scorer in FINETUNE_ROWS:
+    for row, scorer in rows:
         t0 = time.perf_counter()
         with _quiet_datasets():
             result = ft.finetune(

@@ -274,10 +274,13 @@ def behaviour_clone(
     batch_size: int = 64,
     seed: int = 0,
     dqn_margin: float = 0.8,
+    on_step: Callable[[float], None] | None = None,
 ) -> tuple[list[float], list[float]]:
     """`epochs` passes over `data` (from `collect_relabelled`); returns (mean loss, seconds) per epoch.
 
     Counts the optimiser steps it takes and raises if they differ from epochs * batches.
+    ``on_step`` is called with each step's loss. Reseeds torch from ``seed`` first, so two runs
+    on the same model and data (a token row and its control) see the same random draws.
     """
     obs_all, act_all = data["obs"], np.asarray(data["actions"])
     n = len(act_all)
@@ -286,6 +289,7 @@ def behaviour_clone(
     device = model.device
     optimizers = _fresh_optimizers(model, learning_rate)
     rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
     losses, seconds, steps = [], [], 0
     batches = math.ceil(n / batch_size)
     model.policy.set_training_mode(True)
@@ -310,6 +314,8 @@ def behaviour_clone(
                 for opt, _ in optimizers:
                     opt.step()
                 steps += 1
+                if on_step is not None:
+                    on_step(float(loss.detach()))
                 total += float(loss.detach()) * len(idx)
             losses.append(total / n)
             seconds.append(time.perf_counter() - start)

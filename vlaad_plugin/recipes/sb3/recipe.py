@@ -15,6 +15,7 @@ from vlaad_plugin.recipes.base import (
     finetune_episodes,
     finetune_set_sizes,
 )
+from vlaad_plugin.recipes.diagnosis import row_dir
 from vlaad_plugin.recipes.sb3 import stages
 from vlaad_plugin.recipes.sb3.agent import SB3AgentFactory
 
@@ -74,6 +75,20 @@ class SB3Recipe:
             rates=ctx.rates,
         )
 
+    def finetune_diagnosis(self, ctx: StageContext, rows) -> dict[str, Any]:
+        """The diagnosis rows (`vlaad_plugin.recipes.diagnosis`), trained as the token rows."""
+        return stages.sb3_finetune_diagnosis(
+            ctx.policy_dirs["baseline"],
+            ctx.data_dir / _DATA_FILE,
+            rows,
+            {row: row_dir(ctx, row) for row, _ in rows},
+            ctx.scorer_dirs,
+            epochs=ctx.preset.finetune_epochs,
+            lr=ctx.preset.finetune_lr,
+            seed=ctx.seed,
+            rates=ctx.rates,
+        )
+
     def rollout_config(self, ctx: StageContext) -> RolloutConfig:
         return RolloutConfig(frame_size=ctx.frame_size, control_hz=int(ctx.rates.control_hz))
 
@@ -93,6 +108,11 @@ class SB3Recipe:
             f"expert-labelled states ({finfo.get('policy_rows')} visited by the pretrained policy "
             "half of the time, DAgger beta 0.5); token rows: adapters.sb3.inject_risk, risk of "
             f"each token on the same states ({ctx.rates.frame_hz:g} Hz frames).",
+            "Inputs (privileged: a state-based agent, not camera-driven): the Kinematics "
+            "observation is the ground-truth presence, position and velocity of the ego and of "
+            "the 4 nearest other road users (vehicles, stalled objects, pedestrians) ahead, "
+            "relative to the ego and normalised; token rows add the risk, computed from the "
+            "camera frames.",
         ]
         config = {
             "policy": self.name,

@@ -12,6 +12,10 @@ fine-tuning set and the three fine-tuned rows.
   rate, so each token's risk is computed on the very same states (token stepped every control
   tick with the closed loop's ``frame_stride``, as in closed loop).
 
+- ``finetune_oracle`` / ``finetune_placebo`` (`sb3_finetune_diagnosis`, when asked): the same
+  fine-tune fed the oracle risk the set recorded for every state, or the VLAAD-MIL risk of another
+  episode (`vlaad_plugin.recipes.diagnosis`).
+
 Checkpoints are `adapters.sb3.save_pretrained` directories (config.json + policy.safetensors); the
 fine-tuning set is one safetensors file.
 """
@@ -42,8 +46,10 @@ from vlaad_plugin.adapters.sb3 import (
 from vlaad_plugin.closedloop.routes import parse_config_name
 from vlaad_plugin.rates import DEFAULT_RATES, Rates
 from vlaad_plugin.recipes.base import FINETUNE_ROWS, Episode
+from vlaad_plugin.recipes.diagnosis import ORACLE_COLUMN, diagnosis_risk
 from vlaad_plugin.recipes.sb3.finetune import behaviour_clone, collect_relabelled, resolve_expert
 from vlaad_plugin.sim.env import make_env
+from vlaad_plugin.sim.oracle import oracle_risk
 from vlaad_plugin.token import RiskToken
 
 __all__ = [
@@ -54,6 +60,7 @@ __all__ = [
     "sb3_pretrain",
     "sb3_finetune_data",
     "sb3_finetune_rows",
+    "sb3_finetune_diagnosis",
     "risk_for_states",
 ]
 
@@ -98,7 +105,8 @@ class _FrameRecorder:
     def __init__(self, env: Any, frame_stride: int) -> None:
         self.env = env
         self.frame_stride = frame_stride
-        self.emitted: list[tuple[int, int, int, bool]] = []  # (episode, tick, frame idx, terminal)
+        # (episode, tick, frame idx, terminal, oracle risk)
+        self.emitted: list[tuple[int, int, int, bool, float]] = []
         self.frames: list[np.ndarray] = []
         self._episode, self._tick = -1, 0
 
@@ -110,7 +118,8 @@ class _FrameRecorder:
         if not terminal and self._tick % self.frame_stride == 0:
             self.frames.append(np.asarray(grab_frame(self.env), dtype=np.uint8))
             idx = len(self.frames) - 1
-        self.emitted.append((self._episode, self._tick, idx, terminal))
+        # The oracle reads the state (never steps it): the diagnosis rows' risk of this state.
+        self.emitted.append((self._episode, self._tick, idx, terminal, oracle_risk(self.env)))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         out = self.env.reset(seed=seed, options=options)
@@ -153,6 +162,7 @@ def _collect(model, config_name, seconds, frame_size, seed, beta, record, rates)
         "episode": np.array([e[0] for e in kept], np.int64),
         "tick": np.array([e[1] for e in kept], np.int64),
         "frame": np.array([e[2] for e in kept], np.int64),
+        ORACLE_COLUMN: np.array([e[4] for e in kept], np.float32),
         "frames": np.stack(wrapped.frames).astype(np.uint8),  # (F, S, S, 3)
     }
     return data, meta
@@ -216,7 +226,7 @@ def sb3_finetune_data(
             model, ep.config_name, ep.seconds, frame_size, ep.seed, ep.beta, True, rates
         )
         parts.append((data, meta, ep.beta))
-    obs, actions, episode, frame_idx, frames, source = [], [], [], [], [], []
+    obs, actions, episode, frame_idx, frames, source, oracle = [], [], [], [], [], [], []
     n_frames = n_episodes = 0
     for data, meta, beta in parts:
         obs.append(data["obs"])
@@ -224,6 +234,7 @@ def sb3_finetune_data(
         episode.append(meta["episode"] + n_episodes)
         frame_idx.append(np.where(meta["frame"] >= 0, meta["frame"] + n_frames, -1))
         frames.append(meta["frames"])
+        oracle.append(meta[ORACLE_COLUMN])
         source.append(np.full(len(data["actions"]), 0 if beta == 1.0 else 1, np.int64))
         n_frames += len(meta["frames"])
         n_episodes += int(meta["episode"].max()) + 1
@@ -234,6 +245,7 @@ def sb3_finetune_data(
         "frame": np.concatenate(frame_idx),  # (N,) index into frames, -1: no frame this tick
         "frames": np.concatenate(frames),  # (F, S, S, 3) uint8
         "source": np.concatenate(source),  # (N,) 0 expert-driven, 1 DAgger
+        ORACLE_COLUMN: np.concatenate(oracle),  # (N,) the oracle risk of each state
     }
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(Path(path), save(tensors))
@@ -264,41 +276,78 @@ def sb3_finetune_rows(
     seed: int,
     rates: Rates = DEFAULT_RATES,
 ) -> dict[str, Any]:
-    """The three fine-tuned rows from one pretrained PPO and one data set (same epochs, lr, seed)."""
+    """The three fine-tuned rows from one pretrained PPO and one data set (same epochs, lr, seed;
+    `behaviour_clone` reseeds torch and its shuffling from ``seed`` for each row)."""
     data = load_file(str(data_path))
     pretrained = from_pretrained(pretrained_dir)
     out = {}
     for row, scorer in FINETUNE_ROWS:
-        t0 = time.perf_counter()
-        torch.manual_seed(seed)
-        if scorer is None:
-            model = copy_model(pretrained)
-            obs: Any = data["obs"]
-        else:
-            token = RiskToken.from_pretrained(scorer_dirs[scorer], frame_stride=rates.frame_stride)
-            model = inject_risk(pretrained)
-            obs = {"obs": data["obs"], "risk": risk_for_states(token, data)}
-        names = set(risk_parameters(model.policy))
-        before = {n: p.detach().clone() for n, p in model.policy.named_parameters() if n in names}
-        losses, _ = behaviour_clone(
-            model,
-            {"obs": obs, "actions": data["actions"]},
-            epochs=epochs,
-            learning_rate=lr,
-            seed=seed,
-        )
-        save_pretrained(model, row_dirs[row])
-        out[row] = {
-            "epochs": epochs,
-            "lr": lr,
-            "steps": epochs * math.ceil(len(data["actions"]) / 64),
-            "final_loss": losses[-1],
-            "seconds": time.perf_counter() - t0,
-        }
+        risk = None
         if scorer is not None:
-            params = dict(model.policy.named_parameters())
-            out[row]["mean_risk"] = float(obs["risk"].mean())
-            out[row]["risk_weight_change"] = max(
-                float((params[n].detach() - v).abs().max()) for n, v in before.items()
+            token = RiskToken.from_pretrained(scorer_dirs[scorer], frame_stride=rates.frame_stride)
+            risk = risk_for_states(token, data)
+        out[row] = _finetune_row(pretrained, data, risk, row_dirs[row], epochs, lr, seed)
+    return out
+
+
+def sb3_finetune_diagnosis(
+    pretrained_dir: str | os.PathLike,
+    data_path: str | os.PathLike,
+    rows: Sequence[tuple[str, str]],
+    row_dirs: dict[str, Path],
+    scorer_dirs: dict[str, Path],
+    *,
+    epochs: int,
+    lr: float,
+    seed: int,
+    rates: Rates = DEFAULT_RATES,
+) -> dict[str, Any]:
+    """The diagnosis rows (``[(row, "oracle" | "placebo")]``) on the same set, as the token rows."""
+    data = load_file(str(data_path))
+    pretrained = from_pretrained(pretrained_dir)
+    out, mil = {}, None
+    for row, kind in rows:
+        if kind == "placebo" and mil is None:
+            token = RiskToken.from_pretrained(
+                scorer_dirs["vlaad_mil"], frame_stride=rates.frame_stride
             )
+            mil = risk_for_states(token, data).reshape(-1)
+        risk = diagnosis_risk(kind, data, mil_risk=mil, seed=seed).reshape(-1, 1)
+        out[row] = _finetune_row(pretrained, data, risk, row_dirs[row], epochs, lr, seed)
+    return out
+
+
+def _finetune_row(pretrained, data, risk, row_dir, epochs: int, lr: float, seed: int):
+    """One row: the pretrained model (risk-injected when ``risk`` (N, 1) is given) behaviour-
+    cloned on the set; saved to ``row_dir``."""
+    t0 = time.perf_counter()
+    if risk is None:
+        model = copy_model(pretrained)
+        obs: Any = data["obs"]
+    else:
+        model = inject_risk(pretrained)
+        obs = {"obs": data["obs"], "risk": np.asarray(risk, np.float32)}
+    names = set(risk_parameters(model.policy))
+    before = {n: p.detach().clone() for n, p in model.policy.named_parameters() if n in names}
+    losses, _ = behaviour_clone(
+        model,
+        {"obs": obs, "actions": data["actions"]},
+        epochs=epochs,
+        learning_rate=lr,
+        seed=seed,
+    )
+    save_pretrained(model, row_dir)
+    out = {
+        "epochs": epochs,
+        "lr": lr,
+        "steps": epochs * math.ceil(len(data["actions"]) / 64),
+        "final_loss": losses[-1],
+        "seconds": time.perf_counter() - t0,
+    }
+    if risk is not None:
+        params = dict(model.policy.named_parameters())
+        out["mean_risk"] = float(obs["risk"].mean())
+        out["risk_weight_change"] = max(
+            float((params[n].detach() - v).abs().max()) for n, v in before.items()
+        )
     return out

@@ -30,7 +30,7 @@ __all__ = [
 ]
 
 _REQUIRED = ("frames", "speed", "command", "waypoints", "target_speed", "episode", "tick")
-_OPTIONAL = ("target_point", "risk", "source")
+_OPTIONAL = ("target_point", "risk", "source", "oracle_risk")
 SOURCE_EXPERT = 0
 SOURCE_POLICY = 1
 
@@ -42,7 +42,8 @@ class DrivingDataset:
     ``waypoints`` (N, W, 2) ego frame (x forward, y left, m); ``target_speed`` (N,) m/s;
     ``episode`` (N,) int64 and ``tick`` (N,) int64 (rows of one episode in increasing tick
     order); optional ``target_point`` (N, 2), ``risk`` (N,) float32, ``source`` (N,) int64
-    (0 expert demonstration, 1 state visited by a policy, expert-labelled).
+    (0 expert demonstration, 1 state visited by a policy, expert-labelled), ``oracle_risk``
+    (N,) float32 (`vlaad_plugin.sim.oracle.oracle_risk` of the stored state; diagnosis rows).
     """
 
     def __init__(self, arrays: dict[str, np.ndarray], meta: dict[str, Any] | None = None) -> None:
@@ -64,6 +65,7 @@ class DrivingDataset:
             "target_point": np.float32,
             "risk": np.float32,
             "source": np.int64,
+            "oracle_risk": np.float32,
         }
         self.arrays = {k: np.ascontiguousarray(v, dtype=dtypes[k]) for k, v in arrays.items()}
         n = len(self.arrays["frames"])

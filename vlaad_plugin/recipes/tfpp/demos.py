@@ -32,6 +32,7 @@ from vlaad_plugin.rates import DEFAULT_RATES
 from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
 from vlaad_plugin.sim.env import ego_frame, make_env, render_frame
 from vlaad_plugin.sim.navigation import navigation_command, route_target_point
+from vlaad_plugin.sim.oracle import oracle_risk
 from vlaad_plugin.strict import StrictConfig, check_int
 
 __all__ = [
@@ -95,6 +96,7 @@ def hindsight_episode(task: DemoTask) -> dict[str, Any]:
     )
     expert = PrivilegedExpert()
     positions, headings, speeds, frames, stored, targets_tp = [], [], [], [], [], []
+    oracles: list[float] = []
     crashed = False
     try:
         env.reset(seed=task.seed)
@@ -109,6 +111,7 @@ def hindsight_episode(task: DemoTask) -> dict[str, Any]:
                 frames.append(render_frame(env))
                 stored.append(tick)
                 targets_tp.append(route_target_point(env))
+                oracles.append(oracle_risk(env))  # the diagnosis rows' risk (reads, never steps)
             _, _, terminated, truncated, info = env.step(expert.act(env))
             if info.get("crashed") or info.get("infractions"):
                 crashed = True
@@ -144,6 +147,7 @@ def hindsight_episode(task: DemoTask) -> dict[str, Any]:
         "tick": np.asarray(stored, np.int64),
         "target_point": np.stack(targets_tp),
         "source": np.zeros(n, np.int64),
+        "oracle_risk": np.asarray(oracles, np.float32),
     }
 
 
@@ -184,6 +188,7 @@ def hindsight_demonstrations(
         "tick",
         "target_point",
         "source",
+        "oracle_risk",
     )
     arrays = {}
     for k in keys:
@@ -226,7 +231,16 @@ def dagger_episode(task: DaggerTask) -> dict[str, Any]:
     )
     expert = PrivilegedExpert()
     cols: dict[str, list] = {
-        k: [] for k in ("frames", "speed", "waypoints", "target_speed", "tick", "target_point")
+        k: []
+        for k in (
+            "frames",
+            "speed",
+            "waypoints",
+            "target_speed",
+            "tick",
+            "target_point",
+            "oracle_risk",
+        )
     }
     crashed = False
     horizon = d.num_waypoints * d.waypoint_every
@@ -249,6 +263,7 @@ def dagger_episode(task: DaggerTask) -> dict[str, Any]:
                 cols["target_speed"].append(float(lab["target_speed"]))
                 cols["tick"].append(tick)
                 cols["target_point"].append(tp)
+                cols["oracle_risk"].append(oracle_risk(env))
             use_tp = policy.config.use_target_point
             action = agent.act(frame, speed, command, tp if use_tp else None)
             _, _, terminated, truncated, info = env.step(action)
@@ -274,6 +289,7 @@ def dagger_episode(task: DaggerTask) -> dict[str, Any]:
         "tick": np.asarray(cols["tick"], np.int64),
         "target_point": np.stack(cols["target_point"]).astype(np.float32),
         "source": np.ones(n, np.int64),
+        "oracle_risk": np.asarray(cols["oracle_risk"], np.float32),
     }
 
 

@@ -6,7 +6,9 @@
 - ``finetune_data``: fresh expert demonstrations + DAgger states driven by the pretrained policy
   and labelled by the expert's plan;
 - ``finetune``: 5 epochs at lr 1e-4 from the pretrained checkpoint, without the token, with the
-  VLAAD token, with the VLAAD-MIL token (same data, epochs and lr).
+  VLAAD token, with the VLAAD-MIL token (same data, epochs and lr);
+- ``finetune_diagnosis`` (the pipeline's ``diagnosis`` stage, when asked): the same fine-tune fed
+  the oracle risk or the placebo (`vlaad_plugin.recipes.diagnosis`).
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ from vlaad_plugin.recipes.base import (
     finetune_set_sizes,
     stored_rates,
 )
+from vlaad_plugin.recipes.diagnosis import diagnosis_risk, row_dir
 from vlaad_plugin.recipes.tfpp.agent import TFPPAgentFactory
-from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
+from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset, compute_risk
 from vlaad_plugin.recipes.tfpp.demos import DaggerTask, DemoTask, hindsight_demonstrations
 from vlaad_plugin.recipes.tfpp.training import BCConfig, finetune, pretrain
 from vlaad_plugin.scorer import VLAADScorer
@@ -68,6 +71,35 @@ def _demo_task(ctx: StageContext, ep: Episode) -> DemoTask:
         num_waypoints=policy_config(ctx.preset, ctx.frame_size).num_waypoints,
         frame_size=ctx.frame_size,
     )
+
+
+def _stored_token(ctx: StageContext, scorer: str) -> RiskToken:
+    """A token over a scorer for rows stored at the frame rate (one token step per row)."""
+    return RiskToken(
+        VLAADScorer.from_pretrained(ctx.scorer_dirs[scorer]),
+        frame_stride=stored_rates(ctx.rates).frame_stride,
+    )
+
+
+def _finetune_row(ctx: StageContext, pretrained, data, row: str, **risk: Any) -> dict[str, Any]:
+    """One fine-tuned row (``token=`` or ``risk=``, neither: the control), saved to its dir."""
+    t0 = time.perf_counter()
+    policy, result = finetune(
+        pretrained,
+        data,
+        epochs=ctx.preset.finetune_epochs,
+        lr=ctx.preset.finetune_lr,
+        log=ctx.epoch_log,
+        **risk,
+    )
+    policy.save_pretrained(row_dir(ctx, row))
+    return {
+        "epochs": result.epochs,
+        "steps": result.steps,
+        "expected_steps": result.expected_steps,
+        "final_loss": result.history[-1]["loss"],
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 @dataclass(frozen=True)
@@ -128,30 +160,21 @@ class TFPPRecipe:
         pretrained = TFPPStylePolicy.from_pretrained(ctx.policy_dirs["baseline"])
         out = {}
         for row, scorer in FINETUNE_ROWS:
-            token = None
-            if scorer is not None:
-                # Rows are stored at the frame rate: one token step per row.
-                token = RiskToken(
-                    VLAADScorer.from_pretrained(ctx.scorer_dirs[scorer]),
-                    frame_stride=stored_rates(ctx.rates).frame_stride,
-                )
-            t0 = time.perf_counter()
-            policy, result = finetune(
-                pretrained,
-                data,
-                epochs=ctx.preset.finetune_epochs,
-                lr=ctx.preset.finetune_lr,
-                token=token,
-                log=ctx.epoch_log,
-            )
-            policy.save_pretrained(ctx.policy_dirs[row])
-            out[row] = {
-                "epochs": result.epochs,
-                "steps": result.steps,
-                "expected_steps": result.expected_steps,
-                "final_loss": result.history[-1]["loss"],
-                "seconds": time.perf_counter() - t0,
-            }
+            token = None if scorer is None else _stored_token(ctx, scorer)
+            out[row] = _finetune_row(ctx, pretrained, data, row, token=token)
+        return out
+
+    def finetune_diagnosis(self, ctx: StageContext, rows) -> dict[str, Any]:
+        """The diagnosis rows (``[(row, "oracle" | "placebo")]``), trained as the token rows."""
+        data = DrivingDataset.load(ctx.data_dir / "finetune.safetensors")
+        pretrained = TFPPStylePolicy.from_pretrained(ctx.policy_dirs["baseline"])
+        out, mil = {}, None
+        for row, kind in rows:
+            if kind == "placebo" and mil is None:
+                mil = compute_risk(data, _stored_token(ctx, "vlaad_mil"))
+            risk = diagnosis_risk(kind, data, mil_risk=mil, seed=ctx.seed)
+            out[row] = _finetune_row(ctx, pretrained, data, row, risk=risk)
+            out[row]["mean_risk"] = float(risk.mean())
         return out
 
     def rollout_config(self, ctx: StageContext) -> RolloutConfig:
@@ -167,5 +190,9 @@ class TFPPRecipe:
             "train-split configurations; fine-tuning set shared by the three fine-tuned rows: "
             f"{finfo.get('rows')} rows ({finfo.get('policy_rows')} DAgger states of the pretrained "
             "policy labelled by the expert's plan).",
+            "Inputs: the camera frame (top-down, ego-centred), the ego's speed, the navigation "
+            "command (the planned exit, constant per episode) and the route's target point 20 m "
+            "ahead (ego frame); token rows add the risk from the same frames. Fine-tuning runs with "
+            "the decoder's cross-attention dropout off in every row (same dropout masks).",
         ]
         return policy_config(ctx.preset, ctx.frame_size).to_dict(), notes

@@ -9,6 +9,15 @@ patched by :func:`vlaad_plugin.adapters.tfpp.inject_risk`, risk computed causall
 Unlike TF++'s train script (whose ``--continue_epoch`` default makes a resumed 5-epoch run do
 nothing), :func:`train_bc` counts the optimiser steps it actually took and raises if they differ
 from ``epochs * batches_per_epoch``.
+
+The fine-tuned rows differ only by the token: :func:`train_bc` reseeds torch (dropout masks) and
+its own shuffling generator from ``BCConfig.seed`` at the start of every run, `inject_risk` draws
+the risk layers from a generator of their own, and :func:`finetune` turns the decoder's
+*cross-attention* dropout off for every row (`same_dropout_masks`): its mask spans the memory,
+which has one more token in the token rows, so it would give each row other masks (and shift every
+later draw); every other dropout keeps its rate and sees the same masks in every row.
+``tests/test_row_equivalence.py`` checks that a token carrying no information trains exactly as
+the control.
 """
 
 from __future__ import annotations
@@ -29,7 +38,7 @@ from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
 from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset, compute_risk
 from vlaad_plugin.strict import StrictConfig, check_bool, check_float, check_int
 
-__all__ = ["BCConfig", "TrainResult", "train_bc", "pretrain", "finetune"]
+__all__ = ["BCConfig", "TrainResult", "train_bc", "pretrain", "finetune", "same_dropout_masks"]
 
 
 @dataclass(frozen=True)
@@ -42,7 +51,7 @@ class BCConfig(StrictConfig):
         weight_decay: AdamW weight decay.
         amsgrad: AdamW's amsgrad flag (TF++ uses it).
         grad_clip: max gradient norm (0 disables clipping).
-        seed: shuffling seed.
+        seed: seeds the shuffling and torch (dropout masks) at the start of every run.
     """
 
     lr: float = 3e-4
@@ -122,6 +131,7 @@ def train_bc(
     risk: np.ndarray | None = None,
     log: Callable[[str], None] | None = print,
     parallel=None,
+    on_step: Callable[[float], None] | None = None,
 ) -> TrainResult:
     """Behaviour cloning (L1 waypoints + weighted CE speed classes) with AdamW, in place.
 
@@ -137,6 +147,7 @@ def train_bc(
             module to run forward (a DDP wrapper), ``rows(idx)`` this process's rows of the
             global batch ``idx``, ``loss(policy, out, waypoints, speed_class, idx, rows)`` the
             loss to back-propagate and the global batch's parts, ``teardown(policy)``.
+        on_step: called with each optimiser step's loss (None: nothing).
 
     Returns:
         A :class:`TrainResult` with per-epoch mean loss / l1 / ce / seconds / steps.
@@ -156,6 +167,7 @@ def train_bc(
     batches_per_epoch = math.ceil(n / config.batch_size)
     result = TrainResult(expected_steps=epochs * batches_per_epoch, config=config.to_dict())
     gen = np.random.default_rng(config.seed)
+    torch.manual_seed(config.seed)  # every run starts from the same dropout stream
     cls_targets = policy.speed_to_class(torch.from_numpy(data["target_speed"])).cpu()
     model = parallel.setup(policy) if parallel is not None else policy
     policy.train()
@@ -188,6 +200,8 @@ def train_bc(
                 torch.nn.utils.clip_grad_norm_(policy.parameters(), config.grad_clip)
             optimizer.step()
             steps += 1
+            if on_step is not None:
+                on_step(float(parts["loss"]))
             for k in sums:
                 sums[k] += parts[k] * len(idx)
         result.steps += steps
@@ -243,6 +257,20 @@ def pretrain(
     return policy, result
 
 
+def same_dropout_masks(policy: torch.nn.Module) -> torch.nn.Module:
+    """Turn off the cross-attention dropout of every ``nn.TransformerDecoderLayer`` (in place).
+
+    Its mask spans the decoder's memory, which the token rows extend by one token: with it on,
+    each row would draw other masks and shift every later draw of the dropout stream. The other
+    dropouts (self-attention, residual, feed-forward) have the same shapes in every row and keep
+    their rate.
+    """
+    for module in policy.modules():
+        if isinstance(module, torch.nn.TransformerDecoderLayer):
+            module.multihead_attn.dropout = 0.0
+    return policy
+
+
 def finetune(
     policy,
     data: DrivingDataset,
@@ -255,6 +283,7 @@ def finetune(
     copy_policy: bool = True,
     log: Callable[[str], None] | None = print,
     parallel=None,
+    on_step: Callable[[float], None] | None = None,
 ):
     """Fine-tune a pretrained policy for ``epochs`` (5) at ``lr`` (1e-4), other settings unchanged.
 
@@ -272,6 +301,10 @@ def finetune(
         copy_policy: train a deep copy (default) so the pretrained policy stays untouched.
         log: per-epoch log line sink.
         parallel: data-parallel hooks passed to :func:`train_bc` (None: one process).
+        on_step: called with each optimiser step's loss.
+
+    Every row trains from the same seeded state with the same dropout masks
+    (`same_dropout_masks`; see the module docstring).
 
     Returns:
         ``(policy, TrainResult)``; ``result.steps == epochs * ceil(N / batch_size)`` is checked.
@@ -296,8 +329,17 @@ def finetune(
         risk = compute_risk(data, token)
         if log is not None:
             log(f"risk computed causally for {len(data)} rows in {time.perf_counter() - t0:.2f}s")
+    same_dropout_masks(policy)
     result = train_bc(
-        policy, data, epochs=epochs, config=config, lr=lr, risk=risk, log=log, parallel=parallel
+        policy,
+        data,
+        epochs=epochs,
+        config=config,
+        lr=lr,
+        risk=risk,
+        log=log,
+        parallel=parallel,
+        on_step=on_step,
     )
     meta = dict(getattr(policy, "metadata", {}))
     meta["finetune"] = {
@@ -306,6 +348,7 @@ def finetune(
         "steps": result.steps,
         "rows": len(data),
         "with_risk": with_risk,
+        "cross_attention_dropout": 0.0,
     }
     policy.metadata = meta
     return policy, result

@@ -1,0 +1,324 @@
+"""The risk shield for closed-loop agents: brake while the risk is high, zero training.
+
+One API over the three stacks' action conventions, each module beside its adapter so an extra is
+imported only by its own stack:
+
+- here: any agent of the closed-loop protocol (``reset()`` / ``act(env, frame) -> (2,)``
+  ``[acceleration, steering]``): the TF++ agent, and the SB3 / LeRobot closed-loop agents of
+  `vlaad_plugin.recipes` (they share that action convention). Safe action: `brake_action`
+  (acceleration -1 = full braking, steering kept).
+- `vlaad_plugin.adapters.sb3.shield`: SB3 policies (``predict``) and VecEnvs, one `RiskShield` per
+  env; safe action: highway-env's ``SLOWER`` meta-action (discrete), full braking (continuous).
+- `vlaad_plugin.adapters.lerobot.shield`: LeRobot policies (``select_action``); safe action: a
+  brake of the post-processed action.
+
+The decision is `vlaad_plugin.shield.RiskShield`'s (threshold, hysteresis, minimum hold); below the
+threshold the agent's action passes through untouched (the same object). The risk source is a
+`RiskToken` (``step(frame)``) or an env-bound one (``bind(env)`` then ``step``: the oracle,
+`vlaad_plugin.sim.oracle.OracleToken`, and the placebo, `vlaad_plugin.placebo.PlaceboToken`).
+
+Example (TF++; any closed-loop agent the same way)::
+
+    agent = ShieldedAgent(TFPPRouteAgent(TFPPAgent(policy)), RiskToken.from_pretrained(d),
+                          ShieldConfig(threshold=0.4))
+    run_episode(agent, route)            # agent.episode: ticks, interventions, intervals
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vlaad_plugin.rates import DEFAULT_RATES
+from vlaad_plugin.shield import RiskShield, ShieldConfig
+from vlaad_plugin.token import RiskToken
+
+__all__ = [
+    "RISK_SOURCES",
+    "ShieldAgentFactory",
+    "ShieldedAgent",
+    "ShieldedRisk",
+    "TraceAgentFactory",
+    "TracedAgent",
+    "brake_action",
+    "make_shield",
+]
+
+RISK_SOURCES = ("token", "oracle")
+"""What a `ShieldAgentFactory` feeds the shield: the VLAAD token of a scorer, or the oracle."""
+
+
+def make_shield(config: ShieldConfig | RiskShield | None = None) -> RiskShield:
+    """A `RiskShield` from a config (None: `ShieldConfig()`), or the shield itself."""
+    if isinstance(config, RiskShield):
+        return config
+    if config is None:
+        config = ShieldConfig()
+    if not isinstance(config, ShieldConfig):
+        raise TypeError(
+            f"expected a ShieldConfig or a RiskShield, got {type(config).__name__}; build one with "
+            "ShieldConfig(threshold=...)"
+        )
+    return RiskShield(config=config)
+
+
+def brake_action(action: Any) -> np.ndarray:
+    """``[acceleration, steering, ...]`` -> a float32 copy with acceleration -1 (full braking)."""
+    out = np.array(action, dtype=np.float32, copy=True)
+    if out.ndim == 0 or out.shape[-1] < 1:
+        raise ValueError(f"expected an [acceleration, steering] action, got shape {out.shape}")
+    out[..., 0] = -1.0
+    return out
+
+
+class ShieldedRisk:
+    """A risk source behind the shield: stepping it steps the source and updates the shield.
+
+    It is what `ShieldedAgent` exposes as its ``token`` (so the closed-loop rollout times it and
+    records its risk trace), and its `stats` carry the source's counters plus ``shield_episode``:
+    this episode's ``ticks``, ``interventions`` (ticks overridden), ``engagements`` and
+    ``intervals`` (``[start, end)`` ticks of each engagement).
+    """
+
+    def __init__(self, source: Any, shield: RiskShield) -> None:
+        if not (hasattr(source, "step") and hasattr(source, "reset")):
+            raise TypeError(
+                f"expected a risk source with step/reset (a RiskToken, OracleToken, ...), got "
+                f"{type(source).__name__}"
+            )
+        self.source = source
+        self.shield = shield
+        self.reset_episode()
+
+    def reset_episode(self) -> None:
+        self.episode: dict[str, Any] = {
+            "ticks": 0,
+            "interventions": 0,
+            "engagements": 0,
+            "intervals": [],
+        }
+
+    def bind(self, env: Any) -> None:
+        """Hand ``env`` to an env-bound source (the oracle, the placebo); others ignore it."""
+        bind = getattr(self.source, "bind", None)
+        if bind is not None:
+            bind(env)
+
+    def reset(self, *args: Any, **kwargs: Any) -> None:
+        """A new episode: the source, the shield's state and the episode log start afresh."""
+        self.source.reset(*args, **kwargs)
+        self.shield.reset()
+        self.reset_episode()
+
+    @property
+    def ready(self) -> Any:
+        return getattr(self.source, "ready", True)
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        ep = self.episode
+        out = dict(getattr(self.source, "stats", {}) or {})
+        out["shield_episode"] = {**ep, "intervals": [list(iv) for iv in ep["intervals"]]}
+        return out
+
+    def step(self, frames: Any = None) -> float:
+        """Step the source, update the shield, log; returns the risk."""
+        risk = float(self.source.step(frames))
+        was = self.shield.engaged
+        engaged = self.shield.update(risk)
+        ep = self.episode
+        if engaged:
+            ep["interventions"] += 1
+            if not was:
+                ep["engagements"] += 1
+                ep["intervals"].append([ep["ticks"], ep["ticks"] + 1])
+            else:
+                ep["intervals"][-1][1] = ep["ticks"] + 1
+        ep["ticks"] += 1
+        return risk
+
+
+class ShieldedAgent:
+    """A closed-loop agent (``reset()`` / ``act(env, frame)``) behind a risk shield.
+
+    Args:
+        agent: the agent (or a callable ``agent(env, frame)``); it is called on every tick, also
+            while the shield is engaged, so its own state (controllers, action queues, its own
+            token) runs on as without the shield.
+        risk: the shield's risk source (a `RiskToken`, or an env-bound `OracleToken`).
+        config: a `ShieldConfig` (or a `RiskShield`); choose its threshold on training
+            configurations.
+        safe_action: ``action -> action`` while engaged (default `brake_action`).
+
+    Attributes:
+        token: the `ShieldedRisk` the rollout steps through (its ``stats`` hold the episode log).
+        shield: the `RiskShield` (counters across episodes).
+    """
+
+    def __init__(
+        self,
+        agent: Any,
+        risk: Any,
+        config: ShieldConfig | RiskShield | None = None,
+        *,
+        safe_action: Any = brake_action,
+    ) -> None:
+        if not (callable(getattr(agent, "act", None)) or callable(agent)):
+            raise TypeError(f"expected an agent with act(env, frame), got {type(agent).__name__}")
+        self.agent = agent
+        self.shield = make_shield(config)
+        self.token: Any = ShieldedRisk(risk, self.shield)
+        self.safe_action = safe_action
+
+    @property
+    def episode(self) -> dict[str, Any]:
+        """This episode's shield log (see `ShieldedRisk`)."""
+        return self.token.stats["shield_episode"]
+
+    def reset(self) -> None:
+        if hasattr(self.agent, "reset"):
+            self.agent.reset()
+        self.token.reset()
+
+    def act(self, env: Any, frame: Any) -> Any:
+        self.token.bind(env)
+        self.token.step(frame)  # updates the shield (through the rollout's timer, if any)
+        act = self.agent.act if hasattr(self.agent, "act") else self.agent
+        action = act(env, frame)
+        return self.safe_action(action) if self.shield.engaged else action
+
+
+@dataclass(frozen=True)
+class ShieldAgentFactory:
+    """A picklable factory of a `ShieldedAgent` for `vlaad_plugin.closedloop.rollout.evaluate`.
+
+    Attributes:
+        agent: the factory of the agent to shield (``build() -> agent``; e.g. a recipe's
+            baseline agent factory).
+        risk: ``"token"`` (a `RiskToken` over ``scorer_dir``) or ``"oracle"`` (`OracleToken`).
+        config: the shield's `ShieldConfig`.
+        scorer_dir: the scorer of the ``"token"`` source.
+        frame_stride: ticks per token frame.
+        oracle: ``(name, value)`` pairs of the oracle's `vlaad_plugin.sim.oracle.OracleConfig`
+            (``"oracle"`` source; empty: its defaults).
+    """
+
+    agent: Any
+    risk: str = "token"
+    config: ShieldConfig = field(default_factory=ShieldConfig)
+    scorer_dir: str | None = None
+    frame_stride: int = DEFAULT_RATES.frame_stride
+    oracle: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.risk not in RISK_SOURCES:
+            raise ValueError(
+                f"ShieldAgentFactory.risk: expected one of {RISK_SOURCES}, got {self.risk!r}"
+            )
+        if (self.risk == "token") != (self.scorer_dir is not None):
+            raise ValueError(
+                "ShieldAgentFactory: a 'token' shield needs scorer_dir, an 'oracle' one none; got "
+                f"risk={self.risk!r}, scorer_dir={self.scorer_dir!r}"
+            )
+
+    def source(self) -> Any:
+        """A fresh risk source of this factory's kind."""
+        if self.risk == "oracle":
+            # Local: the simulator room needs the [highway] extra; the shield itself does not.
+            from vlaad_plugin.sim.oracle import OracleConfig, OracleToken
+
+            return OracleToken(OracleConfig(**dict(self.oracle)))
+        return RiskToken.from_pretrained(self.scorer_dir, frame_stride=self.frame_stride)
+
+    def build(self) -> ShieldedAgent:
+        return ShieldedAgent(self.agent.build(), self.source(), self.config)
+
+
+class RiskTraces:
+    """Several risk sources stepped together: returns the first one's risk, keeps every trace.
+
+    ``stats["traces"]`` holds this episode's per-tick risks by source name.
+    """
+
+    def __init__(self, sources: dict[str, Any]) -> None:
+        if not sources:
+            raise ValueError("RiskTraces expected at least one risk source, got none")
+        self.sources = dict(sources)
+        self.traces: dict[str, list[float]] = {k: [] for k in self.sources}
+
+    def bind(self, env: Any) -> None:
+        for source in self.sources.values():
+            bind = getattr(source, "bind", None)
+            if bind is not None:
+                bind(env)
+
+    def reset(self, *args: Any, **kwargs: Any) -> None:
+        for source in self.sources.values():
+            source.reset(*args, **kwargs)
+        self.traces = {k: [] for k in self.sources}
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        return {"traces": {k: [round(r, 5) for r in v] for k, v in self.traces.items()}}
+
+    def step(self, frames: Any = None) -> float:
+        risks = {k: float(s.step(frames)) for k, s in self.sources.items()}
+        for k, r in risks.items():
+            self.traces[k].append(r)
+        return risks[next(iter(self.sources))]
+
+
+class TracedAgent:
+    """An agent driven unchanged while risk sources watch: the shield threshold's calibration.
+
+    Args:
+        agent: the closed-loop agent (it never sees the risks).
+        sources: ``{name: risk source}`` (a `RiskToken`, an env-bound `OracleToken`, ...).
+
+    The rollout records the first source's trace as ``risk``; every trace is in the record's
+    ``token_stats["traces"]`` (`vlaad_plugin.shield_metrics.calibrate_thresholds` reads them).
+    """
+
+    def __init__(self, agent: Any, sources: dict[str, Any]) -> None:
+        self.agent = agent
+        self.token: Any = RiskTraces(sources)
+
+    def reset(self) -> None:
+        if hasattr(self.agent, "reset"):
+            self.agent.reset()
+        self.token.reset()
+
+    def act(self, env: Any, frame: Any) -> Any:
+        self.token.bind(env)
+        self.token.step(frame)
+        act = self.agent.act if hasattr(self.agent, "act") else self.agent
+        return act(env, frame)
+
+
+@dataclass(frozen=True)
+class TraceAgentFactory:
+    """A picklable factory of a `TracedAgent` watched by the VLAAD token and/or the oracle.
+
+    Attributes:
+        agent: the factory of the agent to watch.
+        scorer_dir: the scorer of the ``"token"`` trace (None: no token trace).
+        oracle: also trace the oracle (``"oracle"``).
+        frame_stride: ticks per token frame.
+    """
+
+    agent: Any
+    scorer_dir: str | None = None
+    oracle: bool = True
+    frame_stride: int = DEFAULT_RATES.frame_stride
+
+    def build(self) -> TracedAgent:
+        sources: dict[str, Any] = {}
+        if self.scorer_dir is not None:
+            sources["token"] = ShieldAgentFactory(
+                None, "token", scorer_dir=self.scorer_dir, frame_stride=self.frame_stride
+            ).source()
+        if self.oracle:
+            sources["oracle"] = ShieldAgentFactory(None, "oracle").source()
+        return TracedAgent(self.agent.build(), sources)

@@ -1,0 +1,155 @@
+"""The oracle risk: causal (current state only), in [0, 1], high for a stalled car ahead."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Obstacle
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vlaad_plugin.sim import make_env
+from vlaad_plugin.sim.oracle import OracleConfig, OracleToken, oracle_risk, time_to_collision
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+
+FAST = {"control_hz": 4, "simulation_hz": 8, "frame_hz": 4}
+CRUISE = np.array([0.0, 0.0], np.float32)
+
+
+def _env(scenario: str = "highway", seed: int = 0):
+    env = make_env(scenario, seed=seed, frame_size=64, observation="none", **FAST)
+    env.reset(seed=seed)
+    return env
+
+
+def _empty_road(env, speed: float = 20.0):
+    u = env.unwrapped
+    ego = u.vehicle
+    u.road.vehicles = [ego]
+    u.road.objects = []
+    ego.speed = speed
+    return u, ego
+
+
+def _ahead(ego, metres: float, lateral: float = 0.0) -> np.ndarray:
+    lane = ego.lane
+    s, _ = lane.local_coordinates(ego.position)
+    return lane.position(s + metres, lateral)
+
+
+def test_empty_road_is_zero_and_infinite_ttc():
+    env = _env()
+    _empty_road(env)
+    assert time_to_collision(env) == math.inf
+    assert oracle_risk(env) == 0.0
+    env.close()
+
+
+@pytest.mark.parametrize("kind", ["vehicle", "obstacle"])
+def test_stalled_car_right_ahead_in_lane_is_high(kind):
+    env = _env()
+    u, ego = _empty_road(env, speed=20.0)
+    pos = _ahead(ego, 15.0)
+    if kind == "vehicle":
+        other = Vehicle(u.road, pos, heading=ego.heading, speed=0.0)
+    else:
+        other = Obstacle(u.road, pos, ego.heading)
+        other.LENGTH, other.WIDTH = 4.5, 2.0
+    (u.road.vehicles if kind == "vehicle" else u.road.objects).append(other)
+    gap = 15.0 - ego.LENGTH / 2 - other.LENGTH / 2
+    assert time_to_collision(env) == pytest.approx(gap / 20.0, abs=1e-6)
+    assert oracle_risk(env) == pytest.approx(1.0 - gap / 20.0 / 3.0, abs=1e-6)
+    assert oracle_risk(env) > 0.7
+    env.close()
+
+
+def test_car_in_the_next_lane_and_car_pulling_away_are_zero():
+    env = _env()
+    u, ego = _empty_road(env, speed=20.0)
+    # Stalled in the neighbouring lane (4 m to the side): passes by.
+    u.road.vehicles.append(Vehicle(u.road, _ahead(ego, 15.0, 4.0), ego.heading, speed=0.0))
+    # Same lane, ahead, faster than the ego: never reached.
+    u.road.vehicles.append(Vehicle(u.road, _ahead(ego, 12.0), ego.heading, speed=25.0))
+    assert oracle_risk(env) == 0.0
+    env.close()
+
+
+def test_overlap_now_is_one_and_horizon_sets_the_scale():
+    env = _env()
+    u, ego = _empty_road(env, speed=10.0)
+    u.road.vehicles.append(Vehicle(u.road, _ahead(ego, 3.0), ego.heading, speed=10.0))
+    assert oracle_risk(env) == 1.0
+    u.road.vehicles[-1].position = _ahead(ego, 25.0)
+    u.road.vehicles[-1].speed = 0.0
+    ttc = (25.0 - 5.0) / 10.0  # 2 s
+    assert oracle_risk(env, OracleConfig(horizon_s=3.0)) == pytest.approx(1 - ttc / 3.0)
+    assert oracle_risk(env, OracleConfig(horizon_s=1.5)) == 0.0
+    env.close()
+
+
+def test_pedestrian_crossing_in_front():
+    env = _env("intersection", seed=1)
+    u, ego = _empty_road(env, speed=10.0)
+    from vlaad_plugin.sim import Pedestrian
+
+    side = _ahead(ego, 20.0, -6.0)
+    direction = _ahead(ego, 20.0, 6.0) - side
+    ped = Pedestrian(u.road, side, direction, span=12.0, walk_speed=3.0, wait_s=0.0)
+    ped.speed = 3.0  # walking now (its step sets the speed)
+    u.road.objects.append(ped)
+    assert 0.0 < oracle_risk(env, OracleConfig(horizon_s=3.0)) < 1.0
+    env.close()
+
+
+@settings(max_examples=8, deadline=None)
+@given(
+    scenario=st.sampled_from(["highway", "highway-blocked", "merge", "intersection"]),
+    seed=st.integers(0, 50),
+    ticks=st.integers(0, 6),
+    ahead=st.integers(1, 8),
+    accel=st.floats(-1.0, 1.0),
+)
+def test_causal_current_state_only(scenario, seed, ticks, ahead, accel):
+    """The oracle at tick t equals the oracle of a deep copy at t, and stepping a copy forward
+    (the future) does not change the value at t; range [0, 1]."""
+    env = _env(scenario, seed)
+    action = np.array([accel, 0.0], np.float32)
+    for _ in range(ticks):
+        env.step(action)
+    value = oracle_risk(env)
+    assert 0.0 <= value <= 1.0
+    twin = copy.deepcopy(env.unwrapped)
+    assert oracle_risk(twin) == value
+    future = copy.deepcopy(env.unwrapped)
+    for _ in range(ahead):
+        future.step(action)
+    assert oracle_risk(env) == value  # the original, after its future was simulated
+    assert oracle_risk(copy.deepcopy(env.unwrapped)) == value
+    env.close()
+
+
+def test_token_surface():
+    env = _env()
+    token = OracleToken()
+    with pytest.raises(RuntimeError, match="no env bound"):
+        token.step(None)
+    token.bind(env)
+    token.reset()
+    assert token.ready
+    risks = []
+    for _ in range(4):
+        risks.append(token.step(np.zeros((8, 8, 3), np.uint8)))
+        assert risks[-1] == oracle_risk(env)
+        env.step(CRUISE)
+    assert token.stats == {"ticks": 4}
+    assert all(0.0 <= r <= 1.0 for r in risks)
+    with pytest.raises(ValueError, match="horizon_s"):
+        OracleConfig(horizon_s=0.0)
+    with pytest.raises(ValueError, match="unknown"):
+        OracleConfig.from_dict({"horizon": 3.0})
+    env.close()

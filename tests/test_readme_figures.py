@@ -1,0 +1,41 @@
+"""Every closed-loop table in the README is regenerated from the committed results files.
+
+For each ``docs/results/<policy>-<preset>.json`` (written by ``vlaad report RUN/results.json
+--write docs/results``), the method table and the Wilcoxon table are recomputed from its
+per-episode records (`closedloop.tables`) and must appear verbatim in README.md. Print them with
+``./run vlaad report docs/results/<policy>-<preset>.json``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from vlaad_plugin.closedloop import tables
+from vlaad_plugin.closedloop.published import load_results
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULT_FILES = sorted((ROOT / "docs" / "results").glob("*.json"))
+
+
+def test_results_files_are_committed():
+    if not RESULT_FILES:
+        pytest.skip(
+            "no docs/results/*.json yet: they are committed after the closed-loop tables are "
+            "re-measured (vlaad report RUN/results.json --write docs/results)"
+        )
+
+
+@pytest.mark.parametrize("path", RESULT_FILES, ids=[p.stem for p in RESULT_FILES])
+def test_readme_shows_the_tables_its_results_file_regenerates(path):
+    readme = (ROOT / "README.md").read_text()
+    results = load_results(path)
+    for name, table in (
+        ("method table", tables.method_table(results)),
+        ("Wilcoxon table", tables.wilcoxon_table(results)),
+    ):
+        assert table in readme, (
+            f"README.md does not show the {name} that {path.relative_to(ROOT)} regenerates; "
+            f"print it with `./run vlaad report {path.relative_to(ROOT)}`:\n{table}"
+        )

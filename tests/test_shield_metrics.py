@@ -1,0 +1,101 @@
+"""Shield thresholds (Youden's J on training episodes) and intervention / false-intervention rates."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vlaad_plugin.shield_metrics import (
+    calibrate_thresholds,
+    collision_steps,
+    collision_within,
+    intervention_summary,
+    youden_threshold,
+)
+
+
+def _record(route, seed, ticks, crash_tick=None, risk=None, log=None, oracle=None):
+    rec = {"route": route, "seed": seed, "ticks": ticks, "infractions": []}
+    if crash_tick is not None:
+        rec["infractions"] = [{"type": "vehicle", "tick": crash_tick}, {"type": "stuck", "tick": 3}]
+    if risk is not None:
+        rec["risk"] = risk
+    stats = {}
+    if log is not None:
+        stats["shield_episode"] = log
+    if oracle is not None:
+        stats["traces"] = {"oracle": oracle}
+    rec["token_stats"] = stats
+    return rec
+
+
+def test_labels_mark_the_horizon_before_each_collision():
+    rec = _record("r", 0, 10, crash_tick=8)
+    assert collision_steps(rec) == [7]  # stuck is not a contact; tick 8 = step 7
+    assert collision_within(10, [7], 3).tolist() == [False] * 5 + [True] * 3 + [False] * 2
+    assert collision_within(4, [1], 5).tolist() == [True, True, False, False]
+    assert not collision_within(5, [], 3).any()
+
+
+def test_youden_by_hand_and_degenerate_cases():
+    scores = [0.1, 0.2, 0.3, 0.8, 0.9, 0.4]
+    labels = [False, False, False, True, True, False]
+    r = youden_threshold(scores, labels)
+    assert r["threshold"] == pytest.approx(0.8) and r["j"] == 1.0  # ties -> the highest
+    assert r["positives"] == 2 and r["negatives"] == 4
+    assert youden_threshold([0.1, 0.2], [False, False])["threshold"] is None
+    assert youden_threshold([0.0, 0.0, 0.5], [True, False, False])["threshold"] >= 1e-3
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    data=st.lists(st.tuples(st.floats(0, 1), st.booleans()), min_size=2, max_size=80),
+)
+def test_youden_is_the_best_threshold_over_the_scores(data):
+    s = np.array([d[0] for d in data])
+    y = np.array([d[1] for d in data])
+    r = youden_threshold(s, y)
+    if y.all() or not y.any():
+        assert r["threshold"] is None
+        return
+    def j(t):
+        return (s[y] >= t).mean() - (s[~y] >= t).mean()
+    assert r["j"] == pytest.approx(j(r["threshold"]))
+    assert all(j(max(t, 1e-3)) <= r["j"] + 1e-12 for t in s)
+
+
+def test_calibrate_over_episodes():
+    records = [
+        _record("a", 0, 6, crash_tick=6, risk=[0, 0, 0.1, 0.2, 0.7, 0.9], oracle=[0, 0, 0, 0, 0.5, 1]),
+        _record("b", 0, 6, risk=[0.1, 0.2, 0.1, 0.3, 0.2, 0.1], oracle=[0] * 6),
+    ]
+    out = calibrate_thresholds(records, ["risk", "oracle"], horizon_ticks=2)
+    assert out["risk"]["threshold"] == pytest.approx(0.7) and out["risk"]["j"] == 1.0
+    assert out["oracle"]["threshold"] == pytest.approx(0.5) and out["oracle"]["episodes"] == 2
+    with pytest.raises(ValueError, match="no episode record"):
+        calibrate_thresholds(records, ["vlaad"], 2)
+
+
+def test_intervention_summary_against_the_baseline_twin():
+    log_a = {"ticks": 10, "interventions": 4, "engagements": 2, "intervals": [[1, 3], [6, 8]]}
+    log_b = {"ticks": 10, "interventions": 1, "engagements": 1, "intervals": [[2, 3]]}
+    log_c = {"ticks": 10, "interventions": 0, "engagements": 0, "intervals": []}
+    shielded = [
+        _record("a", 0, 10, log=log_a),
+        _record("b", 0, 10, log=log_b),
+        _record("c", 0, 10, log=log_c),
+    ]
+    # Unshielded, route a crashed at tick 9 (step 8): with horizon 3, steps 6-8 are "right".
+    baseline = [_record("a", 0, 9, crash_tick=9), _record("b", 0, 10), _record("c", 0, 10)]
+    s = intervention_summary(shielded, baseline, horizon_ticks=3)
+    assert s["interventions"] == 5 and s["ticks"] == 30
+    assert s["intervention_rate"] == pytest.approx(5 / 30)
+    assert s["false_interventions"] == 3  # ticks 1, 2 of a and 2 of b
+    assert s["false_intervention_rate"] == pytest.approx(3 / 5)
+    assert s["episodes_with_interventions"] == 2 and s["false_episode_rate"] == 0.5
+    own = intervention_summary(shielded, None, horizon_ticks=3)
+    assert own["false_interventions"] == 5 and own["judged_on"] == "shielded episodes"
+    with pytest.raises(ValueError, match="no shield log"):
+        intervention_summary(baseline, None, 3)

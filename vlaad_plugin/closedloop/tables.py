@@ -1,0 +1,130 @@
+"""The closed-loop tables, as Markdown: the method table, the Wilcoxon table, ties, open loop.
+
+One definition serves ``results.md``, ``vlaad report`` and the README (whose tables
+``tests/test_readme_figures.py`` regenerates from ``docs/results/*.json``). Every cell is computed
+from the per-episode records of a results object: `metrics.aggregate` for the method table and
+`stats.compare_rows` for the tests, so a table cannot drift from the records it summarises.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from vlaad_plugin.closedloop.metrics import aggregate
+from vlaad_plugin.closedloop.stats import compare_rows, ties
+
+__all__ = [
+    "ROW_LABELS",
+    "SHORT_LABELS",
+    "method_table",
+    "open_loop_line",
+    "readme_tables",
+    "ties_line",
+    "wilcoxon_table",
+]
+
+ROW_LABELS = {
+    "baseline": "pretrained (baseline)",
+    "finetune_no_token": "fine-tuned 5 ep, w/o VLAAD",
+    "finetune_vlaad": "fine-tuned 5 ep, w/ VLAAD",
+    "finetune_vlaad_mil": "fine-tuned 5 ep, w/ VLAAD-MIL",
+}
+SHORT_LABELS = {
+    "baseline": "baseline",
+    "finetune_no_token": "w/o VLAAD",
+    "finetune_vlaad": "VLAAD",
+    "finetune_vlaad_mil": "VLAAD-MIL",
+}
+
+
+def _fmt(v: float | None, digits: int) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    return f"{v:.{digits}f}"
+
+
+def _p(p: float) -> str:
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def _rows(results: Mapping[str, Any]) -> Mapping[str, Sequence[Mapping[str, Any]]]:
+    rows = results.get("rows")
+    if not isinstance(rows, Mapping) or not rows:
+        raise ValueError("results: expected 'rows' with per-episode records, got none")
+    return rows
+
+
+def method_table(results: Mapping[str, Any]) -> str:
+    """The paper's Table 4 columns, one line per row, recomputed from the records."""
+    lines = [
+        "| Method | km ↑ | Col/km ↓ | RC ↑ | IS ↑ | DS ↑ |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, records in _rows(results).items():
+        s = aggregate(list(records))
+        lines.append(
+            f"| {ROW_LABELS.get(name, name)} | {_fmt(s['km'], 3)} | {_fmt(s['col_per_km'], 3)} | "
+            f"{_fmt(s['rc'], 2)} | {_fmt(s['is'], 3)} | {_fmt(s['ds'], 2)} |"
+        )
+    return "\n".join(lines)
+
+
+def wilcoxon_table(results: Mapping[str, Any]) -> str:
+    """One line per route-paired comparison: n routes (non-zero pairs), ΔDS with its bootstrap
+    95 % interval, W, the one-sided p and how p was computed; recomputed from the records."""
+    lines = [
+        "| comparison (one-sided) | routes (non-zero) | ΔDS | 95 % CI of ΔDS | W | p | p method |",
+        "|---|---:|---:|---:|---:|---:|---|",
+    ]
+    for t in compare_rows(_rows(results)):
+        a, b = SHORT_LABELS.get(t["a"], t["a"]), SHORT_LABELS.get(t["b"], t["b"])
+        lo, hi = t["ci95"]
+        lines.append(
+            f"| {a} > {b} | {t['n']} ({t['n_nonzero']}) | {t['mean_diff']:+.2f} | "
+            f"[{lo:+.2f}, {hi:+.2f}] | {t['W']:g} | {_p(t['p'])} | {t['method']} |"
+        )
+    return "\n".join(lines)
+
+
+def ties_line(results: Mapping[str, Any]) -> str:
+    """How many routes and episodes every row scored the same DS on (they cannot discriminate)."""
+    rows = _rows(results)
+    tied = ties(rows)
+    n_routes = len({str(r["route"]) for r in next(iter(rows.values()))})
+    n_episodes = len(next(iter(rows.values())))
+    names = ", ".join(f"`{r}`" for r in tied["routes"]) if tied["routes"] else "none"
+    return (
+        f"All {len(rows)} rows tie on {len(tied['routes'])} of {n_routes} routes (mean DS over "
+        f"seeds; {names}) and on {len(tied['episodes'])} of {n_episodes} episodes."
+    )
+
+
+def open_loop_line(results: Mapping[str, Any]) -> str | None:
+    """The scorers' open-loop AUC, each with the split it is computed on and that split's
+    number of collision *events* (distinct collisions, not clips or re-cuts); None if absent."""
+    open_loop = (results.get("config") or {}).get("open_loop") or {}
+    parts = []
+    for name, label in (("vlaad_mil", "VLAAD-MIL"), ("vlaad", "VLAAD")):
+        m = open_loop.get(name) or {}
+        if m.get("auc") is None:
+            continue
+        counts = m.get("split_counts") or {}
+        events = counts.get("collision_events")
+        where = f"{m.get('split', '?')} split"
+        if events is not None:
+            where += (
+                f": {counts.get('clips')} clips, {counts.get('collision_clips')} collision clips "
+                f"from {events} collision events"
+            )
+        parts.append(f"{label} AUC {_fmt(m['auc'], 3)} ({where})")
+    return ("Open loop: " + "; ".join(parts) + ".") if parts else None
+
+
+def readme_tables(results: Mapping[str, Any]) -> str:
+    """The method table, the Wilcoxon table, the ties line and the open-loop line (when the run
+    recorded one), as the README shows them."""
+    parts = [method_table(results), wilcoxon_table(results), ties_line(results)]
+    line = open_loop_line(results)
+    return "\n\n".join(parts if line is None else [*parts, line]) + "\n"

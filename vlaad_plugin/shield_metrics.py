@@ -1,0 +1,178 @@
+"""How a risk shield did, and where its threshold goes: read off closed-loop episode records.
+
+**Labels.** Tick ``t`` of an episode is *positive* when a collision happens within the horizon
+after it: a collision logged at tick ``c`` (the rollout counts ticks from 1 after each step, so
+it happened in step ``c - 1``) makes ticks ``c - horizon .. c - 1`` positive.
+
+**Threshold** (`youden_threshold`, `calibrate_thresholds`): the risk level that maximises
+Youden's J = TPR - FPR of "risk >= threshold" against those labels, over the ticks of episodes
+driven on the *training* configurations (never the evaluation routes); ties go to the higher
+threshold (fewer interventions). No positive or no negative tick: no threshold (``None``), and
+the caller says which default it used.
+
+**Interventions** (`intervention_summary`): the intervention rate is the fraction of ticks
+overridden; an override at tick ``t`` is a *false intervention* when the same route and seed
+driven without the shield (the baseline row: the same episode up to the first override, the sim
+is deterministic) has no collision within the horizon after ``t``. Also reported: the share of
+shielded episodes whose unshielded twin never collided (``false_episode_rate``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "COLLISION_TYPES",
+    "calibrate_thresholds",
+    "collision_steps",
+    "collision_within",
+    "intervention_summary",
+    "shield_episode",
+    "youden_threshold",
+]
+
+COLLISION_TYPES = ("vehicle", "pedestrian", "layout", "offroad")
+"""Infraction types that are contacts (``stuck`` is not)."""
+
+
+def collision_steps(record: Mapping[str, Any]) -> list[int]:
+    """0-based step index of each contact infraction of an episode record."""
+    return sorted(
+        int(inf["tick"]) - 1
+        for inf in record.get("infractions", [])
+        if inf.get("type") in COLLISION_TYPES and "tick" in inf
+    )
+
+
+def collision_within(n_ticks: int, steps: Sequence[int], horizon_ticks: int) -> np.ndarray:
+    """``(n_ticks,)`` bool: a collision step ``c`` with ``t <= c < t + horizon_ticks``."""
+    label = np.zeros(int(n_ticks), bool)
+    for c in steps:
+        label[max(0, c - horizon_ticks + 1) : min(n_ticks, c + 1)] = True
+    return label
+
+
+def youden_threshold(scores: Any, labels: Any, *, minimum: float = 1e-3) -> dict[str, Any]:
+    """The threshold of max Youden's J for "score >= threshold" (ties: the highest).
+
+    Args:
+        scores: ``(N,)`` risks in [0, 1].
+        labels: ``(N,)`` bool.
+        minimum: the lowest threshold returned (a shield's threshold must be > 0).
+
+    Returns:
+        ``{"threshold", "j", "tpr", "fpr", "positives", "negatives"}``; ``threshold`` is None
+        when there is no positive or no negative.
+    """
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    y = np.asarray(labels, dtype=bool).reshape(-1)
+    if s.shape != y.shape:
+        raise ValueError(f"scores {s.shape} and labels {y.shape} must match")
+    pos, neg = int(y.sum()), int((~y).sum())
+    out: dict[str, Any] = {"positives": pos, "negatives": neg}
+    if pos == 0 or neg == 0:
+        return {**out, "threshold": None, "j": None, "tpr": None, "fpr": None}
+    cands = np.unique(np.maximum(s, minimum))  # ascending
+    # the share of positives / negatives scored >= each candidate
+    pos_sorted, neg_sorted = np.sort(s[y]), np.sort(s[~y])
+    tpr = 1.0 - np.searchsorted(pos_sorted, cands, side="left") / pos
+    fpr = 1.0 - np.searchsorted(neg_sorted, cands, side="left") / neg
+    j = tpr - fpr
+    best = int(np.flatnonzero(j == j.max())[-1])
+    return {
+        **out,
+        "threshold": float(min(1.0, cands[best])),
+        "j": float(j[best]),
+        "tpr": float(tpr[best]),
+        "fpr": float(fpr[best]),
+    }
+
+
+def _trace(record: Mapping[str, Any], name: str) -> list[float] | None:
+    if name == "risk":
+        return record.get("risk")
+    return (record.get("token_stats") or {}).get("traces", {}).get(name)
+
+
+def calibrate_thresholds(
+    records: Sequence[Mapping[str, Any]], names: Sequence[str], horizon_ticks: int
+) -> dict[str, dict[str, Any]]:
+    """`youden_threshold` per risk trace over the ticks of ``records`` (training episodes).
+
+    Args:
+        records: episode records with per-tick traces: ``"risk"`` (the rollout's token trace)
+            or ``token_stats["traces"][name]`` (`vlaad_plugin.adapters.shield.TracedAgent`).
+        names: which traces to calibrate.
+        horizon_ticks: the label horizon in ticks.
+    """
+    out = {}
+    for name in names:
+        scores, labels = [], []
+        for rec in records:
+            trace = _trace(rec, name)
+            if not trace:
+                continue
+            scores.append(np.asarray(trace, np.float64))
+            labels.append(collision_within(len(trace), collision_steps(rec), horizon_ticks))
+        if not scores:
+            raise ValueError(f"no episode record carries a {name!r} risk trace")
+        result = youden_threshold(np.concatenate(scores), np.concatenate(labels))
+        out[name] = {**result, "episodes": len(scores), "horizon_ticks": int(horizon_ticks)}
+    return out
+
+
+def shield_episode(record: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The shield's episode log of a record (`ShieldedRisk.stats`), or None for an unshielded one."""
+    return (record.get("token_stats") or {}).get("shield_episode")
+
+
+def intervention_summary(
+    records: Sequence[Mapping[str, Any]],
+    baseline: Sequence[Mapping[str, Any]] | None,
+    horizon_ticks: int,
+) -> dict[str, Any]:
+    """Intervention rate and false interventions of a shielded row (see the module docstring).
+
+    Args:
+        records: the shielded row's episode records.
+        baseline: the unshielded row's records (paired by route and seed); None: the false
+            interventions are judged on the shielded episodes themselves (an undercount of the
+            right calls: an avoided collision leaves no label).
+        horizon_ticks: the horizon of "a collision within" in ticks.
+    """
+    twins = {(r["route"], r["seed"]): r for r in (baseline or [])}
+    ticks = interventions = false = 0
+    shielded_eps = false_eps = 0
+    for rec in records:
+        log = shield_episode(rec)
+        if log is None:
+            raise ValueError(f"record {rec.get('route')}#{rec.get('seed')} has no shield log")
+        ticks += int(log["ticks"])
+        interventions += int(log["interventions"])
+        if not log["interventions"]:
+            continue
+        twin = twins.get((rec["route"], rec["seed"])) if baseline is not None else rec
+        if twin is None:
+            raise ValueError(f"no baseline episode for {rec['route']} seed {rec['seed']}")
+        steps = collision_steps(twin)
+        n = max(int(log["ticks"]), int(twin.get("ticks", 0)))
+        label = collision_within(n, steps, horizon_ticks)
+        for start, end in log["intervals"]:
+            false += int((~label[start:end]).sum())
+        shielded_eps += 1
+        false_eps += int(not steps)
+    return {
+        "episodes": len(records),
+        "ticks": ticks,
+        "interventions": interventions,
+        "intervention_rate": interventions / ticks if ticks else 0.0,
+        "false_interventions": false,
+        "false_intervention_rate": false / interventions if interventions else 0.0,
+        "episodes_with_interventions": shielded_eps,
+        "false_episode_rate": false_eps / shielded_eps if shielded_eps else 0.0,
+        "judged_on": "baseline" if baseline is not None else "shielded episodes",
+        "horizon_ticks": int(horizon_ticks),
+    }

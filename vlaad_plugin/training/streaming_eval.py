@@ -1,0 +1,355 @@
+"""Streaming evaluation of a run's heads over whole held-out episodes, as the token runs.
+
+Every head of a run shares one frozen backbone, so the causal-window embeddings of each episode
+frame are computed once (`vlaad_plugin.training.episodes.embed_episodes`) and each head only adds
+its adapter + detector. Per head: the threshold is chosen on the validation episodes only
+(`StreamingConfig.rule`), the metrics are reported on the test episodes (held-out scenario
+variants, seeds disjoint from validation). A manifest without a test split reports on the
+validation episodes and says so in ``note``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vlaad_plugin._io import atomic_write, atomic_write_text
+from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_optional_float
+from vlaad_plugin.training import metrics as M
+from vlaad_plugin.training.anticipation import default_horizon_s
+from vlaad_plugin.training.cache import LoadedManifest
+from vlaad_plugin.training.episodes import (
+    EpisodeEmbeddings,
+    embed_episodes,
+    episode_traces,
+    stitch_episodes,
+)
+from vlaad_plugin.training.heads import HeadResult, make_head
+from vlaad_plugin.training.streaming import (
+    THRESHOLD_RULES,
+    RiskTrace,
+    select_threshold,
+    streaming_report,
+)
+
+__all__ = [
+    "STREAM_KEYS",
+    "StreamingConfig",
+    "resolve_horizon",
+    "episode_captions",
+    "head_from_result",
+    "streaming_evaluation",
+    "streaming_table",
+    "plot_streaming_traces",
+    "run_streaming",
+    "write_streaming",
+]
+
+STREAM_KEYS = (
+    "window_auc",
+    "window_ap",
+    "episode_auc",
+    "episode_ap",
+    "mtta_s",
+    "mtta_warned_s",
+    "warned_share",
+    "tta_at_recall_s",
+    "peak_within_tol",
+    "false_alarms_per_min",
+    "threshold",
+)
+"""The scalar metrics aggregated over seeds (mean ± std)."""
+
+
+@dataclass(frozen=True)
+class StreamingConfig(StrictConfig):
+    """How the streaming evaluation picks thresholds and what it calls a warning.
+
+    Attributes:
+        horizon_s: H of the window labels; None: from the data (`default_horizon_s`).
+        rule: threshold rule on validation episodes (`streaming.THRESHOLD_RULES`).
+        recall: the episode recall of "TTA at recall" (and of ``rule="recall"``).
+        tolerance_s: the peak counts as localised within this many seconds of the collision.
+        threshold_split: episodes the thresholds are chosen on.
+        report_split: episodes the metrics are reported on (falls back to ``threshold_split``
+            when the manifest has none).
+    """
+
+    horizon_s: float | None = None
+    rule: str = "youden"
+    recall: float = 0.8
+    tolerance_s: float = 1.0
+    threshold_split: str = "val"
+    report_split: str = "test"
+
+    def __post_init__(self) -> None:
+        check_optional_float(self, "horizon_s", minimum=0.0, inclusive=False)
+        check_choice(self, "rule", THRESHOLD_RULES)
+        check_float(self, "recall", minimum=0.0, maximum=1.0, inclusive=False)
+        check_float(self, "tolerance_s", minimum=0.0)
+        check_choice(self, "threshold_split", ("train", "val", "test"))
+        check_choice(self, "report_split", ("train", "val", "test"))
+
+
+def resolve_horizon(horizon_s: float | None, records: Sequence) -> float:
+    """``horizon_s``, or H from the collision clips of ``records`` (`default_horizon_s`)."""
+    if horizon_s is not None:
+        return float(horizon_s)
+    hits = [r for r in records if r.label == "collision" and r.collision_frame is not None]
+    fps = float(hits[0].fps or 4.0) if hits else 4.0
+    return default_horizon_s([r.collision_frame for r in hits], fps)
+
+
+def episode_captions(episodes: Sequence, records: Sequence, captions: torch.Tensor | None):
+    """One caption row per episode: its collision clip's caption, else its first clip's.
+
+    Args:
+        records: the manifest records, aligned with the rows of ``captions`` ``(N, D)``.
+
+    Returns:
+        ``(captions (E, D) or None, caption_ids (E,))``.
+    """
+    row = {r.clip_id: i for i, r in enumerate(records)}
+    picked, names = [], []
+    for ep in episodes:
+        recs = [r for r, _ in ep.parts]
+        rec = next((r for r in recs if r.label == "collision"), recs[0])
+        picked.append(row[rec.clip_id])
+        names.append(rec.caption)
+    ids: dict[str, int] = {}
+    caption_ids = torch.tensor([ids.setdefault(n, len(ids)) for n in names], dtype=torch.int64)
+    if captions is None:
+        return None, caption_ids
+    return captions[torch.tensor(picked, dtype=torch.int64)], caption_ids
+
+
+def head_from_result(scorer, res: HeadResult):
+    """The scorer with one trained head's weights (sharing the frozen video encoder)."""
+    head = make_head(scorer, res.use_adapter, res.seed)
+    head.load_state_dict({**head.state_dict(), **res.state})
+    return head.eval()
+
+
+def _split_index(emb: EpisodeEmbeddings, split: str) -> list[int]:
+    return [i for i, e in enumerate(emb.episodes) if e.split == split]
+
+
+def _aggregate(per_seed: list[dict]) -> dict[str, dict[str, float]]:
+    out = {}
+    for key in STREAM_KEYS:
+        mean, std = M.mean_std([s["overall"][key] for s in per_seed])
+        out[key] = {"mean": mean, "std": std}
+    return out
+
+
+def streaming_evaluation(
+    scorer,
+    results: Sequence[HeadResult],
+    emb: EpisodeEmbeddings,
+    config: StreamingConfig,
+    horizon_s: float,
+) -> tuple[dict[str, Any], dict[str, list[RiskTrace]]]:
+    """Streaming metrics of every trained head (zero-shot rows are left out).
+
+    Returns:
+        ``(summary, traces)``: the JSON-ready summary (per variant: per seed overall / per
+        scenario / per source, and mean ± std over seeds) and, per variant, the first seed's
+        report-split traces (for plots).
+    """
+    val = _split_index(emb, config.threshold_split)
+    test = _split_index(emb, config.report_split)
+    note = ""
+    if not test:
+        test = val
+        note = (
+            f"no {config.report_split!r} episodes: thresholds and metrics both on "
+            f"{config.threshold_split!r} (optimistic)"
+        )
+    summary: dict[str, Any] = {
+        "config": config.to_dict(),
+        "horizon_s": horizon_s,
+        "threshold_episodes": len(val),
+        "report_split": config.report_split if not note else config.threshold_split,
+        "report_episodes": len(test),
+        "report_collision_events": sum(
+            emb.episodes[i].collision_frame is not None
+            and 0 < emb.episodes[i].collision_frame <= emb.episodes[i].length
+            for i in test
+        ),
+        "note": note,
+        "variants": {},
+    }
+    traces_out: dict[str, list[RiskTrace]] = {}
+    for res in results:
+        if res.variant == "zero_shot":
+            continue
+        head = head_from_result(scorer, res)
+        val_traces = episode_traces(head, emb, val)
+        threshold = select_threshold(val_traces, horizon_s, config.rule, config.recall)
+        test_traces = episode_traces(head, emb, test)
+        report = streaming_report(
+            test_traces,
+            threshold,
+            horizon_s,
+            tolerance_s=config.tolerance_s,
+            recall=config.recall,
+        )
+        bucket = summary["variants"].setdefault(res.variant, {"per_seed": []})
+        bucket["per_seed"].append({"seed": res.seed, "threshold": threshold, **report})
+        traces_out.setdefault(res.variant, test_traces)
+    for bucket in summary["variants"].values():
+        bucket["mean_std"] = _aggregate(bucket["per_seed"])
+    return summary, traces_out
+
+
+def _fmt(stat: dict[str, float], digits: int = 3) -> str:
+    mean = stat.get("mean")
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "n/a"
+    return f"{mean:.{digits}f} ± {stat['std']:.{digits}f}"
+
+
+def streaming_table(summary: dict[str, Any], row_names: dict[str, str] | None = None) -> str:
+    """Markdown: one row per variant, collision events beside every AUC / AP."""
+    row_names = row_names or {}
+    events = summary["report_collision_events"]
+    lines = [
+        f"Streaming evaluation (causal, every frame) on `{summary['report_split']}`: "
+        f"{summary['report_episodes']} episodes, {events} collision events; thresholds chosen "
+        f"on `{summary['config']['threshold_split']}` ({summary['config']['rule']}); "
+        f"horizon H = {summary['horizon_s']:g} s; mean ± std over seeds.",
+        "",
+        "| Model | events | window AUC | window AP | episode AUC (max before impact) | "
+        "mTTA s | TTA@R80 s | peak ±1 s | false alarms / min |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for variant, bucket in summary["variants"].items():
+        m = bucket["mean_std"]
+        lines.append(
+            f"| {row_names.get(variant, variant)} | {events} | {_fmt(m['window_auc'])} | "
+            f"{_fmt(m['window_ap'])} | {_fmt(m['episode_auc'])} | {_fmt(m['mtta_s'], 2)} | "
+            f"{_fmt(m['tta_at_recall_s'], 2)} | {_fmt(m['peak_within_tol'], 2)} | "
+            f"{_fmt(m['false_alarms_per_min'], 2)} |"
+        )
+    lines += _breakdown(summary, row_names, "per_scenario", "scenario")
+    lines += _breakdown(summary, row_names, "per_source", "driving agent")
+    if summary["note"]:
+        lines += ["", f"Note: {summary['note']}."]
+    return "\n".join(lines) + "\n"
+
+
+def _one(value: float, digits: int = 3) -> str:
+    return "n/a" if value is None or math.isnan(value) else f"{value:.{digits}f}"
+
+
+def _breakdown(summary: dict, row_names: dict, key: str, what: str) -> list[str]:
+    """Rows per scenario (or per driving agent) of the first seed of every variant."""
+    lines = [
+        "",
+        f"Per {what} (first seed; n/a: one class only in that group):",
+        "",
+        f"| Model | {what} | events | collision-free episodes | window AUC | window AP | "
+        "episode AUC | mTTA s | false alarms / min |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for variant, bucket in summary["variants"].items():
+        for group, m in bucket["per_seed"][0][key].items():
+            lines.append(
+                f"| {row_names.get(variant, variant)} | {group} | {m['n_collision_events']} | "
+                f"{m['n_collision_free']} | {_one(m['window_auc'])} | {_one(m['window_ap'])} | "
+                f"{_one(m['episode_auc'])} | {_one(m['mtta_s'], 2)} | "
+                f"{_one(m['false_alarms_per_min'], 2)} |"
+            )
+    return lines
+
+
+def plot_streaming_traces(
+    path: str | os.PathLike,
+    traces: dict[str, list[RiskTrace]],
+    thresholds: dict[str, float],
+    n: int = 4,
+) -> Path | None:
+    """Risk traces of the first ``n`` collision episodes, per model, warning time marked.
+
+    Each panel: one episode; a line per model; the collision (red), each model's threshold
+    (dashed) and first pre-impact crossing (dot, with its TTA).
+    """
+    import matplotlib  # optional extra (plots), imported when a plot is drawn
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    first = next(iter(traces.values()), [])
+    picks = [i for i, t in enumerate(first) if t.impact_seen][:n]
+    if not picks:
+        return None
+    fig, axes = plt.subplots(len(picks), 1, figsize=(6.4, 2.2 * len(picks)), squeeze=False)
+    for ax, i in zip(axes[:, 0], picks, strict=True):
+        for k, (name, model_traces) in enumerate(traces.items()):
+            tr = model_traces[i]
+            t = np.arange(tr.risk.size) / tr.hz
+            ax.plot(t, tr.risk, color=f"C{k}", label=name, lw=1.2)
+            thr = thresholds.get(name, float("nan"))
+            ax.axhline(thr, color=f"C{k}", ls="--", lw=0.8)
+            hit = np.flatnonzero(tr.scored >= thr)
+            if hit.size:
+                lead = (tr.collision_tick - hit[0]) / tr.hz
+                ax.plot(hit[0] / tr.hz, tr.risk[hit[0]], "o", color=f"C{k}", ms=5)
+                ax.annotate(f"{lead:.2f} s", (hit[0] / tr.hz, tr.risk[hit[0]]), fontsize=7)
+        ax.axvline(first[i].collision_tick / first[i].hz, color="red", lw=1.0)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_ylabel("risk")
+        ax.set_title(f"{first[i].episode_id} ({first[i].scenario})", fontsize=8)
+    axes[0, 0].legend(fontsize=7, loc="upper left")
+    axes[-1, 0].set_xlabel("time in the stretch [s] (red: collision)")
+    fig.tight_layout()
+    out = Path(path)
+    atomic_write(out, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight"))
+    plt.close(fig)
+    return out
+
+
+def run_streaming(
+    scorer,
+    results: Sequence[HeadResult],
+    manifest: LoadedManifest,
+    cache_dir: str | os.PathLike | None,
+    config: StreamingConfig,
+    *,
+    progress: bool = False,
+) -> tuple[dict[str, Any], dict[str, list[RiskTrace]]]:
+    """Stitch the manifest's threshold and report episodes, embed every frame causally
+    (cached), and evaluate every head (`streaming_evaluation`)."""
+    wanted = {config.threshold_split, config.report_split}
+    episodes = [e for e in stitch_episodes(manifest.records) if e.split in wanted]
+    emb = embed_episodes(scorer, manifest, episodes, cache_dir, progress=progress)
+    horizon = resolve_horizon(config.horizon_s, manifest.records)
+    return streaming_evaluation(scorer, results, emb, config, horizon)
+
+
+def write_streaming(
+    run_dir: str | os.PathLike,
+    summary: dict[str, Any],
+    traces: dict[str, list[RiskTrace]],
+    row_names: dict[str, str] | None = None,
+    plots: bool = True,
+) -> Path:
+    """``streaming.md`` (the table) and, with ``plots``, ``plots/streaming_traces.png``."""
+    run_dir = Path(run_dir)
+    path = atomic_write_text(run_dir / "streaming.md", streaming_table(summary, row_names))
+    if plots and traces:
+        thresholds = {v: b["per_seed"][0]["threshold"] for v, b in summary["variants"].items()}
+        names = {v: (row_names or {}).get(v, v).strip("*") for v in traces}
+        plot_streaming_traces(
+            run_dir / "plots" / "streaming_traces.png",
+            {names[v]: t for v, t in traces.items()},
+            {names[v]: thr for v, thr in thresholds.items()},
+        )
+    return path
