@@ -223,6 +223,11 @@ class ShieldAgentFactory:
                 f"risk={self.risk!r}, scorer_dir={self.scorer_dir!r}"
             )
 
+    @property
+    def policy_dir(self) -> str | None:
+        """The wrapped agent's checkpoint (`closedloop.rollout.cached_agent` rebuilds on change)."""
+        return getattr(self.agent, "policy_dir", None)
+
     def source(self) -> Any:
         """A fresh risk source of this factory's kind."""
         if self.risk == "oracle":
@@ -278,7 +283,8 @@ class TracedAgent:
         sources: ``{name: risk source}`` (a `RiskToken`, an env-bound `OracleToken`, ...).
 
     The rollout records the first source's trace as ``risk``; every trace is in the record's
-    ``token_stats["traces"]`` (`vlaad_plugin.shield_metrics.calibrate_thresholds` reads them).
+    ``token_stats["traces"]`` (read by
+    `vlaad_plugin.closedloop.shield_metrics.calibrate_thresholds`).
     """
 
     def __init__(self, agent: Any, sources: dict[str, Any]) -> None:
@@ -312,6 +318,11 @@ class TraceAgentFactory:
     scorer_dir: str | None = None
     oracle: bool = True
     frame_stride: int = DEFAULT_RATES.frame_stride
+
+    @property
+    def policy_dir(self) -> str | None:
+        """The wrapped agent's checkpoint (`closedloop.rollout.cached_agent` rebuilds on change)."""
+        return getattr(self.agent, "policy_dir", None)
 
     def build(self) -> TracedAgent:
         sources: dict[str, Any] = {}

@@ -56,7 +56,9 @@ from vlaad_plugin.policies.tfpp import (
 )
 
 __all__ = [
+    "LOGIT_EPS",
     "LOG_HALF",
+    "RISK_INPUTS",
     "RISK_PREFIX",
     "from_pretrained",
     "inject_risk",
@@ -67,6 +69,10 @@ __all__ = [
 
 RISK_PREFIX = "risk_"
 LOG_HALF = -math.log(2.0)
+RISK_INPUTS = ("probability", "logit")
+"""What the risk MLP reads (`inject_risk`'s ``risk_input``)."""
+LOGIT_EPS = 1e-4
+"""The ``"logit"`` input clips the probability to [LOGIT_EPS, 1 - LOGIT_EPS]."""
 
 _POLICY_CLASSES: dict[type, type] = {}
 _DECODER_CLASSES: dict[type, type] = {}
@@ -129,6 +135,7 @@ def inject_risk(
     batch_first: bool | None = None,
     inplace: bool = False,
     seed: int = 0,
+    risk_input: str = "probability",
 ) -> nn.Module:
     """Return ``policy`` patched to consume the risk token (outputs identical at init).
 
@@ -144,6 +151,10 @@ def inject_risk(
         seed: seeds the risk MLP's first layer, drawn from a generator of its own: the global
             torch RNG is neither read nor advanced, so injecting the token changes nothing else
             of a training run (its data order, its dropout masks).
+        risk_input: what the risk MLP reads: ``"probability"`` (the paper: ``2 p - 1`` in
+            [-1, 1]) or ``"logit"`` (``log(p / (1 - p))``, ``p`` clipped to [1e-4, 1 - 1e-4]:
+            about [-9.2, 9.2]; a lever of issue 15 that spreads the low risks apart). Saved with
+            the checkpoint.
 
     Returns:
         The patched module; call it as before plus ``risk=`` (see the module docstring).
@@ -154,6 +165,8 @@ def inject_risk(
         raise ValueError("policy already has a risk token (inject_risk was applied twice?)")
     if isinstance(hidden, bool) or not isinstance(hidden, int) or hidden < 1:
         raise ValueError(f"hidden must be an int >= 1, got {hidden!r}")
+    if risk_input not in RISK_INPUTS:
+        raise ValueError(f"risk_input: expected one of {RISK_INPUTS}, got {risk_input!r}")
     try:
         decoder = policy.get_submodule(decoder_attr)
     except AttributeError as err:
@@ -203,6 +216,7 @@ def inject_risk(
         "d_model": d_model,
         "batch_first": batch_first,
         "seed": int(seed),
+        "risk_input": risk_input,
     }
     return policy
 
@@ -264,7 +278,11 @@ class _RiskPolicyMixin:
 
     def forward(self, *args, risk=None, **kwargs):
         r = _risk_tensor(risk, self.risk_encoder[0].weight.device)  # (B,)
-        delta = self.risk_encoder((2.0 * r - 1.0)[:, None])  # (B, D)
+        if self.risk_injection_settings.get("risk_input", "probability") == "logit":
+            x = torch.logit(r, eps=LOGIT_EPS)  # (B,)
+        else:
+            x = 2.0 * r - 1.0  # (B,)
+        delta = self.risk_encoder(x[:, None])  # (B, D)
         decoder = self.get_submodule(self._risk_decoder_attr)
         decoder._risk_delta = delta
         try:

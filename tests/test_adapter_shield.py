@@ -14,6 +14,7 @@ from vlaad_plugin.adapters.shield import (
     ShieldAgentFactory,
     ShieldedAgent,
     ShieldedRisk,
+    TraceAgentFactory,
     brake_action,
     make_shield,
 )
@@ -116,6 +117,13 @@ def test_factory_checks_its_source():
     factory = ShieldAgentFactory(agent=None, risk="oracle", oracle=(("horizon_s", 2.0),))
     assert factory.source().config.horizon_s == 2.0
     assert hash(factory) == hash(ShieldAgentFactory(None, "oracle", oracle=(("horizon_s", 2.0),)))
+
+    class Checkpoint:
+        policy_dir = "/ckpt"
+
+    # cached_agent rebuilds an agent whose checkpoint directory was replaced: it reads policy_dir
+    assert ShieldAgentFactory(Checkpoint(), "oracle").policy_dir == "/ckpt"
+    assert TraceAgentFactory(Checkpoint()).policy_dir == "/ckpt" and factory.policy_dir is None
 
 
 # ---- SB3 ------------------------------------------------------------------------------------
@@ -337,7 +345,7 @@ def test_traced_agent_records_every_trace_and_calibrates():
     from vlaad_plugin.closedloop.progress import RouteGoal
     from vlaad_plugin.closedloop.rollout import RolloutConfig, run_episode
     from vlaad_plugin.closedloop.routes import Route
-    from vlaad_plugin.shield_metrics import calibrate_thresholds
+    from vlaad_plugin.closedloop.shield_metrics import calibrate_thresholds
     from vlaad_plugin.sim.oracle import OracleToken
 
     config = RolloutConfig(frame_size=32)

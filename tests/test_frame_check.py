@@ -71,7 +71,7 @@ def _stream(token, frames, ticks: int = 30) -> list[warnings.WarningMessage]:
 def test_held_out_seeds_of_the_sim_render_pass(scorer, scenario, seed):
     token = RiskToken(scorer, frame_stride=1)
     assert _stream(token, _sim_frames(scenario, seed, count=30)) == []
-    assert token._frame_check.checks >= 9  # the first window, then sparsely
+    assert token.frame_check.checks >= 9  # the first window, then sparsely
 
 
 def test_stock_highway_env_render_warns_once_naming_the_size(scorer):
@@ -130,10 +130,10 @@ def test_sparse_schedule_first_frames_then_every_twentieth(scorer):
     token = RiskToken(scorer, frame_stride=1)
     frames = _sim_frames("highway", 3, count=10)
     _stream(token, frames, ticks=100)
-    assert token._frame_check.checks == 8 + 5  # arrivals 0-7, then 8, 28, 48, 68, 88
+    assert token.frame_check.checks == 8 + 5  # arrivals 0-7, then 8, 28, 48, 68, 88
     token.reset()
     _stream(token, frames, ticks=8)
-    assert token._frame_check.checks == 13 + 8
+    assert token.frame_check.checks == 13 + 8
 
 
 def test_error_flag_raises_and_ignore_silences(scorer):
@@ -151,7 +151,7 @@ def test_error_flag_raises_and_ignore_silences(scorer):
 def test_asynchronous_token_checks_pixels(scorer):
     noise = np.random.default_rng(3).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
     with RiskToken(scorer, frame_stride=1, asynchronous=True) as token:
-        assert token._frame_check.embed is None
+        assert token.frame_check.embed is None
         assert len(_stream(token, [noise], ticks=10)) == 1
 
 
@@ -167,7 +167,7 @@ def test_checkpoint_round_trip_and_old_checkpoints(tmp_path, scorer):
     assert old.frame_stats is None
     noise = np.random.default_rng(4).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
     token = RiskToken(old, frame_stride=1)
-    assert token._frame_check is None and _stream(token, [noise]) == []
+    assert token.frame_check is None and _stream(token, [noise]) == []
 
 
 @pytest.mark.parametrize(
@@ -201,8 +201,8 @@ def test_onnx_token_checks_the_same(tmp_path, scorer):
     path = scorer.export_onnx(tmp_path / "scorer.onnx")
     noise = np.random.default_rng(6).integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8)
     token = RiskToken.from_onnx(path, frame_stride=1)
-    assert token._frame_check.stats == scorer.frame_stats
-    assert token._frame_check.embed is None  # no embedding output in the graph: pixels only
+    assert token.frame_check.stats == scorer.frame_stats
+    assert token.frame_check.embed is None  # no embedding output in the graph: pixels only
     assert len(_stream(token, [noise])) == 1
     assert _stream(RiskToken.from_onnx(path, frame_stride=1), _sim_frames("merge", 9)) == []
     with pytest.raises(ValueError, match="frames look foreign"):

@@ -1,4 +1,4 @@
-"""Shield thresholds (Youden's J on training episodes) and intervention / false-intervention rates."""
+"""Shield thresholds (Youden J on training episodes), intervention and false-intervention rates."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vlaad_plugin.shield_metrics import (
+from vlaad_plugin.closedloop.shield_metrics import (
     calibrate_thresholds,
     collision_steps,
     collision_within,
@@ -46,7 +46,8 @@ def test_youden_by_hand_and_degenerate_cases():
     assert r["threshold"] == pytest.approx(0.8) and r["j"] == 1.0  # ties -> the highest
     assert r["positives"] == 2 and r["negatives"] == 4
     assert youden_threshold([0.1, 0.2], [False, False])["threshold"] is None
-    assert youden_threshold([0.0, 0.0, 0.5], [True, False, False])["threshold"] >= 1e-3
+    assert youden_threshold([0.0, 0.0, 0.5], [True, False, False])["threshold"] is None  # J <= 0
+    assert youden_threshold([0.0, 0.0, 0.5], [False, False, True])["threshold"] == 0.5
 
 
 @settings(max_examples=50, deadline=None)
@@ -57,18 +58,23 @@ def test_youden_is_the_best_threshold_over_the_scores(data):
     s = np.array([d[0] for d in data])
     y = np.array([d[1] for d in data])
     r = youden_threshold(s, y)
-    if y.all() or not y.any():
+    if y.all() or not y.any() or r["threshold"] is None:
         assert r["threshold"] is None
+        assert y.all() or not y.any() or r["j"] <= 0.0
         return
+
     def j(t):
         return (s[y] >= t).mean() - (s[~y] >= t).mean()
+
     assert r["j"] == pytest.approx(j(r["threshold"]))
     assert all(j(max(t, 1e-3)) <= r["j"] + 1e-12 for t in s)
 
 
 def test_calibrate_over_episodes():
     records = [
-        _record("a", 0, 6, crash_tick=6, risk=[0, 0, 0.1, 0.2, 0.7, 0.9], oracle=[0, 0, 0, 0, 0.5, 1]),
+        _record(
+            "a", 0, 6, crash_tick=6, risk=[0, 0, 0.1, 0.2, 0.7, 0.9], oracle=[0, 0, 0, 0, 0.5, 1]
+        ),
         _record("b", 0, 6, risk=[0.1, 0.2, 0.1, 0.3, 0.2, 0.1], oracle=[0] * 6),
     ]
     out = calibrate_thresholds(records, ["risk", "oracle"], horizon_ticks=2)

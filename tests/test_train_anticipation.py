@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from vlaad_plugin.config import ScorerConfig
+from vlaad_plugin.data import load_clip, read_manifest
 from vlaad_plugin.scorer import VLAADScorer
 from vlaad_plugin.token import RiskToken
 from vlaad_plugin.training import BackboneTrainConfig, TrainConfig, evaluate_run, train_scorer
@@ -43,10 +44,11 @@ def run(tmp_path_factory):
 
 
 def test_anticipation_is_the_saved_token_scorer(run):
-    _, out = run
+    manifest, out = run
     scorer = VLAADScorer.from_pretrained(out)
     assert scorer.provenance["variant"] == "anticipation"
-    p = RiskToken.from_pretrained(out, frame_stride=5).step(np.zeros((32, 32, 3), np.uint8))
+    frame = load_clip(read_manifest(manifest)[0], manifest.parent)[0]  # an in-domain frame
+    p = RiskToken.from_pretrained(out, frame_stride=5).step(frame)
     assert 0.0 <= p <= 1.0
     heads = sorted(p.name for p in (out / "heads").iterdir())
     assert heads == sorted(

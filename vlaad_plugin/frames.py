@@ -37,6 +37,7 @@ __all__ = [
     "FRAME_STATS_KEY",
     "FRAME_STATS_VERSION",
     "ON_FOREIGN",
+    "SD_FLOOR",
     "ForeignFramesWarning",
     "FrameStats",
     "FrameCheckConfig",

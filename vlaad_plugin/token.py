@@ -240,6 +240,11 @@ class RiskToken:
         return dict(self._stats)
 
     @property
+    def frame_check(self) -> FrameCheck | None:
+        """The foreign-frame check (`vlaad_plugin.frames.FrameCheck`; None: off or no statistics)."""
+        return self._frame_check
+
+    @property
     def num_streams(self) -> int | None:
         return self._num_streams
 

@@ -270,7 +270,7 @@ def plot_ds_per_route(results: Mapping[str, Any], path: str | os.PathLike) -> Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [r for r in ROWS if r in results["rows"]]
+    rows = [r for r in ROW_LABELS if r in results["rows"]]  # the paper's, then the diagnosis rows
     means = {r: route_means(results["rows"][r]) for r in rows}
     routes = list(means[rows[0]])
     x = np.arange(len(routes))

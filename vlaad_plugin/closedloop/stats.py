@@ -35,6 +35,7 @@ __all__ = [
     "BOOTSTRAP_SEED",
     "EXACT_MAX_N",
     "bootstrap_mean_ci",
+    "bootstrap_ratio_ci",
     "compare_rows",
     "route_means",
     "signed_rank_sf",
@@ -153,6 +154,30 @@ def bootstrap_mean_ci(
     return [float(lo), float(hi)]
 
 
+def bootstrap_ratio_ci(
+    numerator: Sequence[float],
+    denominator: Sequence[float],
+    *,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+    level: float = 0.95,
+) -> list[float]:
+    """Percentile bootstrap interval of ``sum(numerator) / sum(denominator)`` over routes (one
+    pair per route, resampled together; e.g. collisions and km for Col/km)."""
+    num = np.asarray(numerator, dtype=np.float64).reshape(-1)
+    den = np.asarray(denominator, dtype=np.float64).reshape(-1)
+    if num.size == 0 or num.shape != den.shape:
+        raise ValueError(
+            f"expected matching non-empty per-route values, got {num.shape} {den.shape}"
+        )
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, num.size, size=(int(resamples), num.size))
+    total = den[idx].sum(axis=1)
+    ratios = np.where(total > 0, num[idx].sum(axis=1) / np.where(total > 0, total, 1.0), np.nan)
+    lo, hi = np.nanquantile(ratios, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+    return [float(lo), float(hi)]
+
+
 def ties(
     rows: Mapping[str, Sequence[Mapping[str, Any]]], key: str = "driving_score"
 ) -> dict[str, list]:
@@ -185,6 +210,12 @@ def compare_rows(
         ("finetune_no_token", "baseline"),
         ("finetune_vlaad", "baseline"),
         ("finetune_vlaad", "finetune_no_token"),
+        # the diagnosis rows (compared only when a run has them)
+        ("finetune_oracle", "finetune_no_token"),
+        ("finetune_placebo", "finetune_no_token"),
+        ("finetune_vlaad_mil", "finetune_placebo"),
+        ("baseline_shield", "baseline"),
+        ("baseline_oracle_shield", "baseline"),
     ),
 ) -> list[dict[str, Any]]:
     """Route-paired tests ``A > B`` for each ``(A, B)`` in ``pairs`` present in ``rows``.

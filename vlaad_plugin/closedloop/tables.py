@@ -13,29 +13,51 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from vlaad_plugin.closedloop.metrics import aggregate
+from vlaad_plugin.closedloop.shield_metrics import horizon_ticks, intervention_summary
 from vlaad_plugin.closedloop.stats import compare_rows, ties
 
 __all__ = [
+    "DIAGNOSIS_ROWS",
     "ROW_LABELS",
+    "SHIELD_ROWS",
     "SHORT_LABELS",
     "method_table",
     "open_loop_line",
     "readme_tables",
+    "shield_table",
     "ties_line",
     "wilcoxon_table",
 ]
 
+# The optional diagnosis rows (issue 15) and the risk each one gets: "oracle" (privileged, from the
+# simulator's state), "placebo" (another episode's VLAAD-MIL risk), "token" (the VLAAD-MIL token).
+DIAGNOSIS_ROWS = {
+    "finetune_oracle": "oracle",
+    "finetune_placebo": "placebo",
+    "baseline_shield": "token",
+    "baseline_oracle_shield": "oracle",
+}
+SHIELD_ROWS = ("baseline_shield", "baseline_oracle_shield")
+"""The diagnosis rows that drive the pretrained policy behind a risk shield."""
 ROW_LABELS = {
     "baseline": "pretrained (baseline)",
     "finetune_no_token": "fine-tuned 5 ep, w/o VLAAD",
     "finetune_vlaad": "fine-tuned 5 ep, w/ VLAAD",
     "finetune_vlaad_mil": "fine-tuned 5 ep, w/ VLAAD-MIL",
+    "finetune_oracle": "fine-tuned 5 ep, w/ oracle risk",
+    "finetune_placebo": "fine-tuned 5 ep, w/ placebo risk",
+    "baseline_shield": "pretrained + shield (VLAAD-MIL)",
+    "baseline_oracle_shield": "pretrained + shield (oracle)",
 }
 SHORT_LABELS = {
     "baseline": "baseline",
     "finetune_no_token": "w/o VLAAD",
     "finetune_vlaad": "VLAAD",
     "finetune_vlaad_mil": "VLAAD-MIL",
+    "finetune_oracle": "oracle",
+    "finetune_placebo": "placebo",
+    "baseline_shield": "shield",
+    "baseline_oracle_shield": "oracle shield",
 }
 
 
@@ -88,6 +110,35 @@ def wilcoxon_table(results: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def shield_table(results: Mapping[str, Any]) -> str | None:
+    """The shield rows' interventions, recomputed from the records (None without shield rows):
+    the threshold (chosen on training configurations), the intervention rate (ticks overridden)
+    and the false interventions (overrides with no collision within the horizon in the baseline
+    row's twin episode; `vlaad_plugin.closedloop.shield_metrics`)."""
+    rows = _rows(results)
+    present = [r for r in SHIELD_ROWS if r in rows]
+    if not present:
+        return None
+    config = results.get("config") or {}
+    control_hz = float((config.get("rollout") or {}).get("control_hz", 20))
+    chosen = ((config.get("diagnosis") or {}).get("shield_calibration")) or {}
+    lines = [
+        "| shield | threshold | intervention rate | false interventions | episodes overridden "
+        "(no baseline collision) |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for row in present:
+        s = intervention_summary(rows[row], rows.get("baseline"), horizon_ticks(control_hz))
+        threshold = (chosen.get(DIAGNOSIS_ROWS[row]) or {}).get("used")
+        lines.append(
+            f"| {ROW_LABELS.get(row, row)} | {_fmt(threshold, 3)} | "
+            f"{100 * s['intervention_rate']:.1f} % | {s['false_interventions']} of "
+            f"{s['interventions']} ({100 * s['false_intervention_rate']:.0f} %) | "
+            f"{s['episodes_with_interventions']} ({100 * s['false_episode_rate']:.0f} %) |"
+        )
+    return "\n".join(lines)
+
+
 def ties_line(results: Mapping[str, Any]) -> str:
     """How many routes and episodes every row scored the same DS on (they cannot discriminate)."""
     rows = _rows(results)
@@ -125,6 +176,10 @@ def open_loop_line(results: Mapping[str, Any]) -> str | None:
 def readme_tables(results: Mapping[str, Any]) -> str:
     """The method table, the Wilcoxon table, the ties line and the open-loop line (when the run
     recorded one), as the README shows them."""
-    parts = [method_table(results), wilcoxon_table(results), ties_line(results)]
+    parts = [method_table(results), wilcoxon_table(results)]
+    shields = shield_table(results)
+    if shields is not None:
+        parts.append(shields)
+    parts.append(ties_line(results))
     line = open_loop_line(results)
     return "\n\n".join(parts if line is None else [*parts, line]) + "\n"

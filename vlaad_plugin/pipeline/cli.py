@@ -12,6 +12,7 @@ from vlaad_plugin.pipeline.presets import PRESETS
 from vlaad_plugin.pipeline.run import run_pipeline
 from vlaad_plugin.pipeline.stages import STAGES
 from vlaad_plugin.pipeline.token_demo import run_token
+from vlaad_plugin.recipes.diagnosis import parse_rows
 
 __all__ = ["add_arguments", "run"]
 
@@ -51,6 +52,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--redo", choices=STAGES, default=None, help="re-run this stage and every later one"
     )
+    parser.add_argument(
+        "--rows",
+        default=None,
+        help="diagnosis rows to add: 'all', 'none' or a comma list of finetune_oracle, "
+        "finetune_placebo, baseline_shield, baseline_oracle_shield (default: the preset's, none)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--seconds", type=float, default=8.0, help="token preset: seconds to drive")
     parser.add_argument("--seed", type=int, default=0, help="seed of the pipeline / token preset")
@@ -66,9 +73,12 @@ def run(args: argparse.Namespace) -> int:
     executor = None
     if getattr(args, "executor", "process") != "process" or getattr(args, "ray_address", None):
         executor = executor_from_args(args, workers=args.workers)
+    preset = PRESETS[args.preset]
     try:
+        if args.rows is not None:
+            preset = preset.replace(rows=parse_rows(args.rows))
         run_pipeline(
-            PRESETS[args.preset],
+            preset,
             out,
             workers=args.workers,
             threads=args.threads,

@@ -8,9 +8,11 @@ are untouched), for the rows `PipelinePreset.rows` (or ``vlaad demo --rows``) na
 2. the shield thresholds are calibrated on the *training* configurations: the pretrained policy
    drives `calibration_routes` (train-split configurations, their own seeds) while the VLAAD-MIL
    token and the oracle watch (`vlaad_plugin.adapters.shield.TraceAgentFactory`); each
-   threshold maximises Youden's J of "a collision within `SHIELD_HORIZON_S`"
-   (`vlaad_plugin.shield_metrics.calibrate_thresholds`); no collision in those episodes: the
-   documented fallback `FALLBACK_THRESHOLD`;
+   threshold maximises Youden's J of "a collision within the horizon"
+   (`vlaad_plugin.sim.oracle.DEFAULT_HORIZON_S`, 3 s;
+   `vlaad_plugin.closedloop.shield_metrics.calibrate_thresholds`); no collision in those
+   episodes, or no level better than chance (J <= 0): the documented fallback
+   `FALLBACK_THRESHOLD`, marked ``fallback`` in the stage info;
 3. the rows are evaluated on the evaluation routes and seeds; the placebo replays the
    ``finetune_vlaad_mil`` row's risk traces, deranged over the evaluation episodes;
 4. the shield rows' intervention rate and false interventions (judged on the baseline row's
@@ -19,7 +21,6 @@ are untouched), for the rows `PipelinePreset.rows` (or ``vlaad demo --rows``) na
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -28,18 +29,25 @@ from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.adapters.shield import ShieldAgentFactory, TraceAgentFactory
 from vlaad_plugin.closedloop.rollout import evaluate
 from vlaad_plugin.closedloop.routes import Route, make_routes
+from vlaad_plugin.closedloop.shield_metrics import (
+    calibrate_thresholds,
+    horizon_ticks,
+    intervention_summary,
+    shield_episode,
+)
+from vlaad_plugin.pipeline.rundir import RunDir
+from vlaad_plugin.pipeline.stages import read_records
 from vlaad_plugin.recipes.base import Recipe, StageContext
 from vlaad_plugin.recipes.diagnosis import (
     DIAGNOSIS_FINETUNE_ROWS,
     PLACEBO_DONOR_ROW,
-    SHIELD_HORIZON_S,
     SHIELD_ROWS,
     SwappedTokenAgentFactory,
     row_dir,
     write_placebo_traces,
 )
 from vlaad_plugin.shield import ShieldConfig
-from vlaad_plugin.shield_metrics import calibrate_thresholds, intervention_summary
+from vlaad_plugin.sim.oracle import DEFAULT_HORIZON_S
 
 __all__ = [
     "CALIBRATION_SEED_BASE",
@@ -47,12 +55,13 @@ __all__ = [
     "calibration_routes",
     "calibrate_shields",
     "diagnosis_stage",
+    "run_diagnosis",
 ]
 
 CALIBRATION_SEED_BASE = 9_500_000
 """Route seeds of the calibration episodes (disjoint from evaluation routes and policy data)."""
 FALLBACK_THRESHOLD = 0.5
-"""The shield threshold when the calibration episodes have no collision (or only collisions)."""
+"""The shield threshold when the calibration cannot choose one (no collision, or J <= 0)."""
 
 
 def _resolved(path: Path | None) -> str | None:
@@ -82,12 +91,11 @@ def calibrate_shields(
     records = evaluate(
         {"calibration": factory}, routes, [0], rollout, executor=executor, progress=progress
     )["calibration"]
-    horizon = int(math.ceil(SHIELD_HORIZON_S * rollout.control_hz))
-    found = calibrate_thresholds(records, ["token", "oracle"], horizon)
+    found = calibrate_thresholds(records, ["token", "oracle"], horizon_ticks(rollout.control_hz))
     out: dict[str, Any] = {
         "routes": [r.name for r in routes],
         "collisions": sum(r["outcome"] == "collision" for r in records),
-        "horizon_s": SHIELD_HORIZON_S,
+        "horizon_s": DEFAULT_HORIZON_S,
         "criterion": "max Youden J of 'collision within horizon_s' over calibration ticks",
     }
     for name, result in found.items():
@@ -154,15 +162,18 @@ def diagnosis_stage(
         info["finetune"] = recipe.finetune_diagnosis(ctx, ft_rows)
     calibration: dict[str, Any] = {}
     if any(r in rows for r, _ in SHIELD_ROWS):
-        calibration = calibrate_shields(recipe, ctx, ev.rollout, executor=executor, progress=progress)
+        calibration = calibrate_shields(
+            recipe, ctx, ev.rollout, executor=executor, progress=progress
+        )
         info["shield_calibration"] = calibration
     factories = _factories(recipe, ctx, rows, calibration, lambda: records[PLACEBO_DONOR_ROW])
-    out = evaluate(
-        factories, ev.routes, ev.seeds, ev.rollout, executor=executor, progress=progress
-    )
+    out = evaluate(factories, ev.routes, ev.seeds, ev.rollout, executor=executor, progress=progress)
+    for row, _ in SHIELD_ROWS:
+        for rec in out.get(row, []):  # a key of its own: published results keep it
+            rec["shield"] = shield_episode(rec)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out_path, out)
-    horizon = int(math.ceil(SHIELD_HORIZON_S * ev.rollout.control_hz))
+    horizon = horizon_ticks(ev.rollout.control_hz)
     info["shield"] = {
         row: {
             "threshold": calibration[kind]["used"],
@@ -173,3 +184,38 @@ def diagnosis_stage(
     }
     info["episodes"] = sum(len(v) for v in out.values())
     return info
+
+
+def run_diagnosis(
+    run: RunDir,
+    recipe: Recipe,
+    ctx: StageContext,
+    ev: Any,
+    eval_path: Path,
+    *,
+    executor: Any,
+    progress: bool,
+) -> tuple[dict[str, list[dict[str, Any]]], dict[str, Any]]:
+    """The ``diagnosis`` stage of a run (cached in ``run``) for the preset's rows.
+
+    Returns:
+        ``(records of every row: the evaluate stage's and the diagnosis rows', stage info)``.
+    """
+    out_path = run.root / "eval" / "diagnosis_records.json"
+    info = run.stage(
+        "diagnosis",
+        lambda: diagnosis_stage(
+            recipe,
+            ctx,
+            ev,
+            ctx.preset.rows,
+            records=read_records(eval_path),
+            out_path=out_path,
+            executor=executor,
+            progress=progress,
+        ),
+    )
+    rows = read_records(eval_path)
+    if info.get("rows"):
+        rows.update(read_records(out_path))
+    return rows, info

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from vlaad_plugin.recipes.base import RISK_INPUTS
+from vlaad_plugin.recipes.diagnosis import parse_rows
 from vlaad_plugin.strict import (
     StrictConfig,
     check_choice,
@@ -13,10 +15,12 @@ from vlaad_plugin.strict import (
     check_optional_float,
 )
 
-__all__ = ["EVALUATION_FIELDS", "PRESETS", "PipelinePreset"]
+__all__ = ["DIAGNOSIS_FIELDS", "EVALUATION_FIELDS", "PRESETS", "PipelinePreset"]
 
 # Preset fields that only change the evaluation: a run directory can be re-evaluated with them.
 EVALUATION_FIELDS = ("n_routes", "n_seeds", "route_seconds", "workers")
+# Preset fields that only change the diagnosis rows: the diagnosis stage and the report re-run.
+DIAGNOSIS_FIELDS = ("rows",)
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,13 @@ class PipelinePreset(StrictConfig):
         route_seconds: time budget of a route (None: the scenario's budget from its geometry,
             `vlaad_plugin.closedloop.routes.route_duration_s`).
         workers: default worker processes.
+        risk_lr_scale: the token rows' ``risk_*`` parameters learn at ``finetune_lr`` times this
+            (1.0: the paper; a lever of issue 15, TF++ recipe only).
+        risk_input: what the token rows' risk encoder reads: ``"probability"`` (the paper) or
+            ``"logit"`` (a lever of issue 15, TF++ recipe only).
+        rows: the optional diagnosis rows to run (`vlaad_plugin.recipes.diagnosis.DIAGNOSIS_ROWS`:
+            ``finetune_oracle``, ``finetune_placebo``, ``baseline_shield``,
+            ``baseline_oracle_shield``); none by default (``vlaad demo --rows all`` adds them).
         notes: free-form notes.
     """
 
@@ -68,14 +79,20 @@ class PipelinePreset(StrictConfig):
     n_seeds: int = 1
     route_seconds: float | None = 12.0
     workers: int = 2
+    risk_lr_scale: float = 1.0
+    risk_input: str = "probability"
+    rows: tuple[str, ...] = ()
     notes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
         if isinstance(self.collect_overrides, dict):
             object.__setattr__(self, "collect_overrides", tuple(self.collect_overrides.items()))
         object.__setattr__(self, "notes", tuple(self.notes))
+        object.__setattr__(self, "rows", parse_rows(self.rows))
         check_choice(self, "scorer", ("embedded", "tiny"))
         check_choice(self, "policy", ("small", "default", "tiny"))
+        check_choice(self, "risk_input", RISK_INPUTS)
+        check_float(self, "risk_lr_scale", minimum=0.0, inclusive=False)
         for name in (
             "head_epochs",
             "demo_episodes",
@@ -127,7 +144,9 @@ PRESETS: dict[str, PipelinePreset] = {
     # The README's run: 20 routes x 5 seeds with small models, routes long enough to reach each
     # scenario's hard part (budgets 18-29 s). Estimated ~17 minutes on 2 idle CPU cores (12.5 of
     # them evaluating 400 episodes; 8.1 minutes measured with 3 seeds of 12 s routes), ~23 at most
-    # if every episode ran its whole budget.
+    # if every episode ran its whole budget. No diagnosis rows by default: `--rows all` adds 400
+    # evaluation episodes, 20 calibration episodes and two fine-tunes (estimated +13-15 minutes
+    # from the same per-episode cost, not measured), past the 20-minute budget.
     "quick": PipelinePreset(
         name="quick",
         collect="quick",

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from vlaad_plugin._io import atomic_write_json, atomic_write_text
-from vlaad_plugin.closedloop import report, stats
+from vlaad_plugin.closedloop import figures, report, stats
 from vlaad_plugin.closedloop.report import ROWS
 from vlaad_plugin.closedloop.rollout import run_episode
 from vlaad_plugin.pipeline.presets import PipelinePreset
@@ -171,6 +171,10 @@ def write_report(
     report.write_results_json(results, root / "results.json")
     atomic_write_text(root / "results.md", report.results_markdown(results))
     report.plot_ds_per_route(results, root / "plots" / "ds_per_route.png")
+    figures.plot_rows_ci(results, root / "plots" / "rows_ci.png")
+    figures.plot_shield_episode(
+        results, root / "plots" / "shield_episode.png", control_hz=ev.rollout.control_hz
+    )
     atomic_write_json(root / "eval" / "risk_traces.json", trace_info, indent=1)
     return {"wilcoxon": tests}
 

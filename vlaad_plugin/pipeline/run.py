@@ -15,6 +15,7 @@ from vlaad_plugin import recipes
 from vlaad_plugin.closedloop.routes import make_routes
 from vlaad_plugin.executors import LocalExecutor
 from vlaad_plugin.pipeline import stages as S
+from vlaad_plugin.pipeline.diagnosis import run_diagnosis
 from vlaad_plugin.pipeline.presets import PipelinePreset
 from vlaad_plugin.pipeline.report import finalise_timings, write_report
 from vlaad_plugin.pipeline.rundir import RunDir
@@ -154,14 +155,17 @@ def run_pipeline(
         "evaluate",
         lambda: S.evaluate_stage(ev, eval_path, executor=pool, progress=progress),
     )
+    rows, dinfo = run_diagnosis(run, recipe, ctx, ev, eval_path, executor=pool, progress=progress)
     notes, extra = _report_inputs(recipe, ctx, preset, clips, ev, sinfo)
     extra.update(workers=workers, seed=seed)
+    if dinfo.get("rows"):
+        extra["diagnosis"] = dinfo
     run.stage(
         "report",
         lambda: write_report(
             run,
             preset,
-            S.read_records(eval_path),
+            rows,
             ev,
             ctx.scorer_dirs,
             policy=recipe.name,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -9,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from vlaad_plugin._io import atomic_write_json
-from vlaad_plugin.pipeline.presets import EVALUATION_FIELDS, PipelinePreset
+from vlaad_plugin.pipeline.presets import DIAGNOSIS_FIELDS, EVALUATION_FIELDS, PipelinePreset
 
 __all__ = ["RunDir"]
 
@@ -20,7 +21,8 @@ class RunDir:
     Args:
         root: the directory (created).
         preset: the run's preset; a directory of another preset is refused unless only
-            `EVALUATION_FIELDS` differ (then evaluate and report run again).
+            `EVALUATION_FIELDS` differ (then evaluate and every later stage run again) or
+            `DIAGNOSIS_FIELDS` (then the diagnosis stage and the report).
         stages: the pipeline's stage names, in order.
         redo: re-run this stage and every later one.
         log: where stage lines go.
@@ -43,23 +45,36 @@ class RunDir:
         previous = self.state.get("_preset")
         current = json.loads(json.dumps(preset.to_dict()))  # tuples -> lists, as stored
         if previous is not None and previous != current:
+            # A field the stored preset lacks (added since) counts as its default.
+            defaults = _field_defaults(type(preset))
             changed = sorted(
-                k for k in set(previous) | set(current) if previous.get(k) != current.get(k)
+                k
+                for k in set(previous) | set(current)
+                if previous.get(k, defaults.get(k)) != current.get(k, defaults.get(k))
             )
-            if set(changed) - set(EVALUATION_FIELDS):
+            if set(changed) - set(EVALUATION_FIELDS) - set(DIAGNOSIS_FIELDS):
                 raise ValueError(
                     f"{root} holds a run of another preset configuration "
                     f"({previous.get('name')!r}; fields {changed} differ); use another --out or "
                     "delete it"
                 )
-            log(f"evaluation settings changed ({changed}): re-running evaluate and report")
-            for s in ("evaluate", "report"):
-                self.state.pop(s, None)
+            if changed:  # (none: only fields added since, at their defaults)
+                self._forget_after(changed)
         self.state["_preset"] = current
         if redo is not None:
             for s in self.stages[self.stages.index(redo) :]:
                 self.state.pop(s, None)
         self.save()
+
+    def _forget_after(self, changed: list[str]) -> None:
+        """Evaluation fields changed: evaluate and every later stage run again; only diagnosis
+        fields: the diagnosis stage and the report."""
+        first = "evaluate" if set(changed) & set(EVALUATION_FIELDS) else "diagnosis"
+        if first not in self.stages:  # a stage list without it: from evaluate on
+            first = "evaluate"
+        self.log(f"evaluation settings changed ({changed}): re-running {first} and later stages")
+        for s in self.stages[self.stages.index(first) :]:
+            self.state.pop(s, None)
 
     def save(self) -> None:
         """Write ``stages.json`` atomically."""
@@ -105,3 +120,14 @@ class RunDir:
     def seconds(self) -> dict[str, float]:
         """Wall-clock seconds of each finished stage, in stage order."""
         return {s: float(self.state[s]["seconds"]) for s in self.stages if s in self.state}
+
+
+def _field_defaults(cls: type) -> dict[str, Any]:
+    """``{field: default}`` of a preset class, as stored (JSON types)."""
+    out = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = json.loads(json.dumps(f.default))
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = json.loads(json.dumps(f.default_factory()))
+    return out

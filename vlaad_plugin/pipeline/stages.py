@@ -35,7 +35,8 @@ __all__ = [
     "split_counts",
 ]
 
-STAGES = ("collect", "scorers", *POLICY_STAGES, "evaluate", "report")
+# "diagnosis": the optional oracle / placebo / shield rows (`vlaad_plugin.pipeline.diagnosis`).
+STAGES = ("collect", "scorers", *POLICY_STAGES, "evaluate", "diagnosis", "report")
 
 
 def scorer_config(preset: PipelinePreset) -> ScorerConfig:

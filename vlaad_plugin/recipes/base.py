@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from vlaad_plugin.adapters.tfpp import RISK_INPUTS  # the TF++ adapter's risk inputs
 from vlaad_plugin.closedloop.report import ROWS
 from vlaad_plugin.closedloop.rollout import RolloutConfig
 from vlaad_plugin.rates import DEFAULT_RATES, Rates
@@ -22,9 +23,11 @@ __all__ = [
     "FINETUNE_ROWS",
     "FINETUNE_SEED_BASE",
     "POLICY_STAGES",
+    "RISK_INPUTS",
     "ROWS",
     "ROW_SCORERS",
     "Recipe",
+    "check_paper_levers",
     "Episode",
     "StageContext",
     "demo_episodes",
@@ -43,6 +46,21 @@ FINETUNE_ROWS: tuple[tuple[str, str | None], ...] = (
     ("finetune_vlaad_mil", "vlaad_mil"),
 )
 ROW_SCORERS: tuple[tuple[str, str | None], ...] = (("baseline", None), *FINETUNE_ROWS)
+
+
+def check_paper_levers(preset: Any, stack: str) -> None:
+    """Refuse the issue-15 levers (`PipelinePreset.risk_lr_scale`, ``risk_input``) for a stack
+    that does not implement them: never a silent fall-back to the paper's recipe."""
+    changed = [
+        f"{name}={getattr(preset, name)!r}"
+        for name, paper in (("risk_lr_scale", 1.0), ("risk_input", "probability"))
+        if getattr(preset, name, paper) != paper
+    ]
+    if changed:
+        raise ValueError(
+            f"the {stack} recipe fine-tunes with the paper's recipe only; {', '.join(changed)} "
+            "is implemented for --policy tfpp"
+        )
 
 
 def stored_rates(rates: Rates = DEFAULT_RATES) -> Rates:
@@ -181,6 +199,13 @@ class Recipe(Protocol):
 
     def finetune(self, ctx: StageContext) -> dict[str, Any]:
         """The three fine-tuned rows (`FINETUNE_ROWS`), same data, epochs and lr."""
+        ...
+
+    def finetune_diagnosis(
+        self, ctx: StageContext, rows: Sequence[tuple[str, str]]
+    ) -> dict[str, Any]:
+        """The diagnosis rows ``[(row, "oracle" | "placebo")]`` trained exactly as the token rows
+        (same data, order, epochs, lr, seed; `vlaad_plugin.recipes.diagnosis`)."""
         ...
 
     def rollout_config(self, ctx: StageContext) -> RolloutConfig:

@@ -31,15 +31,16 @@ from typing import Any
 import numpy as np
 
 from vlaad_plugin._io import atomic_write_json
+from vlaad_plugin.closedloop.tables import DIAGNOSIS_ROWS as ROW_RISKS
+from vlaad_plugin.closedloop.tables import SHIELD_ROWS as SHIELD_ROW_NAMES
 from vlaad_plugin.placebo import PlaceboToken, placebo_assignment, placebo_risk
-from vlaad_plugin.sim.oracle import OracleConfig, OracleToken
+from vlaad_plugin.sim.oracle import OracleToken
 
 __all__ = [
     "DIAGNOSIS_FINETUNE_ROWS",
     "DIAGNOSIS_ROWS",
     "ORACLE_COLUMN",
     "PLACEBO_DONOR_ROW",
-    "SHIELD_HORIZON_S",
     "SHIELD_ROWS",
     "BoundTokenAgent",
     "SwappedTokenAgentFactory",
@@ -50,21 +51,17 @@ __all__ = [
     "write_placebo_traces",
 ]
 
-DIAGNOSIS_FINETUNE_ROWS: tuple[tuple[str, str], ...] = (
-    ("finetune_oracle", "oracle"),
-    ("finetune_placebo", "placebo"),
+DIAGNOSIS_FINETUNE_ROWS: tuple[tuple[str, str], ...] = tuple(
+    (row, kind) for row, kind in ROW_RISKS.items() if row not in SHIELD_ROW_NAMES
 )
-SHIELD_ROWS: tuple[tuple[str, str], ...] = (
-    ("baseline_shield", "token"),
-    ("baseline_oracle_shield", "oracle"),
-)
-DIAGNOSIS_ROWS: tuple[str, ...] = tuple(r for r, _ in DIAGNOSIS_FINETUNE_ROWS + SHIELD_ROWS)
+"""``(row, "oracle" | "placebo")`` of the fine-tuned diagnosis rows."""
+SHIELD_ROWS: tuple[tuple[str, str], ...] = tuple((row, ROW_RISKS[row]) for row in SHIELD_ROW_NAMES)
+"""``(row, "token" | "oracle")`` of the shield rows."""
+DIAGNOSIS_ROWS: tuple[str, ...] = tuple(ROW_RISKS)
 ORACLE_COLUMN = "oracle_risk"
 """The fine-tuning sets' column with the oracle risk of every stored state."""
 PLACEBO_DONOR_ROW = "finetune_vlaad_mil"
 """The row whose evaluation risk traces the placebo row replays (deranged)."""
-SHIELD_HORIZON_S = OracleConfig().horizon_s
-""""A collision within the horizon" (threshold labels, false interventions): the oracle's."""
 
 
 def parse_rows(rows: str | Iterable[str] | None) -> tuple[str, ...]:
@@ -190,6 +187,11 @@ class SwappedTokenAgentFactory:
             raise ValueError(f"source: expected 'oracle' or 'placebo', got {self.source!r}")
         if (self.source == "placebo") != (self.traces is not None):
             raise ValueError("a placebo agent needs traces=, an oracle agent none")
+
+    @property
+    def policy_dir(self) -> str | None:
+        """The wrapped agent's checkpoint (`closedloop.rollout.cached_agent` rebuilds on change)."""
+        return getattr(self.agent, "policy_dir", None)
 
     def build(self) -> BoundTokenAgent:
         agent = self.agent.build()

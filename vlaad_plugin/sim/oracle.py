@@ -34,7 +34,12 @@ import numpy as np
 
 from vlaad_plugin.strict import StrictConfig, check_float
 
-__all__ = ["OracleConfig", "OracleToken", "oracle_risk", "time_to_collision"]
+__all__ = ["DEFAULT_HORIZON_S", "OracleConfig", "OracleToken", "oracle_risk", "time_to_collision"]
+
+
+DEFAULT_HORIZON_S = 3.0
+"""The oracle's horizon, and "a collision within the horizon" of the shield's threshold labels
+and false interventions (`vlaad_plugin.closedloop.shield_metrics`)."""
 
 
 @dataclass(frozen=True)
@@ -46,7 +51,7 @@ class OracleConfig(StrictConfig):
         margin_m: clearance added around both boxes on each axis (metres).
     """
 
-    horizon_s: float = 3.0
+    horizon_s: float = DEFAULT_HORIZON_S
     margin_m: float = 0.0
 
     def __post_init__(self) -> None:

@@ -12,6 +12,7 @@ from vlaad_plugin.closedloop.routes import interleave_scenarios
 from vlaad_plugin.recipes.base import (
     DEMO_SEED_BASE,
     StageContext,
+    check_paper_levers,
     demo_episodes,
     finetune_episodes,
     finetune_set_sizes,
@@ -95,6 +96,7 @@ class LeRobotRecipe:
         )
 
     def finetune(self, ctx: StageContext) -> dict[str, Any]:
+        check_paper_levers(ctx.preset, self.name)
         return stages.act_finetune_rows(
             ctx.policy_dirs["baseline"],
             _roots(ctx),

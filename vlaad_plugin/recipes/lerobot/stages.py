@@ -54,6 +54,7 @@ from vlaad_plugin.closedloop.routes import parse_config_name
 from vlaad_plugin.policies.expert import PrivilegedExpert
 from vlaad_plugin.rates import DEFAULT_RATES, Rates
 from vlaad_plugin.recipes.base import FINETUNE_ROWS, Episode
+from vlaad_plugin.recipes.diagnosis import ORACLE_COLUMN, diagnosis_risk
 from vlaad_plugin.recipes.lerobot import finetune as ft
 from vlaad_plugin.recipes.lerobot.agent import (
     MAX_IMAGE,
@@ -66,9 +67,8 @@ from vlaad_plugin.recipes.lerobot.agent import (
 )
 from vlaad_plugin.recipes.lerobot.data import write_lerobot_dataset
 from vlaad_plugin.sim.env import make_env, render_frame
-from vlaad_plugin.token import RiskToken
-from vlaad_plugin.recipes.diagnosis import ORACLE_COLUMN, diagnosis_risk
 from vlaad_plugin.sim.oracle import oracle_risk
+from vlaad_plugin.token import RiskToken
 
 __all__ = [
     "BATCH_SIZE",

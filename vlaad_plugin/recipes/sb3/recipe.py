@@ -11,6 +11,7 @@ from vlaad_plugin.closedloop.routes import interleave_scenarios
 from vlaad_plugin.recipes.base import (
     DEMO_SEED_BASE,
     StageContext,
+    check_paper_levers,
     demo_episodes,
     finetune_episodes,
     finetune_set_sizes,
@@ -64,6 +65,7 @@ class SB3Recipe:
         )
 
     def finetune(self, ctx: StageContext) -> dict[str, Any]:
+        check_paper_levers(ctx.preset, self.name)
         return stages.sb3_finetune_rows(
             ctx.policy_dirs["baseline"],
             ctx.data_dir / _DATA_FILE,

@@ -90,6 +90,9 @@ def _finetune_row(ctx: StageContext, pretrained, data, row: str, **risk: Any) ->
         epochs=ctx.preset.finetune_epochs,
         lr=ctx.preset.finetune_lr,
         log=ctx.epoch_log,
+        # the issue-15 levers (paper defaults: 1.0, "probability")
+        risk_lr_scale=ctx.preset.risk_lr_scale,
+        risk_input=ctx.preset.risk_input,
         **risk,
     )
     policy.save_pretrained(row_dir(ctx, row))

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlaad_plugin.adapters.tfpp import inject_risk, is_risk_injected
+from vlaad_plugin.adapters.tfpp import inject_risk, is_risk_injected, risk_parameters
 from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
 from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset, compute_risk
 from vlaad_plugin.strict import StrictConfig, check_bool, check_float, check_int
@@ -52,6 +52,9 @@ class BCConfig(StrictConfig):
         amsgrad: AdamW's amsgrad flag (TF++ uses it).
         grad_clip: max gradient norm (0 disables clipping).
         seed: seeds the shuffling and torch (dropout masks) at the start of every run.
+        risk_lr_scale: the ``risk_*`` parameters learn at ``lr * risk_lr_scale`` (1.0: the paper,
+            one learning rate for all; a lever of issue 15 for the zero-initialised risk weights,
+            which otherwise move by ~1e-2 in 5 epochs).
     """
 
     lr: float = 3e-4
@@ -60,6 +63,7 @@ class BCConfig(StrictConfig):
     amsgrad: bool = True
     grad_clip: float = 1.0
     seed: int = 0
+    risk_lr_scale: float = 1.0
 
     def __post_init__(self) -> None:
         check_float(self, "lr", minimum=0.0, inclusive=False)
@@ -68,6 +72,7 @@ class BCConfig(StrictConfig):
         check_bool(self, "amsgrad")
         check_float(self, "grad_clip", minimum=0.0)
         check_int(self, "seed")
+        check_float(self, "risk_lr_scale", minimum=0.0, inclusive=False)
 
 
 @dataclass
@@ -121,6 +126,21 @@ def _checked_risk(policy, data: DrivingDataset, epochs: int, risk) -> np.ndarray
     return risk
 
 
+def _param_groups(policy, config: BCConfig):
+    """All parameters at ``config.lr``; with ``risk_lr_scale != 1`` the ``risk_*`` ones in a
+    group of their own at ``lr * risk_lr_scale`` (scale 1: the one group of the paper's recipe)."""
+    risk = {id(p) for p in risk_parameters(policy).values()} if is_risk_injected(policy) else set()
+    if config.risk_lr_scale == 1.0 or not risk:
+        return policy.parameters()
+    return [
+        {"params": [p for p in policy.parameters() if id(p) not in risk]},
+        {
+            "params": [p for p in policy.parameters() if id(p) in risk],
+            "lr": config.lr * config.risk_lr_scale,
+        },
+    ]
+
+
 def train_bc(
     policy,
     data: DrivingDataset,
@@ -162,7 +182,10 @@ def train_bc(
 
     device = next(policy.parameters()).device
     optimizer = torch.optim.AdamW(
-        policy.parameters(), lr=config.lr, weight_decay=config.weight_decay, amsgrad=config.amsgrad
+        _param_groups(policy, config),
+        lr=config.lr,
+        weight_decay=config.weight_decay,
+        amsgrad=config.amsgrad,
     )
     batches_per_epoch = math.ceil(n / config.batch_size)
     result = TrainResult(expected_steps=epochs * batches_per_epoch, config=config.to_dict())
@@ -284,6 +307,8 @@ def finetune(
     log: Callable[[str], None] | None = print,
     parallel=None,
     on_step: Callable[[float], None] | None = None,
+    risk_lr_scale: float | None = None,
+    risk_input: str = "probability",
 ):
     """Fine-tune a pretrained policy for ``epochs`` (5) at ``lr`` (1e-4), other settings unchanged.
 
@@ -302,6 +327,9 @@ def finetune(
         log: per-epoch log line sink.
         parallel: data-parallel hooks passed to :func:`train_bc` (None: one process).
         on_step: called with each optimiser step's loss.
+        risk_lr_scale: overrides ``config.risk_lr_scale`` (None: keep it; 1.0 is the paper).
+        risk_input: ``inject_risk``'s ``risk_input`` when this call patches the policy
+            (``"probability"``: the paper; ``"logit"``: a lever).
 
     Every row trains from the same seeded state with the same dropout masks
     (`same_dropout_masks`; see the module docstring).
@@ -314,11 +342,13 @@ def finetune(
     if config is None:
         recorded = getattr(policy, "metadata", {}).get("train_config")
         config = BCConfig.from_dict(recorded) if recorded else BCConfig()
+    if risk_lr_scale is not None:
+        config = config.replace(risk_lr_scale=risk_lr_scale)
     if copy_policy:
         policy = copy.deepcopy(policy)
     with_risk = token is not None or risk is not None
     if with_risk and not is_risk_injected(policy):
-        policy = inject_risk(policy, inplace=True)
+        policy = inject_risk(policy, inplace=True, risk_input=risk_input)
     if not with_risk and is_risk_injected(policy):
         raise ValueError(
             "the policy is risk-injected but no token/risk was given; the w/o-VLAAD control "
@@ -350,5 +380,7 @@ def finetune(
         "with_risk": with_risk,
         "cross_attention_dropout": 0.0,
     }
+    if config.risk_lr_scale != 1.0:  # a lever of issue 15 (the paper: one learning rate)
+        meta["finetune"]["risk_lr_scale"] = config.risk_lr_scale
     policy.metadata = meta
     return policy, result

@@ -7,8 +7,8 @@ it happened in step ``c - 1``) makes ticks ``c - horizon .. c - 1`` positive.
 **Threshold** (`youden_threshold`, `calibrate_thresholds`): the risk level that maximises
 Youden's J = TPR - FPR of "risk >= threshold" against those labels, over the ticks of episodes
 driven on the *training* configurations (never the evaluation routes); ties go to the higher
-threshold (fewer interventions). No positive or no negative tick: no threshold (``None``), and
-the caller says which default it used.
+threshold (fewer interventions). No positive or no negative tick, or no level with J > 0: no
+threshold (``None``), and the caller says which default it used.
 
 **Interventions** (`intervention_summary`): the intervention rate is the fraction of ticks
 overridden; an override at tick ``t`` is a *false intervention* when the same route and seed
@@ -19,23 +19,29 @@ shielded episodes whose unshielded twin never collided (``false_episode_rate``).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
+from vlaad_plugin.closedloop.metrics import COLLISION_TYPES  # contacts (``stuck`` is not)
+from vlaad_plugin.sim.oracle import DEFAULT_HORIZON_S
+
 __all__ = [
-    "COLLISION_TYPES",
     "calibrate_thresholds",
     "collision_steps",
     "collision_within",
+    "horizon_ticks",
     "intervention_summary",
     "shield_episode",
     "youden_threshold",
 ]
 
-COLLISION_TYPES = ("vehicle", "pedestrian", "layout", "offroad")
-"""Infraction types that are contacts (``stuck`` is not)."""
+
+def horizon_ticks(control_hz: float, horizon_s: float = DEFAULT_HORIZON_S) -> int:
+    """The horizon in control ticks (rounded up)."""
+    return int(math.ceil(horizon_s * control_hz - 1e-9))
 
 
 def collision_steps(record: Mapping[str, Any]) -> list[int]:
@@ -65,7 +71,7 @@ def youden_threshold(scores: Any, labels: Any, *, minimum: float = 1e-3) -> dict
 
     Returns:
         ``{"threshold", "j", "tpr", "fpr", "positives", "negatives"}``; ``threshold`` is None
-        when there is no positive or no negative.
+        when there is no positive or no negative, or no threshold has J > 0.
     """
     s = np.asarray(scores, dtype=np.float64).reshape(-1)
     y = np.asarray(labels, dtype=bool).reshape(-1)
@@ -82,6 +88,8 @@ def youden_threshold(scores: Any, labels: Any, *, minimum: float = 1e-3) -> dict
     fpr = 1.0 - np.searchsorted(neg_sorted, cands, side="left") / neg
     j = tpr - fpr
     best = int(np.flatnonzero(j == j.max())[-1])
+    if j[best] <= 0.0:  # no level separates the labels better than chance: no threshold
+        return {**out, "threshold": None, "j": float(j[best]), "tpr": None, "fpr": None}
     return {
         **out,
         "threshold": float(min(1.0, cands[best])),
@@ -125,7 +133,10 @@ def calibrate_thresholds(
 
 
 def shield_episode(record: Mapping[str, Any]) -> dict[str, Any] | None:
-    """The shield's episode log of a record (`ShieldedRisk.stats`), or None for an unshielded one."""
+    """The shield's episode log of a record (its ``shield`` key, else the token stats that
+    `vlaad_plugin.adapters.shield.ShieldedRisk` fills), or None for an unshielded episode."""
+    if record.get("shield") is not None:
+        return record["shield"]
     return (record.get("token_stats") or {}).get("shield_episode")
 
 
