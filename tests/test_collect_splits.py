@@ -3,32 +3,15 @@
 from __future__ import annotations
 
 import pytest
+from test_collect import TINY as COLLECT_TINY
 
 from vlaad_plugin.collect import CollectConfig, collect_shard, make_shards
 from vlaad_plugin.collect.config import PRESETS
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
-TINY = dict(
-    name="tiny",
-    scenarios=("highway-blocked",),
-    train_variants=(0,),
-    val_variants=(3,),
-    failure_episodes=2,
-    val_failure_episodes=1,
-    normal_episodes=1,
-    val_normal_episodes=1,
-    failure_max_s=10.0,
-    normal_episode_s=4.0,
-    normal_stride_frames=4,
-    normal_clips_per_episode=2,
-    clip_frames=12,
-    control_hz=4,
-    simulation_hz=4,
-    frame_size=32,
-    augment=1,
-    base_range_s=(0.75, 2.25),
-)
+# test_collect's tiny collection, with one validation normal episode and one augmentation.
+TINY = {**COLLECT_TINY, "val_normal_episodes": 1, "augment": 1}
 
 
 def test_a_test_split_with_seeds_of_its_own():
