@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import re
 import shutil
@@ -10,6 +11,8 @@ import pytest
 import torch
 
 from vlaad_plugin.cli import main
+from vlaad_plugin.training.backbone_training import BACKBONE_OBJECTIVES
+from vlaad_plugin.training.cli import add_train_arguments
 from vlaad_plugin.training.synthetic import write_synthetic_manifest
 
 torch.set_num_threads(1)
@@ -240,3 +243,10 @@ def test_frozen_xclip_backbone_and_zero_shot_row(dataset, xclip_dir, tmp_path):
     original = VideoEncoder.from_xclip(load_xclip(xclip_dir)).state_dict()
     for k, v in scorer.video_encoder.state_dict().items():
         assert torch.equal(v, original[k]), k
+
+
+def test_backbone_objective_choices_match_the_trainer():
+    parser = argparse.ArgumentParser()
+    add_train_arguments(parser)
+    action = next(a for a in parser._actions if a.dest == "backbone_objective")
+    assert tuple(action.choices) == BACKBONE_OBJECTIVES

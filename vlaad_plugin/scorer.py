@@ -20,6 +20,7 @@ import torch
 from torch import nn
 from transformers import XCLIPConfig
 
+from . import pretrained
 from ._checks import check_uint8_frames
 from ._io import atomic_write_bytes
 from ._version import __version__
@@ -265,7 +266,8 @@ class VLAADScorer(nn.Module):
         path = directory / CONFIG_NAME
         if not path.is_file():
             raise ValueError(
-                f"{directory} is not a VLAAD scorer directory: {CONFIG_NAME} is missing"
+                f"{directory} is not a VLAAD scorer directory: {CONFIG_NAME} is missing "
+                f"(a shipped scorer loads by name: {list(pretrained.names())})"
             )
         try:
             document = json.loads(path.read_text())
@@ -293,11 +295,15 @@ class VLAADScorer(nn.Module):
     def from_pretrained(
         cls, directory: str | Path, device: str | torch.device = "cpu"
     ) -> VLAADScorer:
-        """Load a scorer saved by `save_pretrained` (strict: every tensor must match)."""
+        """Load a scorer saved by `save_pretrained` (strict: every tensor must match), or a
+        shipped one by name (`vlaad_plugin.pretrained.names()`, e.g. ``"highway-embedded"``;
+        an existing directory wins). A shipped scorer loaded by name records
+        ``provenance["shipped"]`` (name, version) and ``provenance["loaded_as"]``."""
         from safetensors import SafetensorError
         from safetensors.torch import load_file
 
-        directory = Path(directory)
+        name = pretrained.shipped_name(directory)
+        directory = pretrained.resolve(directory) if name else Path(directory)
         document = cls.read_checkpoint_config(directory)
         config = ScorerConfig.from_dict(document["config"])
         weights = directory / WEIGHTS_NAME
@@ -333,6 +339,9 @@ class VLAADScorer(nn.Module):
             )
         scorer.threshold = float(threshold)
         scorer.provenance = dict(document.get("provenance") or {})
+        if name:
+            scorer.provenance[pretrained.SHIPPED_KEY] = pretrained.shipped_info(name)
+            scorer.provenance["loaded_as"] = name
         if document.get(FRAME_STATS_KEY) is not None:
             try:
                 scorer.frame_stats = FrameStats.from_dict(document[FRAME_STATS_KEY])

@@ -152,7 +152,8 @@ class RiskToken:
         cache: bool = True,
         **options: Any,
     ) -> RiskToken:
-        """A token over a scorer directory (`VLAADScorer.save_pretrained`, or a `vlaad train` run);
+        """A token over a scorer directory (`VLAADScorer.save_pretrained`, or a `vlaad train` run)
+        or a shipped scorer's name (``"highway-embedded"``, `vlaad_plugin.pretrained`);
         `options`: `asynchronous`, `max_age`, `on_stale`, `on_foreign`."""
         from .scorer import VLAADScorer
 

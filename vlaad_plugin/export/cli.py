@@ -1,4 +1,4 @@
-"""`vlaad export RUN_OR_CHECKPOINT_DIR OUT.onnx [--int8] [--frame-size HxW]`."""
+"""`vlaad export RUN_OR_CHECKPOINT_DIR|SHIPPED_NAME OUT.onnx [--int8] [--frame-size HxW]`."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import pretrained
 from ..rates import DEFAULT_RATES
 from ._format import OPSET
 from .onnx import export_onnx, parse_frame_size
@@ -19,9 +20,9 @@ __all__ = ["add_arguments", "run"]
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "checkpoint",
-        type=Path,
         metavar="RUN_OR_CHECKPOINT_DIR",
-        help="a `vlaad train` run directory or a VLAADScorer.save_pretrained directory",
+        help="a `vlaad train` run directory, a VLAADScorer.save_pretrained directory or a "
+        f"shipped scorer's name ({', '.join(pretrained.names()) or 'none shipped'})",
     )
     parser.add_argument("out", type=Path, metavar="OUT.onnx", help="the ONNX file to write")
     parser.add_argument(
@@ -50,7 +51,11 @@ def _int8_cost(scorer, path: Path, frame_size: tuple[int, int], clips: int = 8) 
 def run(args: argparse.Namespace) -> int:
     from ..scorer import VLAADScorer  # import-time cost (torch, transformers): not for --help
 
-    directory = args.checkpoint
+    try:
+        directory = pretrained.resolve(args.checkpoint)
+    except ValueError as err:
+        print(f"vlaad export: {err}", file=sys.stderr)
+        return 2
     if not (directory / "config.json").is_file():
         print(
             f"vlaad export: {directory} has no config.json; expected a `vlaad train` run directory "
@@ -59,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         )
         return 2
     try:
-        scorer = VLAADScorer.from_pretrained(directory)
+        scorer = VLAADScorer.from_pretrained(args.checkpoint)
         frame_size = parse_frame_size(args.frame_size, scorer.config.image_size)
         path = export_onnx(
             scorer,

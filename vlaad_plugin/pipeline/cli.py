@@ -10,7 +10,7 @@ from vlaad_plugin import recipes
 from vlaad_plugin.executors import add_executor_arguments, executor_from_args
 from vlaad_plugin.pipeline.presets import PRESETS
 from vlaad_plugin.pipeline.run import run_pipeline
-from vlaad_plugin.pipeline.stages import STAGES
+from vlaad_plugin.pipeline.stages import SCORER_SOURCES, STAGES
 from vlaad_plugin.pipeline.token_demo import run_token
 from vlaad_plugin.recipes.diagnosis import parse_rows
 
@@ -58,6 +58,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="diagnosis rows to add: 'all', 'none' or a comma list of finetune_oracle, "
         "finetune_placebo, baseline_shield, baseline_oracle_shield (default: the preset's, none)",
     )
+    parser.add_argument(
+        "--scorers",
+        default="train",
+        choices=SCORER_SOURCES,
+        help="train: the preset trains its own VLAAD / VLAAD-MIL scorers (default); shipped: "
+        "use the heads of the scorer that ships with the package (highway-embedded)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--seconds", type=float, default=8.0, help="token preset: seconds to drive")
     parser.add_argument("--seed", type=int, default=0, help="seed of the pipeline / token preset")
@@ -88,6 +95,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             executor=executor,
             policy=args.policy,
+            scorers=args.scorers,
         )
     except (ValueError, FileNotFoundError) as err:
         print(f"vlaad demo: error: {err}", file=sys.stderr)

@@ -21,7 +21,7 @@ from vlaad_plugin.pipeline.report import finalise_timings, write_report
 from vlaad_plugin.pipeline.rundir import RunDir
 from vlaad_plugin.recipes.base import POLICY_STAGES, ROW_SCORERS, ROWS, Recipe, StageContext
 
-__all__ = ["run_pipeline"]
+__all__ = ["run_pipeline", "scorers_stage_for"]
 
 
 def _context(recipe: Recipe, run: RunDir, preset, clips, executor, progress, seed, log):
@@ -84,6 +84,21 @@ def _report_inputs(recipe: Recipe, ctx: StageContext, preset, clips, ev: S.Evalu
     return notes, extra
 
 
+def scorers_stage_for(run: RunDir, scorers: str, preset, clips, seed: int, progress: bool):
+    """The scorers stage's function for ``scorers`` (refuses a run directory whose scorers came
+    from the other source, unless they are redone)."""
+    if scorers not in S.SCORER_SOURCES:
+        raise ValueError(f"scorers: expected one of {list(S.SCORER_SOURCES)}, got {scorers!r}")
+    if run.done("scorers") and run.info("scorers").get("source", "train") != scorers:
+        raise ValueError(
+            f"{run.root} holds scorers from --scorers {run.info('scorers').get('source', 'train')}"
+            f"; use another --out, or --redo scorers to use --scorers {scorers}"
+        )
+    if scorers == "shipped":
+        return lambda: S.shipped_scorers_stage(run.root)
+    return lambda: S.scorers_stage(preset, run.root, clips.manifest, seed=seed, progress=progress)
+
+
 def run_pipeline(
     preset: PipelinePreset,
     out_dir: str | os.PathLike,
@@ -97,6 +112,7 @@ def run_pipeline(
     executor: Any = None,
     log: Callable[[str], None] = print,
     policy: str = recipes.DEFAULT_RECIPE,
+    scorers: str = "train",
 ) -> Path:
     """Run (or resume) the whole pipeline into ``out_dir``; returns the run directory.
 
@@ -114,6 +130,8 @@ def run_pipeline(
         log: where stage lines go.
         policy: the recipe of the policy stages (`vlaad_plugin.recipes.names()`: ``"tfpp"``,
             ``"sb3"``, ``"lerobot"``).
+        scorers: ``"train"`` (the preset trains its own VLAAD and VLAAD-MIL scorers) or
+            ``"shipped"`` (`S.shipped_scorers_stage`: the heads of the shipped scorer).
     """
     t_start = time.perf_counter()
     # One thread unless asked: the worker processes already use the cores, and on a busy 2-core
@@ -141,10 +159,7 @@ def run_pipeline(
         ),
     )
     clips = S.ClipData.from_collect(cinfo)
-    sinfo = run.stage(
-        "scorers",
-        lambda: S.scorers_stage(preset, root, clips.manifest, seed=seed, progress=progress),
-    )
+    sinfo = run.stage("scorers", scorers_stage_for(run, scorers, preset, clips, seed, progress))
     ctx = _context(recipe, run, preset, clips, pool, progress, seed, log)
     for name in POLICY_STAGES:
         run.stage(name, functools.partial(getattr(recipe, name), ctx))

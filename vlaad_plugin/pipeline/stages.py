@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from vlaad_plugin import pretrained
 from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate
 from vlaad_plugin.closedloop.routes import Route
@@ -19,10 +20,11 @@ from vlaad_plugin.data.manifest import read_manifest
 from vlaad_plugin.data.video import load_clip
 from vlaad_plugin.pipeline.presets import PipelinePreset
 from vlaad_plugin.recipes.base import POLICY_STAGES
-from vlaad_plugin.training import BackboneTrainConfig, train_scorer
+from vlaad_plugin.training import BackboneTrainConfig, export_variant, train_scorer
 from vlaad_plugin.training.streaming_eval import StreamingConfig
 
 __all__ = [
+    "SCORER_SOURCES",
     "STAGES",
     "ClipData",
     "Evaluation",
@@ -32,11 +34,20 @@ __all__ = [
     "scorer_config",
     "scorer_dirs",
     "scorers_stage",
+    "shipped_scorers_stage",
     "split_counts",
 ]
 
 # "diagnosis": the optional oracle / placebo / shield rows (`vlaad_plugin.pipeline.diagnosis`).
 STAGES = ("collect", "scorers", *POLICY_STAGES, "evaluate", "diagnosis", "report")
+
+
+SCORER_SOURCES = ("train", "shipped")
+"""Where the demo's scorers come from: trained on the run's data (the default), or the shipped
+`pretrained.DEFAULT` scorer's VLAAD-MIL and VLAAD heads (`shipped_scorers_stage`)."""
+
+SHIPPED_ROWS = {"vlaad_mil": "full", "vlaad": "no_mil"}
+"""The head of the shipped scorer each demo scorer is exported from (the paper's two rows)."""
 
 
 def scorer_config(preset: PipelinePreset) -> ScorerConfig:
@@ -166,16 +177,52 @@ def scorers_stage(
     return {"open_loop": out}
 
 
-def _streaming_summary(stream: Mapping[str, Any] | None, variant: str | None) -> dict | None:
+def shipped_scorers_stage(root: Path, name: str = pretrained.DEFAULT) -> dict[str, Any]:
+    """The demo's two scorers from a shipped scorer instead of training: its seed-0 VLAAD-MIL
+    (``full``) and VLAAD (``no_mil``) heads on its frozen backbone, each written as a scorer
+    directory; their open-loop metrics are the shipped training run's (its test split)."""
+    source = pretrained.resolve(name)
+    metrics = json.loads((source / "metrics.json").read_text())
+    out: dict[str, Any] = {}
+    for row, variant in SHIPPED_ROWS.items():
+        export_variant(source, variant, scorer_dirs(root)[row], seed=0)
+        seed0 = metrics["variants"][variant]["per_seed"][0]
+        out[row] = {k: seed0.get(k) for k in ("auc", "f1", "accuracy", "threshold")}
+        out[row]["split"] = f"shipped {name} {metrics.get('split')}"  # not this run's data
+        out[row]["split_counts"] = {
+            "clips": metrics.get("n_clips"),
+            "collision_clips": metrics.get("n_collision"),
+            "collision_events": metrics.get("n_collision_events"),
+        }
+        stream = metrics.get("streaming") or {}
+        out[row]["streaming"] = _streaming_summary(stream, variant, seed=0)
+    return {
+        "open_loop": out,
+        "source": "shipped",
+        "shipped": pretrained.shipped_info(name),
+        "note": f"scorers not trained on this run's data: the shipped {name!r} heads "
+        f"{SHIPPED_ROWS}; open-loop metrics are from its own test split (CARD.md)",
+    }
+
+
+def _streaming_summary(
+    stream: Mapping[str, Any] | None, variant: str | None, seed: int | None = None
+) -> dict | None:
     """The main head's streaming means (the token as the policies read it: causal, every frame,
-    whole held-out episodes; `vlaad_plugin.training.streaming`) and what they rest on."""
+    whole held-out episodes; `vlaad_plugin.training.streaming`) and what they rest on; with
+    ``seed``, that seed's figures instead of the means."""
     if not stream or variant not in stream.get("variants", {}):
         return None
-    means = stream["variants"][variant]["mean_std"]
+    entry = stream["variants"][variant]
+    if seed is None:
+        values = {k: v["mean"] for k, v in entry["mean_std"].items()}
+    else:
+        one = next(s for s in entry["per_seed"] if s["seed"] == seed)
+        values = {**one["overall"], "threshold": one["threshold"]}
     keys = ("window_auc", "window_ap", "episode_auc", "mtta_s", "tta_at_recall_s",
             "false_alarms_per_min", "threshold")  # fmt: skip
     return {
-        **{k: means[k]["mean"] for k in keys},
+        **{k: values[k] for k in keys},
         "split": stream["report_split"],
         "episodes": stream["report_episodes"],
         "collision_events": stream["report_collision_events"],

@@ -3,8 +3,14 @@
 ```
 vlaad train --manifest FILE --out RUN_DIR [--mil | --no-mil] [--backbone DIR] [--epochs N] [--seed S]
             [--variants full,no_mil,anticipation,...] [--main anticipation] [--horizon S]
-vlaad evaluate --run RUN_DIR --manifest FILE [--split held-out|train|val|test|all] [--no-streaming]
+vlaad evaluate --run RUN_DIR|SHIPPED_NAME --manifest FILE [--split held-out|train|val|test|all]
+               [--out DIR] [--no-streaming]
 ```
+
+``--run highway-embedded`` (a shipped scorer, `vlaad_plugin.pretrained`) evaluates the scorer that
+ships with the package: its run directory is copied to ``--out`` (default ``./<name>-eval``; the
+installed copy is never written) and evaluated there. ``--backbone highway-embedded`` trains heads
+on its frozen backbone.
 
 Both run every head causally over the manifest's whole validation and test episodes unless
 ``--no-streaming`` (AP, mTTA, false alarms per minute: `vlaad_plugin.training.streaming`).
@@ -14,12 +20,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 from pathlib import Path
 
+from vlaad_plugin import pretrained
 from vlaad_plugin.config import ScorerConfig
 
-__all__ = ["add_train_arguments", "run_train", "add_evaluate_arguments", "run_evaluate"]
+__all__ = [
+    "add_train_arguments",
+    "run_train",
+    "add_evaluate_arguments",
+    "run_evaluate",
+    "evaluation_dir",
+]
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
@@ -40,8 +54,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         "--backbone",
         type=Path,
         default=None,
-        help="local X-CLIP checkpoint or VLAAD scorer dir (frozen); default: train "
-        "the offline default backbone on the training split first",
+        help="local X-CLIP checkpoint, VLAAD scorer dir or shipped scorer name (frozen); "
+        "default: train the offline default backbone on the training split first",
     )
     parser.add_argument(
         "--train-backbone",
@@ -79,10 +93,14 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--backbone-objective",
-        choices=("detect", "anticipate"),
+        # = backbone_training.BACKBONE_OBJECTIVES (not imported: it loads torch; `--help` stays
+        # instant); tests/test_train_cli.py checks that the two agree.
+        choices=("detect", "anticipate", "causal"),
         default="detect",
         help="positive snippet of the backbone training: containing the collision (detect, the "
-        "paper's) or ending within the horizon before it (anticipate)",
+        "paper's), ending within the horizon before it (anticipate), or causal: the token's own "
+        "windows over whole training episodes, positive iff a collision follows within the "
+        "horizon, balanced",
     )
     parser.add_argument(
         "--balance-agents",
@@ -156,6 +174,13 @@ def _print_summary(run_dir: Path, streaming: bool = False) -> None:
     print(f"run directory: {run_dir}")
 
 
+def _shipped_or_path(path: Path | None) -> Path | None:
+    """A shipped scorer's installed directory for its name; any other value unchanged."""
+    if path is not None and pretrained.shipped_name(path):
+        return pretrained.resolve(path)
+    return path
+
+
 def run_train(args: argparse.Namespace) -> int:
     # Import-time cost (torch + transformers, ~2 s): loaded when training runs, not for --help.
     from vlaad_plugin.training import BackboneTrainConfig, TrainConfig, train_scorer
@@ -168,7 +193,7 @@ def run_train(args: argparse.Namespace) -> int:
             args.manifest,
             args.out,
             mil=args.mil,
-            backbone=args.backbone,
+            backbone=_shipped_or_path(args.backbone),
             train_backbone_too=args.train_backbone,
             epochs=args.epochs,
             seed=args.seed,
@@ -201,8 +226,21 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def add_evaluate_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", required=True, type=Path, help="run directory of `vlaad train`")
+    parser.add_argument(
+        "--run",
+        required=True,
+        type=Path,
+        help="run directory of `vlaad train`, or a shipped scorer's name "
+        f"({', '.join(pretrained.names()) or 'none shipped'})",
+    )
     parser.add_argument("--manifest", required=True, type=Path, help="clip manifest (JSONL)")
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="copy the run here and write the evaluation into the copy (default: the run "
+        "directory itself; for a shipped name ./<name>-eval)",
+    )
     parser.add_argument(
         "--split",
         default="held-out",
@@ -222,8 +260,9 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
     _setup_threads(args.threads)
     try:
+        run_dir = evaluation_dir(args.run, args.out)
         metrics = evaluate_run(
-            args.run,
+            run_dir,
             args.manifest,
             split=args.split,
             cache_dir=args.cache_dir,
@@ -235,7 +274,23 @@ def run_evaluate(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as err:
         print(f"vlaad evaluate: error: {err}", file=sys.stderr)
         return 2
-    _print_summary(Path(args.run), not args.no_streaming)
+    _print_summary(run_dir, not args.no_streaming)
     keys = ("auc", "f1", "accuracy", "threshold", "split", "n_clips")
     print(json.dumps({k: metrics[k] for k in keys}))
     return 0
+
+
+def evaluation_dir(run: Path, out: Path | None) -> Path:
+    """Where `vlaad evaluate` writes: ``run`` itself, or a copy of it at ``out`` (a shipped
+    scorer is always copied, by default to ``./<name>-eval``: its installed folder stays as
+    shipped)."""
+    name = pretrained.shipped_name(run)
+    source = pretrained.resolve(run)
+    if out is None and name is None:
+        return source
+    target = Path(out) if out is not None else Path(f"{name}-eval")
+    if target.resolve() != source.resolve():
+        shutil.copytree(source, target, dirs_exist_ok=True, copy_function=shutil.copyfile)
+        for path in (target, *target.rglob("*")):  # an installed tree may be read-only
+            path.chmod(path.stat().st_mode | 0o200)
+    return target

@@ -1,0 +1,210 @@
+"""The scorer that ships with the package (`vlaad_plugin.pretrained`): names, resolution, loading
+by name offline, `vlaad evaluate --run highway-embedded` and `vlaad demo --scorers shipped`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vlaad_plugin import RiskToken, VLAADScorer, pretrained
+from vlaad_plugin.cli import main
+from vlaad_plugin.config import ScorerConfig
+from vlaad_plugin.frames import FRAME_STATS_KEY, ForeignFramesWarning
+from vlaad_plugin.pipeline import cli as demo_cli
+from vlaad_plugin.pipeline import stages as S
+from vlaad_plugin.pipeline.presets import PRESETS
+from vlaad_plugin.pipeline.run import scorers_stage_for
+from vlaad_plugin.pipeline.rundir import RunDir
+from vlaad_plugin.pretrained import build
+from vlaad_plugin.training.synthetic import write_synthetic_manifest
+
+torch.set_num_threads(1)
+
+NAME = "highway-embedded"
+
+
+@pytest.fixture(scope="module")
+def sim_frames():
+    """24 frames `(24, 128, 128, 3)` of the project's own render (a held-out seed)."""
+    pytest.importorskip("highway_env")
+    from vlaad_plugin.sim.env import make_env, render_frame
+
+    env = make_env("highway", seed=11, frame_size=128, observation="none", control_hz=4,
+                   frame_hz=4, simulation_hz=8)  # fmt: skip
+    env.reset(seed=11)
+    frames = []
+    for _ in range(24):
+        frames.append(render_frame(env))
+        _, _, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
+        if terminated or truncated:
+            env.reset(seed=12)
+    env.close()
+    return np.stack(frames)
+
+
+def test_names_and_resolve_a_name():
+    assert NAME in pretrained.names() and pretrained.DEFAULT == NAME
+    path = pretrained.resolve(NAME)
+    assert path.is_dir() and path.name == NAME
+    for name in ("config.json", "model.safetensors", "CARD.md", "metrics.json", "streaming.md"):
+        assert (path / name).is_file(), name
+    assert pretrained.shipped_name(NAME) == NAME
+
+
+def test_resolve_a_directory_and_bad_input(tmp_path, monkeypatch):
+    assert pretrained.resolve(tmp_path) == tmp_path
+    assert pretrained.shipped_name(tmp_path) is None
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / NAME).mkdir()  # an existing directory wins over the shipped name
+    assert pretrained.resolve(NAME) == Path(NAME) and pretrained.shipped_name(NAME) is None
+    (tmp_path / "file.txt").write_text("x")
+    for bad in ("no-such-scorer", tmp_path / "missing", "file.txt", ""):
+        with pytest.raises(ValueError, match=r"expected a scorer directory .*'highway-embedded'"):
+            pretrained.resolve(bad)
+    with pytest.raises(ValueError, match="not a shipped scorer"):
+        pretrained.shipped_info("nope")
+
+
+def test_shipped_config_records_frame_stats_and_what_it_is():
+    document = json.loads((pretrained.resolve(NAME) / "config.json").read_text())
+    stats = document[FRAME_STATS_KEY]
+    assert (stats["frame_height"], stats["frame_width"]) == (128, 128)
+    assert stats["source"] == "top-down renders of vlaad_plugin.sim" and stats["embeddings"] > 0
+    info = pretrained.shipped_info(NAME)
+    assert info["name"] == NAME and isinstance(info["version"], int)
+    assert "pretrained.build" in info["command"]
+    assert document["provenance"]["variant"] == "no_adapter"
+
+
+def test_scorer_loads_by_name_offline_and_records_it(sim_frames, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    scorer = VLAADScorer.from_pretrained(NAME)
+    assert scorer.provenance["loaded_as"] == NAME
+    assert scorer.provenance["shipped"] == pretrained.shipped_info(NAME)
+    assert scorer.frame_stats is not None  # the token's foreign-frame check is active
+    p = scorer.predict_proba(sim_frames[None, :8])
+    assert p.shape == (1,) and np.isfinite(p).all() and 0 <= p[0] <= 1
+
+
+def test_token_loads_by_name_and_gives_a_finite_risk_without_warning(sim_frames):
+    token = RiskToken.from_pretrained(NAME, frame_stride=5)
+    assert token.frame_check is not None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ForeignFramesWarning)
+        risks = [float(token.step(sim_frames[t // 5])) for t in range(40)]
+    assert np.isfinite(risks).all() and all(0.0 <= r <= 1.0 for r in risks)
+    assert token.stats["backbone_calls"] == 8
+
+
+def test_missing_directory_message_names_the_shipped_scorers(tmp_path):
+    with pytest.raises(ValueError, match="config.json is missing.*highway-embedded"):
+        VLAADScorer.from_pretrained(tmp_path)
+
+
+def test_card_quotes_the_shipped_streaming_metrics():
+    root = pretrained.resolve(NAME)
+    card = (root / "CARD.md").read_text()
+    stream = json.loads((root / "metrics.json").read_text())["streaming"]
+    means = stream["variants"]["no_adapter"]["mean_std"]
+    assert f"{means['window_auc']['mean']:.3f}" in card
+    assert f"{means['window_ap']['mean']:.3f}" in card
+    for needed in ("--preset medium", "pretrained.build", "Known limits", "not supported"):
+        assert needed in card, needed
+
+
+def test_evaluate_a_shipped_name_writes_a_copy(tmp_path, capsys):
+    manifest = write_synthetic_manifest(tmp_path / "ds", 3, 3, length=12, size=128, seed=0)
+    shipped = pretrained.resolve(NAME) / "metrics.json"
+    before = shipped.read_bytes()
+    out = tmp_path / "eval"
+    argv = ["evaluate", "--run", NAME, "--manifest", str(manifest), "--out", str(out),
+            "--split", "all", "--no-streaming", "--no-plots", "--quiet", "--threads", "1"]  # fmt: skip
+    assert main(argv) == 0
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last["n_clips"] == 6 and last["split"] == "all"
+    assert json.loads((out / "metrics.json").read_text())["n_clips"] == 6
+    assert shipped.read_bytes() == before  # the installed copy is never written
+
+
+def test_cli_errors_list_the_shipped_names(tmp_path, capsys):
+    assert main(["export", "no-such-scorer", str(tmp_path / "x.onnx")]) == 2
+    assert "highway-embedded" in capsys.readouterr().err
+    argv = ["evaluate", "--run", "no-such-run", "--manifest", str(tmp_path / "m.jsonl")]
+    assert main(argv) == 2
+    assert "highway-embedded" in capsys.readouterr().err
+
+
+def test_demo_scorers_flag_defaults_to_training():
+    parser = argparse.ArgumentParser()
+    demo_cli.add_arguments(parser)
+    assert parser.parse_args([]).scorers == "train"
+    assert parser.parse_args(["--scorers", "shipped"]).scorers == "shipped"
+
+
+def test_shipped_scorers_stage_writes_both_demo_scorers(tmp_path):
+    info = S.shipped_scorers_stage(tmp_path)
+    dirs = S.scorer_dirs(tmp_path)
+    mil, vlaad = (
+        VLAADScorer.from_pretrained(dirs["vlaad_mil"]),
+        VLAADScorer.from_pretrained(dirs["vlaad"]),
+    )
+    assert (mil.provenance["variant"], mil.provenance["mil"]) == ("full", True)
+    assert (vlaad.provenance["variant"], vlaad.provenance["mil"]) == ("no_mil", False)
+    assert mil.provenance["shipped"]["name"] == NAME and mil.frame_stats is not None
+    torch.testing.assert_close(
+        mil.video_encoder.state_dict(), vlaad.video_encoder.state_dict(), rtol=0, atol=0
+    )
+    assert info["source"] == "shipped" and info["shipped"]["name"] == NAME
+    for row in ("vlaad_mil", "vlaad"):
+        entry = info["open_loop"][row]
+        assert 0 <= entry["auc"] <= 1 and entry["split"].startswith("shipped")
+        assert entry["split_counts"]["collision_events"] > 0
+        assert entry["streaming"]["window_auc"] is not None
+
+
+def test_scorers_from_another_source_are_refused_unless_redone(tmp_path):
+    run = RunDir(tmp_path, PRESETS["smoke"], S.STAGES, None, lambda _: None)
+    assert callable(scorers_stage_for(run, "shipped", PRESETS["smoke"], None, 0, False))
+    run.stage("scorers", lambda: {"open_loop": {}})  # trained scorers (no "source": train)
+    with pytest.raises(ValueError, match="--redo scorers"):
+        scorers_stage_for(run, "shipped", PRESETS["smoke"], None, 0, False)
+    with pytest.raises(ValueError, match="scorers: expected one of"):
+        scorers_stage_for(run, "bought", PRESETS["smoke"], None, 0, False)
+
+
+def test_build_refuses_another_collection_or_variant_or_a_foreign_out_dir(tmp_path, capsys):
+    (tmp_path / "collect_config.json").write_text(json.dumps({"name": "quick", "seed": 0}))
+    argv = ["--out", str(tmp_path / "o"), "--work", str(tmp_path),
+            "--manifest", str(tmp_path / "manifest.jsonl")]  # fmt: skip
+    assert build.main(argv) == 2
+    assert "preset 'quick' seed 0; highway-embedded is trained on" in capsys.readouterr().err
+    run = tmp_path / "run"
+    scorer = VLAADScorer(ScorerConfig.tiny(), seed=0)
+    scorer.provenance = {"variant": "full"}
+    scorer.save_pretrained(run)
+    with pytest.raises(ValueError, match="main variant 'full', expected 'no_adapter'"):
+        build.package(run, tmp_path / "o", build.COMMAND)
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "keep.txt").write_text("x")
+    with pytest.raises(ValueError, match="is not a shipped scorer; not replacing it"):
+        build.package(pretrained.resolve(NAME), tmp_path / "busy", build.COMMAND)
+    assert (tmp_path / "busy" / "keep.txt").is_file()
+
+
+def test_train_heads_on_the_shipped_backbone(tmp_path):
+    manifest = write_synthetic_manifest(tmp_path / "ds", 4, 4, length=12, size=128, seed=1)
+    out = tmp_path / "run"
+    argv = ["train", "--manifest", str(manifest), "--out", str(out), "--backbone", NAME,
+            "--variants", "no_text", "--main", "no_text", "--seeds", "1", "--epochs", "2",
+            "--no-streaming", "--no-plots", "--quiet", "--threads", "1"]  # fmt: skip
+    assert main(argv) == 0
+    trained, shipped = VLAADScorer.from_pretrained(out), VLAADScorer.from_pretrained(NAME)
+    torch.testing.assert_close(
+        trained.video_encoder.state_dict(), shipped.video_encoder.state_dict(), rtol=0, atol=0
+    )
