@@ -1,18 +1,27 @@
-"""What a trained scorer's token does on stock highway-env renders vs the project's own render.
+"""Pre-impact streaming AUC/AP of trained scorers per camera: the project's render and stock ones.
 
     OMP_NUM_THREADS=1 ./run python benchmarks/bench_cameras.py \
-        --scorer /tmp/q_arch/scorers/vlaad_mil --episodes 8 --out cameras.json
+        --scorer sim=/tmp/q_arch/scorers/vlaad_mil mixed=/tmp/K/mixed_scorer/scorer \
+        --episodes 8 --max-frames 60 --out cameras.json
 
-Runs `RiskToken` causally (one 4 Hz frame per step) over episodes of stock `highway-fast-v0`,
-`merge-v0`, `roundabout-v0`, `intersection-v0` (their own `render_mode="rgb_array"` frames: as-is
-and squashed to the scorer's training size) and over the project's `vlaad_plugin.sim` render on
-held-out seeds (degraded expert / expert, as `vlaad collect` drives). Per render: risk mean and
-range, the share of ticks above the scorer's threshold, the pre-impact tick AUC (the
-`--horizon-s` seconds before a crash vs every tick of crash-free episodes), whether the
-foreign-frame check warned, and how far the frames sit from its thresholds (largest colour
-z-score, largest window embedding score over the training maximum; `vlaad_plugin.frames`). Only the policy clock is changed in the stock envs (4 Hz, as the
-scorer's frames); their rendering stays at the defaults. A scorer without recorded frame
-statistics gets them measured from its training manifest first (in memory only).
+Runs `RiskToken` causally (one 4 Hz frame per step) for each scorer over the same episodes:
+
+- ``vlaad_plugin.sim`` held-out seeds (degraded expert on even seeds, expert on odd, as
+  `vlaad collect` drives) of all five scenarios, filmed twice: with the project's own render,
+  and with the stock highway-env camera of the matching env (`vlaad_plugin.sim.stock_camera`:
+  the same episodes, only the camera differs);
+- stock `highway-fast-v0`, `merge-v0`, `roundabout-v0`, `intersection-v0` with their own
+  `render_mode="rgb_array"` frames at the defaults (random meta-actions on even seeds, IDLE on
+  odd); ``--squashed`` adds them resized to the scorer's training size.
+
+Per render: risk mean and range, the share of ticks above the scorer's threshold, the pre-impact
+tick AUC and AP (the ``--horizon-s`` seconds before a crash vs every tick of crash-free
+episodes) with the episodes, crashes and ticks they rest on, whether the foreign-frame check
+warned, and how far the frames sit from its thresholds (largest colour z-score against the
+nearest family, largest window embedding score over the training maximum;
+`vlaad_plugin.frames`). Only the policy clock is changed in the stock envs (4 Hz, as the
+scorer's frames). A scorer without recorded frame statistics gets them measured from its
+training manifest first (in memory only; one family per source and frame size).
 """
 
 from __future__ import annotations
@@ -31,22 +40,47 @@ import numpy as np  # noqa: E402
 STOCK = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 SIM = ("highway", "highway-blocked", "merge", "roundabout", "intersection")
 SIM_SEED = 9_000_000  # far from every collection seed (held out)
+OWN, OWN_STOCK = "vlaad_plugin.sim, own render", "vlaad_plugin.sim, stock camera"
 
 
-def _load_scorer(path: str):
+def _family_stats(manifest: str, cache, max_clips: int = 16):
+    """`FrameStats` with one family per (source, frame size) of the training clips (the
+    multi-camera counterpart of `training_frame_stats`, which records one size only)."""
+    from vlaad_plugin.data import load_clip
+    from vlaad_plugin.frames import FrameStats
+    from vlaad_plugin.training.cache import load_manifest
+
+    man = load_manifest(manifest)
+    index = {cid: i for i, cid in enumerate(cache.clip_ids)}
+    train = [r for r in man.records if r.split == "train" and r.clip_id in index]
+    groups: dict[tuple, list] = {}
+    for r in train:
+        groups.setdefault((r.source, str(r.meta.get("frame_size"))), []).append(r)
+    families = []
+    for (source, _), recs in groups.items():
+        picks = np.unique(np.linspace(0, len(recs) - 1, min(max_clips, len(recs))).round())
+        frames = np.concatenate([load_clip(recs[int(i)], man.root) for i in picks])
+        name = "stock highway-env renders" if source.endswith("-stock") else (
+            "top-down renders of vlaad_plugin.sim")  # fmt: skip
+        families.append((name, frames))
+    embeddings = np.concatenate([cache.bag(index[r.clip_id]).double().numpy() for r in train])
+    return FrameStats.measure_families(families, embeddings)
+
+
+def _load_scorer(path: str, cache_dir: str | None):
     import torch
 
     from vlaad_plugin.scorer import VLAADScorer
     from vlaad_plugin.training.cache import embedding_cache, load_manifest
-    from vlaad_plugin.training.frame_stats import training_frame_stats
 
     torch.set_num_threads(1)
     scorer = VLAADScorer.from_pretrained(path).eval()
     if scorer.frame_stats is None:
         manifest = scorer.provenance["manifest"]
         man = load_manifest(manifest)
-        cache = embedding_cache(scorer, man, man.root / ".vlaad-cache", progress=False)
-        scorer.frame_stats = training_frame_stats(manifest, cache)
+        cache = embedding_cache(scorer, man, cache_dir or man.root / ".vlaad-cache",
+                                progress=False)  # fmt: skip
+        scorer.frame_stats = _family_stats(manifest, cache)
     return scorer
 
 
@@ -76,25 +110,28 @@ def _stock_episode(env_id: str, seed: int, max_frames: int):
 
 
 def _sim_episode(scenario: str, seed: int, max_frames: int, size: int):
+    """(own-render frames, stock-camera frames, crash frame or None) of one held-out episode."""
     from vlaad_plugin.policies.expert import DegradedExpert, PrivilegedExpert
-    from vlaad_plugin.sim.env import make_env, render_frame
+    from vlaad_plugin.sim import make_env, render_camera, render_frame, stock_camera
 
     env = make_env(scenario, seed=seed, frame_size=size, observation="none", control_hz=4,
                    frame_hz=4, simulation_hz=8)  # fmt: skip
     env.reset(seed=seed)
+    camera = stock_camera(scenario)
     agent = DegradedExpert(seed=seed) if seed % 2 == 0 else PrivilegedExpert()
     agent.reset()
-    frames, crash = [render_frame(env)], None
+    own, stock, crash = [render_frame(env)], [render_camera(env, camera)], None
     for t in range(max_frames - 1):
         _, _, terminated, truncated, info = env.step(agent(env))
-        frames.append(render_frame(env))
+        own.append(render_frame(env))
+        stock.append(render_camera(env, camera))
         if info.get("crashed"):
             crash = t + 1
             break
         if terminated or truncated:
             break
     env.close()
-    return np.stack(frames), crash
+    return np.stack(own), np.stack(stock), crash
 
 
 def _squash(frames: np.ndarray, size: int) -> np.ndarray:
@@ -121,46 +158,51 @@ def _record(scorer, frames: np.ndarray, crash: int | None) -> dict:
 
 
 def _margins(scorer, frames: np.ndarray) -> tuple[float, float]:
-    """(largest colour z-score over the frames, largest embedding score / training maximum over
-    windows every 8 frames): how far the frames sit from the foreign-frame thresholds."""
+    """(largest colour z-score over the frames against the nearest family, largest embedding
+    score / training maximum over windows every 8 frames): how far the frames sit from the
+    foreign-frame thresholds."""
     import torch
 
-    from vlaad_plugin.frames import SD_FLOOR, embedding_scores, frame_moments
+    from vlaad_plugin.frames import colour_scores, embedding_scores
     from vlaad_plugin.windows import causal_window
 
     s = scorer.frame_stats
-    means, stds = frame_moments(frames)  # (L, 3)
-    z_mean = np.abs(means - s.channel_mean) / np.maximum(s.frame_mean_std, SD_FLOOR)
-    z_std = np.abs(stds - s.frame_std_mean) / np.maximum(s.frame_std_std, SD_FLOOR)
     k = scorer.num_frames
-    windows = np.stack([causal_window(frames[: t + 1], k) for t in range(k - 1, len(frames), 8)])
+    first = min(k, len(frames)) - 1  # a short episode: one padded window
+    windows = np.stack([causal_window(frames[: t + 1], k) for t in range(first, len(frames), 8)])
     with torch.inference_mode():
         embeds = scorer.embed_clips(windows).double().numpy()  # (M, P)
     ratio = float(embedding_scores(s, embeds).max() / s.embedding_score_max)
-    return float(max(z_mean.max(), z_std.max())), ratio
+    return float(colour_scores(s, frames).max()), ratio
 
 
 def _summary(episodes, threshold: float, horizon: int) -> dict:
     from vlaad_plugin.training.metrics import roc_auc
+    from vlaad_plugin.training.streaming import average_precision
 
     risk = np.concatenate([e["risk"] for e in episodes])
     pos = [e["risk"][max(0, e["crash"] - horizon) : e["crash"]] for e in episodes if e["crash"]]
     neg = [e["risk"] for e in episodes if e["crash"] is None]
-    auc = None
+    auc = ap = None
+    n_pos, n_neg = sum(map(len, pos)), sum(map(len, neg))
     if pos and neg:
         scores = np.concatenate(pos + neg)
-        labels = np.concatenate([np.ones(sum(map(len, pos))), np.zeros(sum(map(len, neg)))])
-        auc = roc_auc(labels, scores)
+        labels = np.concatenate([np.ones(n_pos), np.zeros(n_neg)])
+        auc, ap = roc_auc(labels, scores), average_precision(labels, scores)
     warned = [e["warning"] for e in episodes if e["warning"]]
     return {
         "episodes": len(episodes),
         "crashes": len(pos),
+        "crash_free_episodes": len(neg),
         "ticks": int(risk.size),
+        "pre_impact_ticks": n_pos,
+        "negative_ticks": n_neg,
         "risk_mean": float(risk.mean()),
         "risk_min": float(risk.min()),
         "risk_max": float(risk.max()),
         "above_threshold": float((risk > threshold).mean()),
         "pre_impact_auc": auc,
+        "pre_impact_ap": ap,
         "colour_z_max": max(e["margins"][0] for e in episodes),
         "embedding_ratio_max": max(e["margins"][1] for e in episodes),
         "warned_episodes": len(warned),
@@ -168,56 +210,85 @@ def _summary(episodes, threshold: float, horizon: int) -> dict:
     }
 
 
+def _episodes(args, size: int) -> list[tuple[tuple[str, ...], np.ndarray, int | None]]:
+    """Every episode once: (the renders it counts for, frames, crash frame or None)."""
+    eps = []
+    # the project's render first: intersection-v0 overwrites IDM class attributes process-wide
+    for scenario in SIM:
+        for ep in range(args.episodes):
+            own, stock, crash = _sim_episode(scenario, SIM_SEED + ep, args.max_frames, size)
+            eps.append(((OWN,), own, crash))
+            eps.append(((OWN_STOCK, f"{OWN_STOCK} ({scenario})"), stock, crash))
+    for env_id in STOCK:
+        for ep in range(args.episodes):
+            frames, crash = _stock_episode(env_id, 1000 + ep, args.max_frames)
+            eps.append(((f"{env_id} stock default",), frames, crash))
+            if args.squashed:
+                eps.append(((f"{env_id} squashed",), _squash(frames, size), crash))
+    return eps
+
+
+def _print(name: str, renders: dict) -> None:
+    print(f"\n{name}\n{'render':52} {'eps':>3} {'crash':>5} {'mean':>5} {'>thr':>5} "
+          f"{'AUC':>5} {'AP':>5} {'z':>5} {'emb':>5}  warned")  # fmt: skip
+    for render, r in renders.items():
+        auc = "  n/a" if r["pre_impact_auc"] is None else f"{r['pre_impact_auc']:.2f}"
+        ap = "  n/a" if r["pre_impact_ap"] is None else f"{r['pre_impact_ap']:.2f}"
+        print(f"{render:52} {r['episodes']:3d} {r['crashes']:5d} {r['risk_mean']:5.2f} "
+              f"{r['above_threshold']:5.0%} {auc:>5} {ap:>5} {r['colour_z_max']:5.1f} "
+              f"{r['embedding_ratio_max']:5.2f}  {r['warned_episodes']}/{r['episodes']}")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--scorer", default="/tmp/q_arch/scorers/vlaad_mil")
+    parser.add_argument("--scorer", nargs="+", default=["sim=/tmp/q_arch/scorers/vlaad_mil"],
+                        help="NAME=DIR (or DIR) per scorer; all run on the same episodes")  # fmt: skip
     parser.add_argument("--episodes", type=int, default=8, help="per env / scenario")
     parser.add_argument("--max-frames", type=int, default=40, help="frames per episode (4 Hz)")
     parser.add_argument("--horizon-s", type=float, default=2.0, help="pre-impact window")
+    parser.add_argument("--frame-size", type=int, default=128, help="own render's side [px]")
+    parser.add_argument("--squashed", action="store_true", help="also stock frames resized")
+    parser.add_argument("--cache-dir", default=None,
+                        help="embedding cache of scorers without frame statistics (default: "
+                        ".vlaad-cache beside their training manifest)")  # fmt: skip
     parser.add_argument("--out", default=None, help="write the results as JSON here")
     args = parser.parse_args(argv)
     from vlaad_plugin._version import __version__
 
     t0 = time.perf_counter()
-    scorer = _load_scorer(args.scorer)
-    size, threshold = scorer.frame_stats.frame_height, scorer.threshold
+    scorers = {}
+    for item in args.scorer:
+        name, _, path = item.rpartition("=")
+        scorers[name or Path(path).name] = (path, _load_scorer(path, args.cache_dir))
+    size = args.frame_size
+    eps = _episodes(args, size)
     horizon = round(args.horizon_s * 4)
-    rows: dict[str, list] = {}
-    # the project's render first: intersection-v0 overwrites IDM class attributes process-wide
-    for scenario in SIM:
-        for ep in range(args.episodes):
-            frames, crash = _sim_episode(scenario, SIM_SEED + ep, args.max_frames, size)
-            rows.setdefault("vlaad_plugin.sim (held-out seeds)", []).append(
-                _record(scorer, frames, crash)
-            )
-    for env_id in STOCK:
-        for ep in range(args.episodes):
-            frames, crash = _stock_episode(env_id, 1000 + ep, args.max_frames)
-            rows.setdefault(f"{env_id} as-is", []).append(_record(scorer, frames, crash))
-            squashed = _squash(frames, size)
-            rows.setdefault(f"{env_id} squashed", []).append(_record(scorer, squashed, crash))
     result = {
         "command": "benchmarks/bench_cameras.py " + " ".join(argv or []),
-        "scorer": str(Path(args.scorer).resolve()),
-        "threshold": threshold,
-        "trained_on": scorer.frame_stats.describe(),
         "horizon_s": args.horizon_s,
+        "own_render_size": size,
         "seeds": {
             "stock": [1000, 1000 + args.episodes - 1],
             "sim": [SIM_SEED, SIM_SEED + args.episodes - 1],
         },
         "versions": {"vlaad_plugin": __version__, "numpy": np.__version__},
-        "renders": {name: _summary(eps, threshold, horizon) for name, eps in rows.items()},
-        "seconds": time.perf_counter() - t0,
+        "scorers": {},
     }
-    print(f"{'render':42} {'ticks':>5} {'crash':>5} {'mean':>5} {'range':>11} {'>thr':>5} "
-          f"{'AUC':>5} {'z':>5} {'emb':>5}  warned")  # fmt: skip
-    for name, r in result["renders"].items():
-        auc = "  n/a" if r["pre_impact_auc"] is None else f"{r['pre_impact_auc']:.2f}"
-        print(f"{name:42} {r['ticks']:5d} {r['crashes']:5d} {r['risk_mean']:5.2f} "
-              f"{r['risk_min']:5.2f}-{r['risk_max']:4.2f} {r['above_threshold']:5.0%} {auc:>5} "
-              f"{r['colour_z_max']:5.1f} {r['embedding_ratio_max']:5.2f}  "
-              f"{r['warned_episodes']}/{r['episodes']}")  # fmt: skip
+    for name, (path, scorer) in scorers.items():
+        groups: dict[str, list] = {}
+        for names, frames, crash in eps:
+            record = _record(scorer, frames, crash)
+            for render in names:
+                groups.setdefault(render, []).append(record)
+        renders = {r: _summary(g, scorer.threshold, horizon) for r, g in groups.items()}
+        result["scorers"][name] = {
+            "path": str(Path(path).resolve()),
+            "threshold": scorer.threshold,
+            "trained_on": scorer.frame_stats.describe(),
+            "renders": renders,
+        }
+        _print(f"{name}: {path} (trained on {scorer.frame_stats.describe()})", renders)
+    result["seconds"] = time.perf_counter() - t0
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     return result

@@ -175,7 +175,7 @@ def test_checkpoint_round_trip_and_old_checkpoints(tmp_path, scorer):
     [
         (lambda d: d.update(extra=1), r"unknown keys \['extra'\]"),
         (lambda d: d[FRAME_STATS_KEY].update(hue=1), r"FrameStats: unknown keys \['hue'\]"),
-        (lambda d: d[FRAME_STATS_KEY].update(version=2), "reads version 1, got 2"),
+        (lambda d: d[FRAME_STATS_KEY].update(version=3), r"reads versions \[1, 2\], got 3"),
         (lambda d: d[FRAME_STATS_KEY].update(channel_mean=[1, 2]), "expected 3 channels"),
     ],
 )

@@ -9,14 +9,20 @@ token's arriving frames against them on the first frames after a reset and then 
 (or a `ValueError`, or nothing: ``on_foreign``).
 
 What counts as foreign (thresholds measured on the quick demo's VLAAD-MIL scorer, README
-"Cameras"): another frame size or aspect ratio (the preprocessing resizes and centre-crops, so a
-150x600 highway-env frame loses its sides, ego car included); a per-frame channel mean or std more
-than `colour_z` = 6 training standard deviations (floored at 2 grey levels) from the training
+"Cameras"): another frame size or aspect ratio (the preprocessing letterboxes a non-square frame,
+so a 150x600 highway-env frame fills a quarter of the model's input); a per-frame channel mean or
+std more than `colour_z` = 6 training standard deviations (floored at 2 grey levels) from the training
 frames' (held-out seeds reach 2.5 / 4.0; uniform noise 11 / 7.7; a smooth photo-like frame 34);
 a window embedding whose normalised distance to the training mean exceeds `embedding_ratio` =
 1.3 times the largest training window's (held-out seeds: 0.99x; noise 1.7x; photo-like 2.5x).
 Not caught: a stock highway-env render resized to the training size by the user — same palette,
 in-range embeddings — though the scorer is just as lost on it.
+
+A scorer trained on several cameras (``vlaad collect --camera mixed``: the sim render and
+stock highway-env renders) records one *family* per camera (`FrameStats.families`, version 2):
+size and colour statistics of each, and one embedding summary over all training windows. Frames
+pass the pixel checks when they match any family (size, aspect and colours of the same family);
+single-family (version 1) records read and check as before.
 
 numpy only (no torch): the token and the ONNX runtime import this module.
 """
@@ -43,13 +49,16 @@ __all__ = [
     "FrameCheckConfig",
     "FrameCheck",
     "frame_moments",
+    "colour_scores",
     "embedding_scores",
     "frame_stats_of",
 ]
 
 FRAME_STATS_KEY = "frame_stats"
 """The key of a scorer checkpoint's `config.json` (and, as ``vlaad.frame_stats``, ONNX metadata)."""
-FRAME_STATS_VERSION = 1
+FRAME_STATS_VERSION = 2
+"""Written when a record has several families; single-family records stay version 1."""
+FRAME_STATS_VERSIONS = (1, 2)
 ON_FOREIGN = ("warn", "error", "ignore")
 """What a token does on foreign frames: warn once, raise ValueError at each failing check, nothing."""
 SD_FLOOR = 2.0  # grey levels: the smallest spread of a per-frame channel mean/std we trust
@@ -81,7 +90,7 @@ class FrameStats(StrictConfig):
     """The frames a scorer was trained on (stored in its checkpoint; see the module docstring).
 
     Attributes:
-        version: `FRAME_STATS_VERSION` when written.
+        version: 1, or `FRAME_STATS_VERSION` (2) for a record with families.
         source: what the frames are, for messages ("top-down renders of vlaad_plugin.sim").
         frame_height / frame_width: the training frame size.
         frames: how many training frames the pixel statistics come from.
@@ -92,6 +101,9 @@ class FrameStats(StrictConfig):
         embeddings: how many training windows the embedding summary comes from (0: none).
         embedding_mean / embedding_std: per-dimension mean and std of their video embeddings.
         embedding_score_max: the largest `embedding_scores` among them.
+        families: with several training cameras, one pixel-only record per camera (the
+            fields above then describe the largest family, the embedding summary all windows);
+            empty for a single camera.
     """
 
     source: str
@@ -107,15 +119,17 @@ class FrameStats(StrictConfig):
     embedding_mean: tuple[float, ...] = ()
     embedding_std: tuple[float, ...] = ()
     embedding_score_max: float = 0.0
-    version: int = FRAME_STATS_VERSION
+    version: int = 1
+    families: tuple[FrameStats, ...] = ()
 
     def __post_init__(self) -> None:
         check_int(self, "version", minimum=1)
-        if self.version != FRAME_STATS_VERSION:
+        if self.version not in FRAME_STATS_VERSIONS:
             raise ValueError(
-                f"FrameStats.version: this vlaad-plugin reads version {FRAME_STATS_VERSION}, "
-                f"got {self.version!r}"
+                f"FrameStats.version: this vlaad-plugin reads versions "
+                f"{list(FRAME_STATS_VERSIONS)}, got {self.version!r}"
             )
+        self._check_families()
         if not isinstance(self.source, str) or not self.source:
             raise TypeError(f"FrameStats.source: expected a non-empty str, got {self.source!r}")
         for name in ("frame_height", "frame_width", "frames"):
@@ -140,6 +154,62 @@ class FrameStats(StrictConfig):
                 "FrameStats: embedding_mean and embedding_std differ in length "
                 f"({len(self.embedding_mean)} vs {len(self.embedding_std)})"
             )
+
+    def _check_families(self) -> None:
+        if not isinstance(self.families, list | tuple):
+            raise TypeError(f"FrameStats.families: expected a list, got {self.families!r}")
+        families = tuple(
+            FrameStats.from_dict(f) if isinstance(f, dict) else f for f in self.families
+        )
+        object.__setattr__(self, "families", families)
+        for f in families:
+            if not isinstance(f, FrameStats) or f.families or f.embeddings:
+                raise ValueError(
+                    f"FrameStats.families: expected pixel-only single-family records, got {f!r:.80}"
+                )
+        if families and self.version < 2:
+            raise ValueError(
+                f"FrameStats: families need version 2, got version {self.version} with "
+                f"{len(families)} families"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON; ``families`` only when there are several (version 1 records as before)."""
+        d = super().to_dict()
+        if self.families:
+            d["families"] = [f.to_dict() for f in self.families]
+        else:
+            del d["families"]
+        return d
+
+    @property
+    def all_families(self) -> tuple[FrameStats, ...]:
+        """Every camera family (a single-family record is its own one family)."""
+        return self.families or (self,)
+
+    @classmethod
+    def measure_families(cls, families: Any, embeddings: np.ndarray | None = None) -> FrameStats:
+        """Statistics of several cameras' training frames and all their window embeddings.
+
+        Args:
+            families: ``(source, frames (N, H, W, 3) uint8)`` pairs, one per camera; frames of
+                different sizes must be different families.
+            embeddings: `(M, P)` video embeddings of the training windows of every camera.
+
+        Returns:
+            A single-family (version 1) record for one family; else a version 2 record whose
+            top-level fields describe the largest family and whose ``families`` list them all.
+        """
+        families = list(families)
+        if not families:
+            raise ValueError("measure_families: expected at least one (source, frames) family")
+        if len(families) == 1:
+            source, frames = families[0]
+            return cls.measure(frames, embeddings, source=source)
+        parts = tuple(cls.measure(frames, source=source) for source, frames in families)
+        main = max(range(len(parts)), key=lambda i: parts[i].frames)
+        top = cls.measure(families[main][1], embeddings, source=families[main][0])
+        return dataclasses.replace(top, families=parts, version=FRAME_STATS_VERSION)
 
     @classmethod
     def measure(
@@ -178,8 +248,30 @@ class FrameStats(StrictConfig):
         )
 
     def describe(self) -> str:
-        """E.g. "128×128 top-down renders of vlaad_plugin.sim"."""
+        """E.g. "128×128 top-down renders of vlaad_plugin.sim" (families joined by " and ")."""
+        if self.families:
+            return " and ".join(f.describe() for f in self.families)
         return f"{self.frame_height}×{self.frame_width} {self.source}"
+
+    def families_for(self, height: int, width: int) -> tuple[FrameStats, ...]:
+        """The families of frames ``height × width`` (every family if none has that size)."""
+        same = tuple(
+            f for f in self.all_families if (f.frame_height, f.frame_width) == (height, width)
+        )
+        return same or self.all_families
+
+
+def colour_scores(stats: FrameStats, frames: np.ndarray) -> np.ndarray:
+    """Per frame `(N,)`: the largest channel mean/std z-score against the nearest family of the
+    same size (`FrameStats.families_for`), in training standard deviations (floored)."""
+    means, stds = frame_moments(frames)  # (N, 3) each
+    best = None
+    for f in stats.families_for(*frames.shape[1:3]):
+        z_mean = np.abs(means - f.channel_mean) / np.maximum(f.frame_mean_std, SD_FLOOR)
+        z_std = np.abs(stds - f.frame_std_mean) / np.maximum(f.frame_std_std, SD_FLOOR)
+        z = np.maximum(z_mean.max(1), z_std.max(1))  # (N,)
+        best = z if best is None else np.minimum(best, z)
+    return best
 
 
 def _scores(embeddings: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
@@ -326,7 +418,13 @@ class FrameCheck:
         return self._arrivals >= self.config.first_frames and self._next <= self._arrivals
 
     def _pixel_findings(self, frames: np.ndarray) -> list[str]:
-        s, cfg = self.stats, self.config
+        """Findings against the best-matching family (none when any family matches)."""
+        height, width = frames.shape[1:3]
+        found = [self._family_findings(f, frames) for f in self.stats.families_for(height, width)]
+        return min(found, key=len)
+
+    def _family_findings(self, s: FrameStats, frames: np.ndarray) -> list[str]:
+        cfg = self.config
         height, width = frames.shape[1:3]
         findings = []
         aspect, trained = width / height, s.frame_width / s.frame_height
@@ -334,7 +432,8 @@ class FrameCheck:
             findings.append("size")
         if abs(aspect / trained - 1.0) > cfg.aspect_tolerance:
             findings.append(
-                f"aspect {aspect:.2f} vs {trained:.2f} (the centre crop cuts the sides off)"
+                f"aspect {aspect:.2f} vs {trained:.2f} (the frames are letterboxed: padded "
+                "to a square)"
             )
         means, stds = frame_moments(frames)  # (M, 3)
         z_mean = np.abs(means - s.channel_mean) / np.maximum(s.frame_mean_std, SD_FLOOR)

@@ -1,8 +1,14 @@
 """Frame preprocessing inside the model: uint8 RGB frames in, normalised pixel values out.
 
 Being a module of the scorer, the same code serves training, streaming (once per new frame) and
-ONNX export. Resize follows the X-CLIP/VideoMAE processors: shortest edge to `image_size`
-(bilinear, antialiased), then a centre crop to a square.
+ONNX export, so training and the token always see a frame alike.
+
+- Square frames (the project's render): resized to `image_size` (bilinear, antialiased), as the
+  X-CLIP/VideoMAE processors do.
+- Non-square frames (stock highway-env renders: 150×600): letterboxed — the longest edge is resized
+  to `image_size` keeping the aspect ratio, and the short side is padded with black (uint8 0)
+  equally on both sides. A centre crop (the processors' rule) would cut a 150×600 frame down to
+  its middle 150×150 and drop the ego, which highway-env puts at 30 % from the left.
 """
 
 from __future__ import annotations
@@ -11,7 +17,20 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["FramePreprocessor"]
+__all__ = ["FramePreprocessor", "letterbox"]
+
+
+def letterbox(x: torch.Tensor, size: int) -> torch.Tensor:
+    """`(N, 3, H, W)` float → `(N, 3, size, size)`: longest edge to ``size``, black bands."""
+    height, width = int(x.shape[-2]), int(x.shape[-1])
+    scale = size / max(height, width)
+    new_h, new_w = max(1, round(height * scale)), max(1, round(width * scale))
+    if (new_h, new_w) != (height, width):
+        x = F.interpolate(
+            x, size=(new_h, new_w), mode="bilinear", align_corners=False, antialias=True
+        )
+    top, left = (size - new_h) // 2, (size - new_w) // 2
+    return F.pad(x, (left, size - new_w - left, top, size - new_h - top))  # zeros: black
 
 
 class FramePreprocessor(nn.Module):
@@ -31,16 +50,12 @@ class FramePreprocessor(nn.Module):
         height, width = int(frames.shape[-3]), int(frames.shape[-2])
         x = frames.reshape(-1, height, width, 3).permute(0, 3, 1, 2).float()  # (N, 3, H, W)
         size = self.image_size
-        if (height, width) != (size, size):
-            if height <= width:
-                new_h, new_w = size, max(size, round(width * size / height))
-            else:
-                new_h, new_w = max(size, round(height * size / width)), size
-            if (new_h, new_w) != (height, width):
+        if height == width:
+            if height != size:
                 x = F.interpolate(
-                    x, size=(new_h, new_w), mode="bilinear", align_corners=False, antialias=True
+                    x, size=(size, size), mode="bilinear", align_corners=False, antialias=True
                 )
-            top, left = (new_h - size) // 2, (new_w - size) // 2
-            x = x[:, :, top : top + size, left : left + size]
+        else:
+            x = letterbox(x, size)  # (N, 3, S, S)
         x = x * self.scale + self.shift  # (N, 3, S, S)
         return x.reshape(*lead, 3, size, size)

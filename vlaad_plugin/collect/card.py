@@ -32,7 +32,8 @@ def card_table(records) -> list[dict]:
                 "pedestrian": types.get("pedestrian", 0),
                 "layout": types.get("layout", 0) + types.get("offroad", 0),
                 "collision_clips": len(col),
-                "events": len({r.parent_id for r in col}),
+                # one event per collision, however many cameras filmed it (`-stock` clips)
+                "events": len({(r.parent_id or "").replace("-stock-", "-") for r in col}),
                 "unique_scenarios": len({r.scenario for r in col}),  # of the collision clips
                 "captions": all(r.caption.strip() for r in recs) and bool(recs),
                 "frames": sum(r.num_frames or 0 for r in col),
@@ -77,7 +78,8 @@ def write_card(out_dir: str | os.PathLike, config: CollectConfig, shard_entries:
             else ""
         )
         + ". Frames are top-down RGB "
-        f"{config.frame_size}x{config.frame_size} at {config.frame_hz:g} Hz (control ticks at "
+        + _camera_text(config)
+        + f" at {config.frame_hz:g} Hz (control ticks at "
         f"{config.control_hz} Hz, physics at {config.simulation_hz} Hz), {config.clip_frames} frames "
         "per clip, stored losslessly.",
         "",
@@ -137,3 +139,23 @@ def write_card(out_dir: str | os.PathLike, config: CollectConfig, shard_entries:
     path = out / "DATASET.md"
     atomic_write_text(path, "\n".join(lines))
     return path
+
+
+def _camera_text(config) -> str:
+    """The frames' camera(s), for the card's first paragraph."""
+    sim = f"{config.frame_size}x{config.frame_size}"
+    if config.camera == "sim":
+        return sim
+    lo, hi = config.camera_scaling_range
+    stock = (
+        "highway-env's stock viewer (clip ids with `-stock`; highway / merge 150x600, "
+        "roundabout / intersection 600x600"
+        + (f", scaling x[{lo:g}, {hi:g}]" if (lo, hi) != (1.0, 1.0) else "")
+        + (
+            f", centering jitter +-{config.camera_centering_jitter:g}"
+            if config.camera_centering_jitter
+            else ""
+        )
+        + "; the camera of each clip is in its meta)"
+    )
+    return stock if config.camera == "stock" else f"{sim} (own render) and {stock}"

@@ -8,6 +8,7 @@ import json
 from vlaad_plugin.collect.config import PRESETS, preset
 from vlaad_plugin.collect.runner import collect
 from vlaad_plugin.executors import add_executor_arguments, executor_from_args
+from vlaad_plugin.sim.cameras import CAMERAS
 
 __all__ = ["add_arguments", "run"]
 
@@ -42,6 +43,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="'degraded', 'expert' or 'module:factory' (factory(seed=...) -> agent(env) -> action)",
     )
     parser.add_argument(
+        "--camera",
+        choices=list(CAMERAS),
+        default=None,
+        help="what films the episodes: sim (default: the project's square render), stock "
+        "(highway-env's own viewer settings) or mixed (both); ranges: --set "
+        "camera_scaling_range=[0.8,1.25] --set camera_centering_jitter=0.05",
+    )
+    parser.add_argument(
         "--set",
         action="append",
         default=[],
@@ -55,7 +64,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     config = preset(args.preset)
     changes = {}
-    for name in ("seed", "frame_size", "captions", "failing_agent"):
+    for name in ("seed", "frame_size", "captions", "failing_agent", "camera"):
         value = getattr(args, name)
         if value is not None:
             changes[name] = value

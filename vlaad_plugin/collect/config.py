@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any
 
 from vlaad_plugin._checks import check_number
 from vlaad_plugin.rates import DEFAULT_RATES, Rates
+from vlaad_plugin.sim.cameras import CAMERAS
 from vlaad_plugin.sim.clocks import check_simulation_hz
 from vlaad_plugin.sim.scenarios import SCENARIOS
 from vlaad_plugin.strict import StrictConfig, check_choice, check_int
@@ -22,7 +24,11 @@ _TUPLE_FIELDS = (
     "ollama_models",
     "multi_agent_scenarios",
     "test_variants",
+    "camera_scaling_range",
 )
+# written by `to_dict` only when not at their defaults: a default collection's config, card and
+# resume check stay as before the camera option existed
+_CAMERA_FIELDS = ("camera", "camera_scaling_range", "camera_centering_jitter")
 _INT_BOUNDS = (
     ("failure_episodes", 0, 100_000),
     ("val_failure_episodes", 0, 100_000),
@@ -90,6 +96,16 @@ class CollectConfig(StrictConfig):
         failing_normal_clips: normal clips per failing-agent episode, cut from its
             collision-free stretch (ending >= 2 s before a collision); 0 (default): normal
             clips come from the expert only, and the driving agent predicts the label.
+        camera: what films each episode (`vlaad_plugin.sim.cameras`): ``"sim"`` (default: the
+            project's ``frame_size`` square top-down render), ``"stock"`` (highway-env's own
+            viewer with the stock screen size, scaling and centering of the matching env:
+            highway-fast / merge 150×600, roundabout / intersection 600×600) or ``"mixed"``
+            (both: every episode gives its clips once per camera). Stock clips get ``-stock``
+            in their ids, ``source`` ``highway-env-stock`` and the camera in ``meta["camera"]``.
+        camera_scaling_range: stock cameras scale by the stock scaling times a factor drawn
+            log-uniformly per episode from this range (``(1, 1)``: stock exactly).
+        camera_centering_jitter: stock cameras move each centering coordinate by up to this
+            much (uniform, per episode).
     """
 
     name: str = "custom"
@@ -132,6 +148,9 @@ class CollectConfig(StrictConfig):
     test_failure_episodes: int = 0
     test_normal_episodes: int = 0
     failing_normal_clips: int = 0
+    camera: str = "sim"
+    camera_scaling_range: tuple[float, float] = (1.0, 1.0)
+    camera_centering_jitter: float = 0.0
 
     def __post_init__(self) -> None:
         for name in _TUPLE_FIELDS:  # from_dict / JSON give lists
@@ -157,6 +176,7 @@ class CollectConfig(StrictConfig):
                 f"{_MULTI_AGENT_SCENARIOS}, got {bad}"
             )
         check_choice(self, "captions", ("template", "ollama"))
+        self._check_camera()
         # The clocks must fit together (checked again by make_env, but fail before any work).
         check_simulation_hz(self.rates, self.simulation_hz)
 
@@ -187,6 +207,24 @@ class CollectConfig(StrictConfig):
                         f"CollectConfig variants: expected ints in [0, {n - 1}] for {s!r}, "
                         f"got {v!r}"
                     )
+
+    def _check_camera(self) -> None:
+        check_choice(self, "camera", CAMERAS)
+        lo, hi = self.camera_scaling_range
+        if not 0 < lo <= hi:
+            raise ValueError(
+                "CollectConfig.camera_scaling_range: expected 0 < lo <= hi, "
+                f"got {self.camera_scaling_range}"
+            )
+        check_number(self, "camera_centering_jitter", minimum=0.0, maximum=0.4)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Every field as JSON types; the camera fields only when not at their defaults."""
+        d = super().to_dict()
+        for f in fields(self):
+            if f.name in _CAMERA_FIELDS and getattr(self, f.name) == f.default:
+                del d[f.name]
+        return d
 
     def _check_clip_timing(self) -> None:
         if self.normal_episode_s * self.frame_hz < self.clip_frames:

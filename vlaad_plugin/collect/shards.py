@@ -23,9 +23,24 @@ from vlaad_plugin.collect.config import CollectConfig
 from vlaad_plugin.data.manifest import ClipRecord
 from vlaad_plugin.data.video import write_frames
 from vlaad_plugin.policies.expert import DegradedExpert, PrivilegedExpert
-from vlaad_plugin.sim import get_scenario, make_env, render_frame
+from vlaad_plugin.sim import (
+    StockCamera,
+    get_scenario,
+    make_env,
+    render_camera,
+    render_frame,
+    stock_camera,
+)
 
-__all__ = ["Shard", "ShardResult", "make_shards", "collect_shard", "run_shard", "make_agent"]
+__all__ = [
+    "Shard",
+    "ShardResult",
+    "make_shards",
+    "collect_shard",
+    "run_shard",
+    "make_agent",
+    "shard_cameras",
+]
 
 ROLES = ("failure", "normal")
 # test seeds sit in ranges no other split or role uses (val normal: 7.5 M, closed loop: 9 M)
@@ -141,6 +156,29 @@ def _rng(config: CollectConfig, shard: Shard, salt: str) -> np.random.Generator:
     return np.random.default_rng([config.seed, key])
 
 
+def shard_cameras(config: CollectConfig, shard: Shard) -> list[StockCamera | None]:
+    """The cameras filming a shard's episode (None: the sim render), drawn from the seed."""
+    if config.camera == "sim":
+        return [None]
+    cam = stock_camera(
+        shard.scenario,
+        scaling_range=config.camera_scaling_range,
+        centering_jitter=config.camera_centering_jitter,
+        rng=_rng(config, shard, "camera"),
+    )
+    return [cam] if config.camera == "stock" else [None, cam]
+
+
+def _film(env, cameras, vehicle) -> list[np.ndarray]:
+    """One frame per camera of the env's current state, centred on ``vehicle``."""
+    return [
+        render_frame(env, vehicle=vehicle)
+        if cam is None
+        else render_camera(env, cam, vehicle=vehicle)
+        for cam in cameras
+    ]
+
+
 def _json_safe(obj):
     return json.loads(
         json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
@@ -158,8 +196,9 @@ def _agent_for(config: CollectConfig, shard: Shard, k: int):
     )
 
 
-def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int):
-    """Run one episode; per controlled vehicle: frames, facts and first collision (or None)."""
+def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int, cameras):
+    """Run one episode; per controlled vehicle: frames (one list per camera per frame), facts
+    and first collision (or None)."""
     fps = config.frame_hz
     n = shard.agents
     kwargs = dict(
@@ -187,7 +226,7 @@ def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int
         env = penv.env
     vehicles = list(env.unwrapped.controlled_vehicles)
     stride = env.frame_stride
-    frames = [[render_frame(env, vehicle=v if n > 1 else None)] for v in vehicles]
+    frames = [[_film(env, cameras, v if n > 1 else None)] for v in vehicles]
     facts = [[frame_facts(env, k)] for k in range(n)]
     collisions: list[dict | None] = [None] * n
     ticks = 0
@@ -212,7 +251,7 @@ def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int
                 collisions[k] = e
         if ticks % stride == 0:
             for k, v in enumerate(vehicles):
-                frames[k].append(render_frame(env, vehicle=v if n > 1 else None))
+                frames[k].append(_film(env, cameras, v if n > 1 else None))
                 facts[k].append(frame_facts(env, k))
         n_frames = len(frames[0])
         done = [c is not None and n_frames > c["frame"] + post_frames for c in collisions]
@@ -247,8 +286,10 @@ def run_shard(
     fps = config.frame_hz
     post_frames = L - position_range(L, *config.aug_range, in_seconds=False, fps=fps)[0]
     max_s = config.failure_max_s if shard.role == "failure" else config.normal_episode_s
-    all_frames, all_facts, collisions, ep = _episode(config, shard, max_s, post_frames)
-    clips = _ShardClips(config, shard, Path(out_dir), ep, captioner or _default_captioner(config))
+    cameras = shard_cameras(config, shard)
+    all_frames, all_facts, collisions, ep = _episode(config, shard, max_s, post_frames, cameras)
+    captioner = captioner or _default_captioner(config)
+    films = [_ShardClips(config, shard, Path(out_dir), ep, captioner, cam) for cam in cameras]
     stats = {
         "episode_frames": sum(len(f) for f in all_frames),
         "sim_s": ep["sim_s"],
@@ -262,12 +303,10 @@ def run_shard(
         "split": shard.split,
     }
     for k in range(shard.agents):
-        frames, facts, collision = all_frames[k], all_facts[k], collisions[k]
+        facts, collision = all_facts[k], collisions[k]
         if collision is not None:
-            dropped = clips.collision_clips(k, frames, facts, collision)
-            stats["dropped_cuts"] += dropped
             stats["events"] += 1
-        usable = len(frames)
+        usable = len(all_frames[k])
         if collision is not None:
             usable = max(0, int(collision["frame"]) - 2 * int(fps))
         # normal clips: the expert's drives and (failing_normal_clips) the failing agent's
@@ -275,23 +314,32 @@ def run_shard(
         limit = config.normal_clips_per_episode
         if shard.role != "normal":
             limit = config.failing_normal_clips
-        if limit:
-            clips.normal_clips(k, frames, facts, usable, limit)
-    stats["clips"] = len(clips.records)
-    stats["llm_captions"] = clips.captioner.llm_captions
-    return ShardResult(shard.shard_id, clips.records, stats)
+        for c, clips in enumerate(films):  # the same cuts and captions for every camera
+            frames = [f[c] for f in all_frames[k]]
+            if collision is not None:
+                dropped = clips.collision_clips(k, frames, facts, collision)
+                stats["dropped_cuts"] += dropped if c == 0 else 0
+            if limit:
+                clips.normal_clips(k, frames, facts, usable, limit)
+    records = [r for clips in films for r in clips.records]
+    stats["clips"] = len(records)
+    stats["llm_captions"] = captioner.llm_captions
+    return ShardResult(shard.shard_id, records, stats)
 
 
 class _ShardClips:
     """Cuts, writes and records the clips of one shard's episode (per controlled vehicle).
 
     The cut and caption generators are drawn in episode order (vehicle by vehicle, collision
-    clips before normal ones), so a shard's clips are a pure function of config and shard.
+    clips before normal ones), so a shard's clips are a pure function of config and shard; each
+    camera gets its own generators, so every camera's clips are cut alike.
     """
 
-    def __init__(self, config: CollectConfig, shard: Shard, out_dir: Path, ep, captioner):
+    def __init__(self, config: CollectConfig, shard: Shard, out_dir: Path, ep, captioner,
+                 camera: StockCamera | None = None):  # fmt: skip
         self.config, self.shard, self.out_dir, self.ep = config, shard, out_dir, ep
         self.captioner = captioner
+        self.camera = camera
         self.road_type = get_scenario(shard.scenario).road_type
         self.agent_name = (config.failing_agent if shard.role == "failure" else "expert").split(
             ":"
@@ -307,6 +355,7 @@ class _ShardClips:
     def _base(self, k: int) -> str:
         shard = self.shard
         base = f"{shard.split}-{shard.scenario}-v{shard.variant}-s{shard.seed}"
+        base += "" if self.camera is None else f"-{self.camera.family}"
         return base + (f"-a{k}" if shard.agents > 1 else "")
 
     def _emit(self, k: int, frames, clip_id: str, start: int, **fields) -> None:
@@ -322,12 +371,19 @@ class _ShardClips:
         }
         if shard.agents > 1:
             meta.update({"agent_index": k, "controlled_vehicles": shard.agents})
+        source = "highway-env" if shard.agents == 1 else "highway-env-multiagent"
+        if self.camera is not None:
+            meta["frame_size"] = [self.camera.screen_height, self.camera.screen_width]
+            meta["camera"] = self.camera.to_dict()
+            source += f"-{self.camera.family}"
+        elif config.camera != "sim":  # say which clips of a mixed collection are the sim's
+            meta["camera"] = {"family": "sim", "frame_size": config.frame_size}
         common = {
             "split": shard.split,
             "num_frames": L,
             "fps": float(fps),
             "control_hz": float(config.control_hz),
-            "source": "highway-env" if shard.agents == 1 else "highway-env-multiagent",
+            "source": source,
             "agent": self.agent_name,
             "scenario": self.ep["scenario_config"],
             "seed": shard.seed,

@@ -7,6 +7,7 @@ env = make_env("intersection", seed=0, frame_size=128, control_hz=20, simulation
 obs, info = env.reset()
 obs, reward, terminated, truncated, info = env.step(np.array([0.2, 0.0], np.float32))
 frame = render_frame(env)          # (128, 128, 3) uint8, top-down, centred on the ego
+stock = render_camera(env, stock_camera("intersection"))  # (600, 600, 3): highway-env's viewer
 info["infractions"]                # infractions of this step (dicts; see CollideEnv)
 env.infraction_log                 # every infraction since reset
 ```
@@ -23,6 +24,13 @@ infraction's ``frame`` are on that 4 Hz clock; ``tick`` is on the control clock.
 """
 
 from vlaad_plugin.sim.actors import Pedestrian, UrbanIDMVehicle, actor_class, actor_id
+from vlaad_plugin.sim.cameras import (
+    CAMERAS,
+    STOCK_ENV_IDS,
+    StockCamera,
+    render_camera,
+    stock_camera,
+)
 from vlaad_plugin.sim.env import (
     EGO_COLOR,
     OBSERVATIONS,
@@ -47,6 +55,11 @@ __all__ = [
     "scenario_config_name",
     "make_env",
     "render_frame",
+    "CAMERAS",
+    "STOCK_ENV_IDS",
+    "StockCamera",
+    "stock_camera",
+    "render_camera",
     "ego_frame",
     "CollideEnv",
     "OBSERVATIONS",

@@ -25,6 +25,7 @@ from vlaad_plugin.sim.actors import (  # noqa: E402
     actor_id,
     instrument_road,
 )
+from vlaad_plugin.sim.cameras import PEDESTRIAN_COLOR, draw_frame  # noqa: E402
 from vlaad_plugin.sim.clocks import check_simulation_hz, resolve_rates  # noqa: E402
 from vlaad_plugin.sim.scenarios import get_scenario, scenario_config_name  # noqa: E402
 
@@ -43,7 +44,6 @@ __all__ = [
 OBSERVATIONS = ("kinematics", "rgb", "none")
 EGO_COLOR = (50, 200, 0)
 OTHER_COLOR = (100, 200, 255)
-PEDESTRIAN_COLOR = (200, 0, 150)
 OFFROAD_MARGIN_M = 1.0  # centre this far beyond the outer lane edge = hit the roadside
 _OUR_KEYS = ("pedestrians", "obstacles", "ego_on_ramp")
 
@@ -83,37 +83,12 @@ def render_frame(env, *, vehicle=None) -> np.ndarray:
     Returns:
         (S, S, 3) uint8 RGB, S = the env's ``frame_size``.
     """
-    if os.environ.get("SDL_VIDEODRIVER") == "dummy":
-        raise RuntimeError(
-            "SDL_VIDEODRIVER=dummy renders all-black frames in highway-env; "
-            "set SDL_VIDEODRIVER=offscreen before importing pygame"
-        )
     from highway_env.envs.common.graphics import EnvViewer
 
     u = _unwrap(env)
     if u.viewer is None:
         u.viewer = EnvViewer(u)
-    viewer = u.viewer
-    viewer.observer_vehicle = vehicle
-    road = u.road
-    actors = list(road.vehicles) + list(road.objects)
-    crashed = [a.crashed for a in actors]
-    for a in actors:
-        a.crashed = False
-    try:
-        viewer.display()
-    finally:
-        for a, c in zip(actors, crashed, strict=True):
-            a.crashed = c
-    import pygame
-
-    surface = viewer.sim_surface
-    radius = max(1, surface.pix(0.8))
-    for obj in road.objects:
-        if isinstance(obj, Pedestrian) and surface.is_visible(obj.position):
-            pygame.draw.circle(surface, PEDESTRIAN_COLOR, surface.pos2pix(*obj.position), radius)
-    u.enable_auto_render = False  # display() must never leave per-substep redraws on
-    return np.ascontiguousarray(viewer.get_image())  # (S, S, 3)
+    return draw_frame(u, u.viewer, vehicle)  # (S, S, 3)
 
 
 class CollideEnv(gym.Wrapper, RecordConstructorArgs):

@@ -367,6 +367,8 @@ def _embed_manifest(scorer, manifest, stride, skip_bad, batch_size, frame_loader
         run.lengths.append(int(len(frames)))
         run.plan.append((len(windows), len(starts)))
         for w in windows:
+            if pending and pending[0].shape != w.shape:  # cameras of other frame sizes
+                flush()
             pending.append(w)
             if len(pending) >= batch_size:
                 flush()

@@ -26,6 +26,8 @@ def describe_source(records) -> str:
     sources = sorted({r.source or "unknown" for r in records})
     if sources == [SIM_SOURCE]:
         return "top-down renders of vlaad_plugin.sim"
+    if sources == [SIM_SOURCE + "-stock"]:  # `vlaad collect --set camera=stock` / mixed
+        return "stock highway-env renders of vlaad_plugin.sim"
     return "frames from " + ", ".join(sources)
 
 
@@ -41,21 +43,25 @@ def training_frame_stats(
     picks = np.unique(np.linspace(0, len(train) - 1, min(max_clips, len(train))).round()).astype(
         int
     )
-    frames, sizes = [], set()
+    families: dict[tuple[str, tuple[int, int]], list[np.ndarray]] = {}
     for i in picks:
         try:
             clip = load_clip(train[i], man.root)  # (L, H, W, 3) uint8
         except (ValueError, OSError):
             continue
-        sizes.add(clip.shape[1:3])
-        frames.append(clip)
-    if not frames or len(sizes) != 1:
+        key = (describe_source([train[i]]), clip.shape[1:3])  # one family per camera and size
+        families.setdefault(key, []).append(clip)
+    if not families:
         warnings.warn(
-            f"{man.path}: no frame statistics recorded (clips loaded: {len(frames)}, sizes: "
-            f"{sorted(sizes)}); RiskToken will not check arriving frames",
+            f"{man.path}: no frame statistics recorded (no clip loaded); RiskToken will not "
+            "check arriving frames",
             stacklevel=2,
         )
         return None
     bags = [cache.bag(index[r.clip_id]) for r in train]  # (T_i, P) each
     embeddings = np.concatenate([b.double().numpy() for b in bags]) if bags else None
-    return FrameStats.measure(np.concatenate(frames), embeddings, source=describe_source(train))
+    if len(families) == 1:  # one camera: the version-1 record, as before
+        frames = np.concatenate(next(iter(families.values())))
+        return FrameStats.measure(frames, embeddings, source=describe_source(train))
+    groups = [(source, np.concatenate(clips)) for (source, _), clips in families.items()]
+    return FrameStats.measure_families(groups, embeddings)
