@@ -3,6 +3,11 @@
 Without a backbone checkpoint, `vlaad_plugin.training.train_scorer` first trains the video encoder
 of `ScorerConfig.embedded()` on the training split with a temporary adapter + detector
 (:func:`train_backbone`), then freezes it and trains the heads on its cached embeddings.
+
+Objectives (`BackboneTrainConfig.objective`): ``"detect"`` (the paper's, the default) and
+``"anticipate"`` draw two windows per training clip; ``"causal"`` draws the token's own windows
+(K consecutive frames ending at a frame of a whole training episode, `training.episodes`),
+labelled by whether a collision follows within the horizon, balanced positive / negative.
 """
 
 from __future__ import annotations
@@ -18,10 +23,25 @@ from tqdm.auto import tqdm
 from vlaad_plugin.data import load_clip
 from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
 from vlaad_plugin.training import losses as L
+from vlaad_plugin.training.anticipation import window_labels
 from vlaad_plugin.training.cache import LoadedManifest, clip_window_indices, pad_to_window
+from vlaad_plugin.training.episodes import (
+    causal_window_index,
+    load_episode_frames,
+    stitch_episodes,
+)
 from vlaad_plugin.windows import snippet_starts
 
-__all__ = ["BackboneTrainConfig", "train_backbone"]
+__all__ = [
+    "BACKBONE_OBJECTIVES",
+    "BackboneTrainConfig",
+    "CausalWindows",
+    "model_input_frames",
+    "train_backbone",
+]
+
+BACKBONE_OBJECTIVES = ("detect", "anticipate", "causal")
+"""Values of `BackboneTrainConfig.objective` (``"detect"``: the paper's)."""
 
 
 @dataclass(frozen=True)
@@ -36,8 +56,12 @@ class BackboneTrainConfig(StrictConfig):
         objective: which snippet of a collision clip is its positive: ``"detect"`` (the
             paper's: one containing the collision frame) or ``"anticipate"`` (one ending within
             ``horizon_s`` before it, `vlaad_plugin.training.anticipation`); normal clips and
-            the clip window are the same for both.
-        horizon_s: H for ``"anticipate"``.
+            the clip window are the same for both; or ``"causal"``: per step ``batch_clips``
+            positive and ``batch_clips`` negative causal windows of whole training episodes
+            (the windows the token scores; positive iff a collision follows within
+            ``horizon_s`` after the last frame, windows at or after impact left out), each
+            aligned to its episode's caption.
+        horizon_s: H for ``"anticipate"`` and ``"causal"``.
     """
 
     steps: int = 150
@@ -53,8 +77,70 @@ class BackboneTrainConfig(StrictConfig):
         check_float(self, "lr", minimum=0.0, inclusive=False)
         check_float(self, "lr", maximum=1.0)
         check_float(self, "weight_decay", minimum=0.0, maximum=1.0)
-        check_choice(self, "objective", ("detect", "anticipate"))
+        check_choice(self, "objective", BACKBONE_OBJECTIVES)
         check_float(self, "horizon_s", minimum=0.0, inclusive=False)
+
+
+def model_input_frames(scorer, frames: np.ndarray) -> torch.Tensor:
+    """Frames ``(L, H, W, 3)`` uint8 resized once to the model input ``(L, S, S, 3)`` uint8 (the
+    preprocessor then only normalises); frames already at the input size are kept as they are."""
+    cfg = scorer.config
+    t = torch.from_numpy(np.ascontiguousarray(frames))
+    if t.shape[1:3] != (cfg.image_size, cfg.image_size):
+        x = scorer.preprocess(t)  # (L, 3, S, S) normalised
+        x = (x - scorer.preprocess.shift) / scorer.preprocess.scale
+        t = x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+    return t
+
+
+class CausalWindows:
+    """The training episodes' frames (model input, uint8) and their causal windows, split into
+    anticipation positives and negatives (the ``"causal"`` objective)."""
+
+    def __init__(self, scorer, manifest, records, train_idx, horizon_s: float, skip_bad: bool):
+        k = scorer.config.num_frames
+        picked = [records[i] for i in train_idx]
+        row = {id(r): j for j, r in enumerate(picked)}  # record -> its row in train_idx
+        self.frames: list[torch.Tensor] = []  # per episode (L, S, S, 3) uint8
+        self.windows: list[torch.Tensor] = []  # per episode (L, K) frame indices
+        self.caption_row: list[int] = []  # per episode: the clip whose caption it is aligned to
+        self.bad: list[str] = []
+        pos, neg = [], []
+        for ep in stitch_episodes(picked):
+            try:
+                frames = load_episode_frames(ep, manifest.root)
+            except (ValueError, OSError) as err:
+                if not skip_bad:
+                    raise ValueError(
+                        f"{manifest.path}: episode {ep.episode_id!r}: {err} "
+                        "(pass --skip-bad to skip unreadable clips)"
+                    ) from None
+                self.bad.extend(r.clip_id for r, _ in ep.parts)
+                continue
+            e = len(self.frames)
+            self.frames.append(model_input_frames(scorer, frames))
+            self.windows.append(torch.from_numpy(causal_window_index(len(frames), k)))
+            rec = next((r for r, _ in ep.parts if r.label == "collision"), ep.parts[0][0])
+            self.caption_row.append(row[id(rec)])
+            ends = np.arange(len(frames))
+            labels, valid = window_labels(ends, ep.collision_frame, ep.fps, horizon_s)
+            for t in ends[valid]:
+                (pos if labels[t] else neg).append((e, int(t)))
+        self.pos = np.asarray(pos, dtype=np.int64).reshape(-1, 2)  # (n_pos, 2) episode, end
+        self.neg = np.asarray(neg, dtype=np.int64).reshape(-1, 2)
+        if not len(self.pos) + len(self.neg):
+            raise ValueError(f"{manifest.path}: no readable training episodes")
+
+    def draw(self, rng: np.random.Generator, n: int):
+        """``n`` positive and ``n`` negative windows (all from one class when the other is
+        missing): ``(windows (2n, K, S, S, 3) uint8, labels (2n,), caption rows (2n,))``."""
+        pools = [(p, v) for p, v in ((self.pos, 1.0), (self.neg, 0.0)) if len(p)]
+        per = 2 * n // len(pools)
+        drawn = np.concatenate([p[rng.integers(0, len(p), per)] for p, _ in pools])  # (2n, 2)
+        x = torch.stack([self.frames[e][self.windows[e][t]] for e, t in drawn])  # (2n, K, S, S, 3)
+        y = torch.cat([torch.full((per,), v) for _, v in pools])  # (2n,)
+        rows = torch.tensor([self.caption_row[e] for e, _ in drawn])
+        return x, y, rows
 
 
 class _HeldClips:
@@ -95,14 +181,7 @@ class _HeldClips:
                 raise ValueError(msg + " (pass --skip-bad to skip unreadable clips)") from None
             self.bad.add(j)
             return None
-        t = torch.from_numpy(np.ascontiguousarray(frames))
-        if t.shape[1:3] != (
-            cfg.image_size,
-            cfg.image_size,
-        ):  # the preprocessor then only normalises
-            x = scorer.preprocess(t)  # (L, 3, S, S) normalised
-            x = (x - scorer.preprocess.shift) / scorer.preprocess.scale
-            t = x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+        t = model_input_frames(scorer, frames)
         starts = snippet_starts(len(frames), k, cfg.snippet_stride)
         cf = rec.collision_frame
         if rec.label == "collision" and cf is not None:
@@ -153,6 +232,30 @@ def _optimizer(scorer, weighting, config: BackboneTrainConfig) -> torch.optim.Ad
     )
 
 
+def _batch_source(scorer, manifest, records, train_idx, config, rng, skip_bad, hold_bytes):
+    """``(draw, pos_weight, skipped)`` of the objective: ``draw()`` gives one step's
+    ``(windows, labels, caption rows)`` or None, ``skipped()`` the unreadable clips' ids."""
+    if config.objective == "causal":
+        windows = CausalWindows(scorer, manifest, records, train_idx, config.horizon_s, skip_bad)
+        return (lambda: windows.draw(rng, config.batch_clips)), None, lambda: sorted(windows.bad)
+    k = scorer.config.num_frames
+    horizon = config.horizon_s if config.objective == "anticipate" else None
+    clips = _HeldClips(scorer, manifest, records, train_idx, skip_bad, hold_bytes, horizon)
+    labels = torch.tensor([1.0 if records[i].label == "collision" else 0.0 for i in train_idx])
+
+    def draw():
+        batch, picked = _draw_batch(clips, rng, len(train_idx), config.batch_clips, k)
+        if not picked:
+            return None
+        pj = torch.as_tensor(np.repeat(np.asarray(picked), 2))  # (2b,)
+        return torch.stack(batch), labels[pj], pj
+
+    def skipped():
+        return sorted(records[train_idx[j]].clip_id for j in clips.bad)
+
+    return draw, L.pos_weight_from_labels(labels), skipped
+
+
 def train_backbone(
     scorer,
     manifest: LoadedManifest,
@@ -170,11 +273,13 @@ def train_backbone(
     Each step takes ``batch_clips`` training clips and, from each, two windows: the clip window
     (K frames over the whole clip, with the clip label) and one snippet (K consecutive frames) —
     for a collision clip with a known ``collision_frame`` a snippet that contains it, otherwise a
-    random one — labelled with the clip label. Loss: uncertainty-weighted BCE + in-batch cosine
+    random one — labelled with the clip label (objective ``"causal"``: ``batch_clips``
+    anticipation-positive and as many negative causal windows of the training episodes). Loss: uncertainty-weighted BCE + in-batch cosine
     alignment of the adapted embedding to the frozen caption embedding.
 
     Clips are decoded when first drawn and kept in memory (resized to the model input) up to
-    ``hold_bytes``; beyond that they are decoded again each time they are drawn.
+    ``hold_bytes``; beyond that they are decoded again each time they are drawn (``"causal"``
+    decodes every training episode once, up front, and holds them all).
 
     Returns:
         ``{"steps", "seconds", "final_loss", "skipped"}``.
@@ -183,15 +288,13 @@ def train_backbone(
     if config.steps == 0:
         return info
     start = time.perf_counter()
-    k = scorer.config.num_frames
     rng = np.random.default_rng(seed)
-    horizon = config.horizon_s if config.objective == "anticipate" else None
-    clips = _HeldClips(scorer, manifest, records, train_idx, skip_bad, hold_bytes, horizon)
-    labels = torch.tensor([1.0 if records[i].label == "collision" else 0.0 for i in train_idx])
+    draw, pos_weight, skipped = _batch_source(
+        scorer, manifest, records, train_idx, config, rng, skip_bad, hold_bytes
+    )
     caps = captions[torch.as_tensor(train_idx)]
     ids: dict[str, int] = {}
     cap_ids = torch.tensor([ids.setdefault(records[i].caption, len(ids)) for i in train_idx])
-    pos_weight = L.pos_weight_from_labels(labels)
 
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -205,13 +308,11 @@ def train_backbone(
         loss_value = float("nan")
         try:
             for step in range(config.steps):
-                batch, picked = _draw_batch(clips, rng, len(train_idx), config.batch_clips, k)
-                if not picked:
+                drawn = draw()
+                if drawn is None:
                     continue
-                x = torch.stack(batch)  # (2b, K, S, S, 3)
-                pj = torch.as_tensor(np.repeat(np.asarray(picked), 2))  # (2b,)
+                x, y, pj = drawn  # (2b, K, S, S, 3) uint8, (2b,) labels, (2b,) caption rows
                 adapted, logit = scorer.head(scorer.encode_pixels(scorer.pixel_values(x)))
-                y = labels[pj]
                 cls = L.weighted_bce(logit, y, pos_weight)
                 sim = L.cosine_embedding_loss(adapted, caps[pj], caption_ids=cap_ids[pj])
                 loss = weighting(sim=sim, cls=cls)
@@ -230,5 +331,5 @@ def train_backbone(
             scorer.eval()
     info["seconds"] = time.perf_counter() - start
     info["final_loss"] = loss_value
-    info["skipped"] = sorted(records[train_idx[j]].clip_id for j in clips.bad)
+    info["skipped"] = skipped()
     return info
