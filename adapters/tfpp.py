@@ -63,6 +63,7 @@ __all__ = [
     "from_pretrained",
     "inject_risk",
     "is_risk_injected",
+    "risk_delta",
     "risk_parameters",
     "save_pretrained",
 ]
@@ -271,18 +272,26 @@ def _risk_tensor(risk: Any, device: torch.device) -> torch.Tensor:
 _INT_DTYPES = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
 
 
+def risk_delta(policy: nn.Module, risk: Any) -> torch.Tensor:
+    """``Δ(risk)``, ``(B, D)``: what a risk-injected policy adds to its state token for ``risk``
+    (probabilities in [0, 1], scalar or ``(B,)``), read as the injection's ``risk_input`` says."""
+    if not is_risk_injected(policy):
+        raise ValueError("risk_delta: the policy has no risk input (apply inject_risk first)")
+    r = _risk_tensor(risk, policy.risk_encoder[0].weight.device)  # (B,)
+    if policy.risk_injection_settings.get("risk_input", "probability") == "logit":
+        x = torch.logit(r, eps=LOGIT_EPS)  # (B,)
+    else:
+        x = 2.0 * r - 1.0  # (B,)
+    return policy.risk_encoder(x[:, None])  # (B, D)
+
+
 class _RiskPolicyMixin:
     """Forward with ``risk=``: computes Δ(risk) and hands it to the patched decoder."""
 
     reads_risk = True
 
     def forward(self, *args, risk=None, **kwargs):
-        r = _risk_tensor(risk, self.risk_encoder[0].weight.device)  # (B,)
-        if self.risk_injection_settings.get("risk_input", "probability") == "logit":
-            x = torch.logit(r, eps=LOGIT_EPS)  # (B,)
-        else:
-            x = 2.0 * r - 1.0  # (B,)
-        delta = self.risk_encoder(x[:, None])  # (B, D)
+        delta = risk_delta(self, risk)  # (B, D)
         decoder = self.get_submodule(self._risk_decoder_attr)
         decoder._risk_delta = delta
         try:

@@ -1,18 +1,30 @@
 """The issue-15 levers, each a named option off by default: the logit as the risk input and a
-learning-rate scale for the ``risk_*`` parameters (TF++ recipe)."""
+learning-rate scale for the ``risk_*`` parameters (TF++ recipe), and ``vlaad levers``, which
+fine-tunes and evaluates them on a finished run's routes."""
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from vlaad_plugin.adapters.tfpp import from_pretrained, inject_risk, risk_parameters
+from vlaad_plugin.adapters.tfpp import RISK_INPUTS, from_pretrained, inject_risk, risk_parameters
+from vlaad_plugin.cli import main
+from vlaad_plugin.closedloop.rollout import RolloutConfig
+from vlaad_plugin.closedloop.routes import Route
+from vlaad_plugin.closedloop.stats import route_means, wilcoxon_greater
 from vlaad_plugin.pipeline import PRESETS
+from vlaad_plugin.pipeline import levers as L
+from vlaad_plugin.pipeline.rundir import RunDir
 from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
 from vlaad_plugin.recipes.base import check_paper_levers
+from vlaad_plugin.recipes.diagnosis import SwappedTokenAgentFactory
 from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
-from vlaad_plugin.recipes.tfpp.training import BCConfig, train_bc
+from vlaad_plugin.recipes.tfpp.recipe import TFPPRecipe
+from vlaad_plugin.recipes.tfpp.training import BCConfig, risk_movement, train_bc
 
 CFG = TFPPConfig.tiny()
 
@@ -99,3 +111,336 @@ def test_levers_are_named_preset_options_refused_where_not_implemented():
         check_paper_levers(lever, "sb3")
     with pytest.raises(ValueError, match="risk_input"):
         smoke.replace(risk_input="odds")
+
+
+# ---- `vlaad levers` (vlaad_plugin.pipeline.levers) ---------------------------------------------
+
+
+def test_parse_levers_names_combinations_and_rows():
+    levers = L.parse_levers("lr100:oracle, lr10 ,logit:mil,set4x+lr100:mil,lr100:mil")
+    by_name = {lv.name: lv for lv in levers}
+    assert [lv.name for lv in levers] == ["lr100", "lr10", "logit", "set4x+lr100"]
+    assert by_name["lr100"].rows == ("oracle", "mil")  # two items, one lever, in order given
+    assert by_name["lr100"].risk_lr_scale == 100.0
+    assert by_name["lr10"].rows == L.DEFAULT_ROWS
+    assert (by_name["logit"].risk_input, by_name["logit"].rows) == ("logit", ("mil",))
+    combo = by_name["set4x+lr100"]
+    assert (combo.set_scale, combo.risk_lr_scale, combo.risk_input) == (4, 100.0, "probability")
+    assert combo.rows == ("no_token", "mil")  # a set lever brings its own control
+    assert combo.control() == "set4x+lr100/finetune_no_token"
+    assert by_name["lr10"].control() == "paper/finetune_no_token"
+    assert by_name["lr10"].cell("oracle") == "lr10/finetune_oracle"
+    assert L.parse_levers("set4x")[0].rows == ("no_token", "oracle", "mil")
+    assert L.parse_levers("set4x:oracle,set4x:mil")[0].rows == ("no_token", "oracle", "mil")
+    assert L.parse_levers("set4x:no_token+oracle,set4x:mil")[0].rows == (
+        "no_token",
+        "oracle",
+        "mil",
+    )
+    assert L.Lever.from_dict(combo.to_dict()) == combo
+
+
+@pytest.mark.parametrize(
+    ("spec", "match"),
+    [
+        ("lr1000", r"unknown 'lr1000'; expected \['lr10', 'lr100', 'logit', 'set4x'\]"),
+        ("lr10+lr100", "sets \\['risk_lr_scale'\\] a second time"),
+        ("lr10:pilot", "Lever.rows: expected distinct names"),
+        ("lr10:no_token", "only a set lever"),
+        ("lr10:mil,lr10:mil", "asked twice"),
+        ("", "at least one"),
+    ],
+)
+def test_parse_levers_refuses_with_clear_errors(spec, match):
+    with pytest.raises(ValueError, match=match):
+        L.parse_levers(spec)
+
+
+def test_lever_validation():
+    with pytest.raises(ValueError, match="changes nothing"):
+        L.Lever(name="paper")
+    with pytest.raises(ValueError, match="its own no_token row"):
+        L.Lever(name="set4x", set_scale=4, rows=("mil",))
+    with pytest.raises(ValueError, match="risk_input"):
+        L.Lever(name="x", risk_input="odds")
+    with pytest.raises(ValueError, match="unknown"):
+        L.Lever.from_dict({"name": "lr10", "risk_lr_scale": 10.0, "colour": 1})
+
+
+def _record(route: str, seed: int, ds: float, collisions: int = 0) -> dict:
+    infractions = [{"type": "vehicle"}] * collisions
+    return {
+        "route": route,
+        "seed": seed,
+        "km": 0.2,
+        "route_completion": ds,
+        "infractions": infractions,
+        "infraction_penalty": 1.0,
+        "driving_score": ds,
+    }
+
+
+def _rows(shift: dict[str, float], routes=4, seeds=2) -> dict[str, list[dict]]:
+    """Rows of fake records: DS = 40 + 5 * route + seed + shift[row] * (route + 1)."""
+    return {
+        row: [
+            _record(f"r{r}", s, 40.0 + 5 * r + s + d * (r + 1))
+            for r in range(routes)
+            for s in range(seeds)
+        ]
+        for row, d in shift.items()
+    }
+
+
+def _fake_run(root: Path) -> Path:
+    """A finished TF++ run dir, as `measure_levers` reads it: a tiny pretrained checkpoint, a
+    tiny fine-tuning set with its oracle risk, results.json and stages.json."""
+    TFPPStylePolicy(CFG, seed=0).save_pretrained(root / "policies" / "pretrained")
+    data = _data(n=24)
+    data.arrays["oracle_risk"] = np.linspace(0.0, 1.0, 24).astype(np.float32)
+    data.save(root / "policy_data" / "finetune.safetensors")
+    routes = [
+        Route("highway", 3, 9_000_000 + i, 18.0).to_dict() for i in range(3)
+    ]  # the run's routes
+    names = [r["name"] for r in routes]
+    rows = {
+        row: [_record(n, s, 50.0 + k) for n in names for s in (0, 1)]
+        for k, row in enumerate(("finetune_no_token", "finetune_vlaad_mil", "finetune_oracle"))
+    }
+    results = {
+        "format": "vlaad-closedloop-results",
+        "policy": "tfpp",
+        "preset": "smoke",
+        "rows": rows,
+        "routes": routes,
+        "seeds": [0, 1],
+        "config": {
+            "train_configs": ["highway/v0"],
+            "frame_size": 32,
+            "seed": 0,
+            "rollout": RolloutConfig(frame_size=32).to_dict(),
+        },
+    }
+    (root / "results.json").write_text(json.dumps(results))
+    stages = {"_preset": PRESETS["smoke"].to_dict()}
+    stages.update(
+        {s: {"seconds": 0.0, "info": {}} for s in ("pretrain", "finetune_data", "evaluate")}
+    )
+    (root / "stages.json").write_text(json.dumps(stages))
+    return root
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+    }
+
+
+def test_measure_levers_changes_only_what_the_lever_names(tmp_path, monkeypatch):
+    run = _fake_run(tmp_path / "run")
+    before = _tree(run)
+    seen: dict[str, object] = {}
+
+    def fake_evaluate(factories, routes, seeds, rollout, *, executor, progress):
+        ((name, factory),) = factories.items()
+        seen[name] = factory
+        assert [r.name for r in routes] == [
+            r["name"] for r in json.loads((run / "results.json").read_text())["routes"]
+        ]
+        assert list(seeds) == [0, 1] and rollout.frame_size == 32
+        bonus = 3.0 if name.startswith("lr100") else -1.0
+        return {
+            name: [
+                _record(r.name, s, 52.0 + bonus * (i + 1))
+                for i, r in enumerate(routes)
+                for s in seeds
+            ]
+        }
+
+    monkeypatch.setattr(L, "evaluate", fake_evaluate)
+    lines: list[str] = []
+    out = tmp_path / "out"
+
+    def measure(spec, where=out):
+        levers = L.parse_levers(spec) if isinstance(spec, str) else spec
+        return L.measure_levers(
+            run, where, levers, workers=1, executor=object(), progress=False, log=lines.append
+        )
+
+    res = measure("lr100:oracle,logit:oracle")
+    assert _tree(run) == before  # the run's own rows and checkpoints are untouched
+    lr, logit = res["cells"]["lr100/finetune_oracle"], res["cells"]["logit/finetune_oracle"]
+    for meta in (lr, logit):  # same states, order, seed and steps as the paper's recipe
+        ft = meta["finetune"]
+        assert (ft["rows"], ft["steps"], ft["expected_steps"], ft["epochs"]) == (24, 5, 5, 5)
+        assert meta["control"] == "paper/finetune_no_token"
+        assert meta["data"] == "run"
+    paper = BCConfig(lr=PRESETS["smoke"].finetune_lr).to_dict()  # the paper recipe, as run
+    assert lr["finetune"]["train_config"] == {**paper, "risk_lr_scale": 100.0}
+    assert logit["finetune"]["train_config"] == paper
+    assert (
+        lr["finetune"]["risk_movement"]["max_abs"] > logit["finetune"]["risk_movement"]["max_abs"]
+    )
+    assert (
+        from_pretrained(out / "policies" / "logit" / "finetune_oracle").risk_injection_settings[
+            "risk_input"
+        ]
+        == "logit"
+    )
+    factory = seen["lr100/finetune_oracle"]
+    assert isinstance(factory, SwappedTokenAgentFactory) and factory.source == "oracle"
+    assert factory.policy_dir == str((out / "policies" / "lr100" / "finetune_oracle").resolve())
+    assert set(res["rows"]) == {
+        "paper/finetune_no_token",
+        "paper/finetune_vlaad_mil",
+        "paper/finetune_oracle",
+        "lr100/finetune_oracle",
+        "logit/finetune_oracle",
+    }
+    saved = json.loads((out / "levers.json").read_text())
+    assert saved["format"] == L.FORMAT and saved["seed"] == 0 and saved["versions"]
+    assert (out / "levers.md").read_text().strip() == L.lever_table(saved)
+    # resumable: a second call runs nothing again and adds its new cells after the old ones
+    lines.clear()
+    again = measure("lr10:oracle")
+    assert list(again["cells"]) == [
+        "lr100/finetune_oracle",
+        "logit/finetune_oracle",
+        "lr10/finetune_oracle",
+    ]
+    ran = [ln for ln in lines if ln.endswith("running")]
+    assert ran == [
+        "[finetune lr10/finetune_oracle] running",
+        "[evaluate lr10/finetune_oracle] running",
+    ]
+    assert again["rows"]["lr100/finetune_oracle"] == res["rows"]["lr100/finetune_oracle"]
+    # a cell an earlier call left unfinished is neither run by a later call nor reported
+    state = json.loads((out / "stages.json").read_text())
+    del state["evaluate logit/finetune_oracle"]
+    (out / "stages.json").write_text(json.dumps(state))
+    lines.clear()
+    third = measure("lr10:oracle")
+    assert list(third["cells"]) == ["lr100/finetune_oracle", "lr10/finetune_oracle"]
+    assert not [ln for ln in lines if ln.endswith("running")]
+    with pytest.raises(ValueError, match="recorded as"):
+        measure([L.Lever(name="lr10", risk_lr_scale=5.0)])
+    with pytest.raises(ValueError, match="must not be the --run"):
+        measure("lr10:oracle", where=run)
+    published = L.publish_levers(
+        {**saved, "rows": {k: [{**r, "risk": [0.1]} for r in v] for k, v in saved["rows"].items()}},
+        tmp_path / "pub.json",
+    )
+    assert "risk" not in json.loads(published.read_text())["rows"]["lr100/finetune_oracle"][0]
+
+
+def test_lever_table_comes_from_the_paired_records():
+    rows = _rows(
+        {"paper/finetune_no_token": 0.0, "lr100/finetune_oracle": 2.0, "paper/finetune_oracle": 1.0}
+    )
+    rows["lr100/finetune_oracle"][0]["infractions"] = [{"type": "vehicle"}]
+    cells = {
+        "lr100/finetune_oracle": {
+            "lever": "lr100",
+            "row": "oracle",
+            "control": "paper/finetune_no_token",
+            "paper_row": "paper/finetune_oracle",
+            "finetune": {"steps": 55, "risk_movement": {"max_abs": 0.25, "spread": 6.0}},
+        }
+    }
+    results = {"rows": rows, "cells": cells, "routes": [{}] * 4, "seeds": [0, 1]}
+    table = L.lever_table(results)
+    # by hand: route r differs by 2 * (r + 1) -> mean +5.00; all 4 positive -> exact p = 1/16
+    ma = route_means(rows["lr100/finetune_oracle"])
+    mb = route_means(rows["paper/finetune_no_token"])
+    test = wilcoxon_greater([ma[r] for r in ma], [mb[r] for r in ma])
+    assert test["mean_diff"] == pytest.approx(5.0) and test["p"] == pytest.approx(1 / 16)
+    lo, hi = test["ci95"]
+    line = next(ln for ln in table.splitlines() if ln.startswith("| lr100 | oracle |"))
+    assert f"| +5.00 [{lo:+.2f}, {hi:+.2f}] | 0.062 |" in line
+    assert "| +2.50 (0.062) |" in line  # vs the paper recipe's oracle row
+    assert "| 55 | 0.25 / 6 |" in line
+    assert "| 0.625 |" in line  # Col/km: 1 collision over 8 episodes x 0.2 km
+    # pairing is by route, not by record order
+    shuffled = {**results, "rows": {k: v[::-1] for k, v in rows.items()}}
+    assert L.lever_table(shuffled) == table
+    comps = L._comparisons(rows, cells)
+    assert [(c["a"], c["b"], c["kind"]) for c in comps] == [
+        ("lr100/finetune_oracle", "paper/finetune_no_token", "vs no-token"),
+        ("lr100/finetune_oracle", "paper/finetune_oracle", "vs paper recipe"),
+    ]
+    assert comps[0]["p"] == test["p"] and comps[0]["ci95"] == test["ci95"]
+
+
+def test_vlaad_levers_cli_errors(tmp_path, capsys):
+    assert (
+        main(["levers", "--run", str(tmp_path), "--out", str(tmp_path / "o"), "--levers", "lr7"])
+        == 2
+    )
+    assert "unknown 'lr7'" in capsys.readouterr().err
+    assert (
+        main(["levers", "--run", str(tmp_path), "--out", str(tmp_path / "o"), "--levers", "lr10"])
+        == 2
+    )
+    assert "not a finished vlaad demo run" in capsys.readouterr().err
+
+
+def test_risk_movement_is_zero_at_injection_and_reads_the_risk_input(tmp_path):
+    for risk_input in RISK_INPUTS:
+        policy = inject_risk(TFPPStylePolicy(CFG, seed=0), risk_input=risk_input)
+        assert risk_movement(policy) == {"max_abs": 0.0, "out_norm": 0.0, "spread": 0.0}
+        with torch.no_grad():
+            policy.risk_encoder[2].bias += 0.5  # moves Δ, not Δ(1) - Δ(0)
+            policy.risk_encoder[2].weight[0, :] = 1.0
+        moved = risk_movement(policy)
+        assert moved["max_abs"] == pytest.approx(1.0)
+        assert moved["spread"] > 0.0
+        policy.save_pretrained(tmp_path / risk_input)
+        assert TFPPRecipe().risk_movement(tmp_path / risk_input) == moved
+    TFPPStylePolicy(CFG, seed=0).save_pretrained(tmp_path / "plain")
+    assert TFPPRecipe().risk_movement(tmp_path / "plain") is None
+    with pytest.raises(ValueError, match="no risk input"):
+        risk_movement(TFPPStylePolicy(CFG, seed=0))
+
+
+def test_placebo_cell_replays_the_runs_mil_traces_deranged(tmp_path):
+    run_dir = _fake_run(tmp_path / "run")
+    results = json.loads((run_dir / "results.json").read_text())
+    for i, rec in enumerate(results["rows"]["finetune_vlaad_mil"]):
+        rec.update(episode_seed=100 + i, risk=[0.01 * i] * 3)
+    (run_dir / "results.json").write_text(json.dumps(results))
+    run = L._Run.load(run_dir)
+    lever = L.parse_levers("lr100:placebo")[0]
+    out = RunDir(tmp_path / "out", run.preset, [], None, [].append)
+    ctx = L._context(run, out, lever, None, False, [].append)
+    factory = L._factory(run, ctx, "placebo")
+    assert isinstance(factory, SwappedTokenAgentFactory) and factory.source == "placebo"
+    traces = json.loads(Path(factory.traces).read_text())
+    own = {str(r["episode_seed"]): r["risk"] for r in results["rows"]["finetune_vlaad_mil"]}
+    assert set(traces) == set(own) and all(traces[k] != own[k] for k in own)
+    assert lever.cell("placebo") == "lr100/finetune_placebo"
+
+
+def test_set_lever_context_scales_only_the_set_and_keeps_the_runs_checkpoint(tmp_path):
+    run = L._Run.load(_fake_run(tmp_path / "run"))
+    out = RunDir(tmp_path / "out", run.preset, [], None, [].append)
+    (lr,) = L.parse_levers("lr10:mil")
+    (big,) = L.parse_levers("set4x")
+    small, large = (L._context(run, out, lv, None, False, [].append) for lv in (lr, big))
+    p = run.preset
+    assert (large.preset.finetune_demo_episodes, large.preset.dagger_episodes) == (
+        4 * p.finetune_demo_episodes,
+        4 * p.dagger_episodes,
+    )
+    changed = {k for k, v in large.preset.to_dict().items() if p.to_dict()[k] != v}
+    assert changed == {"finetune_demo_episodes", "dagger_episodes"}
+    assert {k for k, v in small.preset.to_dict().items() if p.to_dict()[k] != v} == {
+        "risk_lr_scale"
+    }
+    assert small.data_dir == run.root / "policy_data"  # the run's set, read only
+    assert large.data_dir == out.root / "data" / "set4x"
+    assert small.policy_dirs["baseline"] == large.policy_dirs["baseline"]
+    assert small.policy_dirs["baseline"] == run.root / "policies" / "pretrained"
+    assert large.policy_dirs["finetune_no_token"] == out.root / "policies" / "set4x" / (
+        "finetune_no_token"
+    )
+    assert small.seed == large.seed == 0

@@ -24,6 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "export": ("vlaad_plugin.export.cli", "export a scorer to ONNX"),
     "demo": ("vlaad_plugin.pipeline.cli", "the main job: the closed-loop comparison end to end"),
+    "levers": (
+        "vlaad_plugin.pipeline.levers",
+        "fine-tune and evaluate recipe levers (risk lr scale, logit input, a larger set) on a run",
+    ),
     "report": (
         "vlaad_plugin.closedloop.published",
         "publish a run's results.json under docs/results and print the README's tables",

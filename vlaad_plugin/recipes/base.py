@@ -176,6 +176,10 @@ def finetune_episodes(
 class Recipe(Protocol):
     """One policy stack in the pipeline.
 
+    Optional, for ``vlaad levers`` (`vlaad_plugin.pipeline.levers`; today the TF++ recipe's):
+    ``finetune_rows(ctx, [(row, source)])`` fine-tunes named rows with ``ctx.preset``'s recipe,
+    and ``risk_movement(policy_dir)`` says how far a checkpoint's risk weights moved.
+
     Attributes:
         name: the ``--policy`` value.
         dir_suffix: suffix of its run-directory folders (``policies<suffix>``,

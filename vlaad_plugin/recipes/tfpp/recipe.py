@@ -8,15 +8,21 @@
 - ``finetune``: 5 epochs at lr 1e-4 from the pretrained checkpoint, without the token, with the
   VLAAD token, with the VLAAD-MIL token (same data, epochs and lr);
 - ``finetune_diagnosis`` (the pipeline's ``diagnosis`` stage, when asked): the same fine-tune fed
-  the oracle risk or the placebo (`vlaad_plugin.recipes.diagnosis`).
+  the oracle risk or the placebo (`vlaad_plugin.recipes.diagnosis`);
+- ``finetune_rows`` / ``risk_movement`` (``vlaad levers``, `vlaad_plugin.pipeline.levers`): any
+  rows fine-tuned with a changed recipe (``ctx.preset``'s risk lr scale, risk input, set sizes),
+  and how far a checkpoint's risk weights moved.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+from vlaad_plugin.adapters.tfpp import from_pretrained, is_risk_injected
 from vlaad_plugin.closedloop.rollout import RolloutConfig
 from vlaad_plugin.closedloop.routes import interleave_scenarios, parse_config_name
 from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
@@ -34,7 +40,7 @@ from vlaad_plugin.recipes.diagnosis import diagnosis_risk, row_dir
 from vlaad_plugin.recipes.tfpp.agent import TFPPAgentFactory
 from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset, compute_risk
 from vlaad_plugin.recipes.tfpp.demos import DaggerTask, DemoTask, hindsight_demonstrations
-from vlaad_plugin.recipes.tfpp.training import BCConfig, finetune, pretrain
+from vlaad_plugin.recipes.tfpp.training import BCConfig, finetune, pretrain, risk_movement
 from vlaad_plugin.scorer import VLAADScorer
 from vlaad_plugin.token import RiskToken
 
@@ -81,8 +87,11 @@ def _stored_token(ctx: StageContext, scorer: str) -> RiskToken:
     )
 
 
-def _finetune_row(ctx: StageContext, pretrained, data, row: str, **risk: Any) -> dict[str, Any]:
-    """One fine-tuned row (``token=`` or ``risk=``, neither: the control), saved to its dir."""
+def _finetune_row(
+    ctx: StageContext, pretrained, data, row: str, *, detail: bool = False, **risk: Any
+) -> dict[str, Any]:
+    """One fine-tuned row (``token=`` or ``risk=``, neither: the control), saved to its dir;
+    ``detail`` adds the data rows, the training config and the risk movement to its info."""
     t0 = time.perf_counter()
     policy, result = finetune(
         pretrained,
@@ -96,13 +105,18 @@ def _finetune_row(ctx: StageContext, pretrained, data, row: str, **risk: Any) ->
         **risk,
     )
     policy.save_pretrained(row_dir(ctx, row))
-    return {
+    info = {
         "epochs": result.epochs,
         "steps": result.steps,
         "expected_steps": result.expected_steps,
         "final_loss": result.history[-1]["loss"],
         "seconds": time.perf_counter() - t0,
     }
+    if detail:
+        info.update(rows=len(data), train_config=result.config, history=result.history)
+        if risk:
+            info["risk_movement"] = risk_movement(policy)
+    return info
 
 
 @dataclass(frozen=True)
@@ -179,6 +193,41 @@ class TFPPRecipe:
             out[row] = _finetune_row(ctx, pretrained, data, row, risk=risk)
             out[row]["mean_risk"] = float(risk.mean())
         return out
+
+    def finetune_rows(
+        self, ctx: StageContext, rows: Sequence[tuple[str, str | None]]
+    ) -> dict[str, Any]:
+        """Fine-tune ``[(row, source)]`` from the pretrained checkpoint on ``ctx.data_dir``'s
+        fine-tuning set with ``ctx.preset``'s recipe (the levers, `vlaad_plugin.pipeline.levers`).
+
+        ``source``: None (the no-token control), a scorer of ``ctx.scorer_dirs`` (its token, as
+        the token rows), or ``"oracle"`` / ``"placebo"`` (as the diagnosis rows). Each row's info
+        adds its data rows, training config, per-epoch history and, for a risk row,
+        `risk_movement`.
+        """
+        data = DrivingDataset.load(ctx.data_dir / "finetune.safetensors")
+        pretrained = TFPPStylePolicy.from_pretrained(ctx.policy_dirs["baseline"])
+        out, mil = {}, None
+        for row, source in rows:
+            risk: dict[str, Any] = {}
+            if source in ("oracle", "placebo"):
+                if source == "placebo" and mil is None:
+                    mil = compute_risk(data, _stored_token(ctx, "vlaad_mil"))
+                risk["risk"] = diagnosis_risk(source, data, mil_risk=mil, seed=ctx.seed)
+            elif source is not None:
+                if source not in ctx.scorer_dirs:
+                    raise ValueError(
+                        f"row {row!r}: source {source!r} is not a scorer of the run "
+                        f"({sorted(ctx.scorer_dirs)}), 'oracle', 'placebo' or None"
+                    )
+                risk["token"] = _stored_token(ctx, source)
+            out[row] = _finetune_row(ctx, pretrained, data, row, detail=True, **risk)
+        return out
+
+    def risk_movement(self, policy_dir: str | Path) -> dict[str, float] | None:
+        """`risk_movement` of a saved checkpoint (None: it has no risk input)."""
+        policy = from_pretrained(policy_dir)
+        return risk_movement(policy) if is_risk_injected(policy) else None
 
     def rollout_config(self, ctx: StageContext) -> RolloutConfig:
         return RolloutConfig(frame_size=ctx.frame_size)

@@ -33,12 +33,20 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlaad_plugin.adapters.tfpp import inject_risk, is_risk_injected, risk_parameters
+from vlaad_plugin.adapters.tfpp import inject_risk, is_risk_injected, risk_delta, risk_parameters
 from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
 from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset, compute_risk
 from vlaad_plugin.strict import StrictConfig, check_bool, check_float, check_int
 
-__all__ = ["BCConfig", "TrainResult", "train_bc", "pretrain", "finetune", "same_dropout_masks"]
+__all__ = [
+    "BCConfig",
+    "TrainResult",
+    "train_bc",
+    "pretrain",
+    "finetune",
+    "risk_movement",
+    "same_dropout_masks",
+]
 
 
 @dataclass(frozen=True)
@@ -384,3 +392,27 @@ def finetune(
         meta["finetune"]["risk_lr_scale"] = config.risk_lr_scale
     policy.metadata = meta
     return policy, result
+
+
+def risk_movement(policy) -> dict[str, float]:
+    """How far training moved a risk-injected policy's ``risk_*`` parameters from their initial
+    values (`inject_risk` with the policy's recorded settings: its own seeded first layer, a
+    zero last layer), and what the token then does.
+
+    Returns:
+        ``max_abs``: the largest change of any risk parameter; ``out_norm``: the L2 norm of the
+        zero-initialised last layer (weight and bias); ``spread``: ``||Δ(1) - Δ(0)||``, how far
+        apart the token puts risk 0 and risk 1 (in the state token's units).
+    """
+    if not is_risk_injected(policy):
+        raise ValueError("risk_movement: the policy has no risk input")
+    with torch.random.fork_rng(devices=[]):  # a throw-away policy: the global RNG is untouched
+        fresh = inject_risk(TFPPStylePolicy(policy.config), **policy.risk_injection_settings)
+    start, now = risk_parameters(fresh), risk_parameters(policy)
+    with torch.no_grad():
+        max_abs = max(float((now[k].cpu() - start[k]).abs().max()) for k in now)
+        last = [v for k, v in now.items() if k.startswith("risk_encoder.2.")]
+        out_norm = float(torch.sqrt(sum((v.double() ** 2).sum() for v in last)))
+        ends = risk_delta(policy, torch.tensor([0.0, 1.0]))  # (2, D)
+        spread = float((ends[1] - ends[0]).norm())
+    return {"max_abs": max_abs, "out_norm": out_norm, "spread": spread}
