@@ -42,8 +42,21 @@ def _check_run(out: Path, policy: str) -> dict:
         assert diag["finetune"][row]["epochs"] == 5
     cal = diag["shield_calibration"]
     assert all(r.split("@")[0] in results["config"]["train_configs"] for r in cal["routes"])
+    assert cal["config"] == {
+        "shield_rule": "budget",  # the default: the most recall within 10 % interventions
+        "shield_budget": 0.1,
+        "shield_min_hold_ticks": 10,
+    }
     for source in ("token", "oracle"):
-        assert 0.0 < cal[source]["used"] <= 1.0
+        assert 0.0 < cal[source]["used"] <= 1.0 and cal[source]["rule"] == "budget"
+        if not cal[source]["fallback"]:  # the replayed calibration fits the budget
+            assert cal[source]["rate"] <= 0.1
+            assert cal[source]["replay"]["intervention_rate"] == cal[source]["rate"]
+    assert (out / "eval" / "calibration_records.json").is_file()
+    drawn = diag["shield_episode"]
+    if "path" in drawn:  # an episode where a shield avoided the baseline's collision
+        assert (out / "plots" / "shield_episode_frames.png").stat().st_size > 0
+        assert drawn["replay_matches"] == {"baseline": True, drawn["row"]: True}
     for row in ("baseline_shield", "baseline_oracle_shield"):
         summary = diag["shield"][row]
         assert 0.0 <= summary["intervention_rate"] <= 1.0
@@ -100,3 +113,84 @@ def test_rundir_fields_added_since_count_as_their_defaults(tmp_path):
     assert [s for s in pipeline.STAGES if not run.done(s)] == ["diagnosis", "report"]
     with pytest.raises(ValueError, match="another preset"):
         RunDir(tmp_path, smoke.replace(risk_input="logit"), pipeline.STAGES, None, [].append)
+
+
+def test_the_saved_episode_is_replayed_with_frames_for_both_twins(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from vlaad_plugin.closedloop.rollout import RolloutConfig
+    from vlaad_plugin.pipeline import diagnosis as D
+
+    def rec(route, crash_tick=None, risk=None, intervals=()):
+        out = {
+            "route": route,
+            "seed": 0,
+            "km": 0.1,
+            "ticks": 40,
+            "outcome": "collision" if crash_tick else "timeout",
+            "infractions": [{"type": "vehicle", "tick": crash_tick}] if crash_tick else [],
+        }
+        if risk is not None:
+            out["risk"] = risk
+            out["shield"] = {"ticks": 40, "intervals": [list(i) for i in intervals]}
+        return out
+
+    baseline = [rec("a", crash_tick=30), rec("b", crash_tick=20)]
+    shielded = [
+        rec("a", crash_tick=35, risk=[0.1] * 40),
+        rec("b", risk=[0.9] * 40, intervals=[(5, 40)]),
+    ]
+    replays = {"baseline": {"b": baseline[1]}, "shield": {"b": shielded[1]}}
+    calls = []
+
+    def fake_run_episode(agent, route, seed, cfg):
+        calls.append((agent, route.name, seed, cfg.record_frames))
+        want = replays[agent][route.name]
+        return {**want, "frames": np.zeros((8, 16, 16, 3), np.uint8)}
+
+    factory = lambda name: SimpleNamespace(build=lambda: name)  # noqa: E731
+    monkeypatch.setattr(D, "run_episode", fake_run_episode)
+    ev = SimpleNamespace(
+        routes=[SimpleNamespace(name="a"), SimpleNamespace(name="b")],
+        rollout=RolloutConfig(),
+        factories={"baseline": factory("baseline")},
+    )
+    path = tmp_path / "frames.png"
+    info = D.replay_shield_episode(
+        ev,
+        {"baseline_shield": factory("shield")},
+        {"baseline": baseline},
+        {"baseline_shield": shielded},
+        path,
+        {"baseline_shield": 0.5},
+    )
+    # route a's shield did not avoid the crash; b's did, overriding before it
+    assert info["row"] == "baseline_shield" and info["route"] == "b" and info["seed"] == 0
+    assert info["replay_matches"] == {"baseline": True, "baseline_shield": True}
+    assert [c[1:] for c in calls] == [("b", 0, True), ("b", 0, True)]
+    assert path.stat().st_size > 0
+    none = D.replay_shield_episode(ev, {}, {"baseline": baseline}, {}, tmp_path / "none.png")
+    assert "note" in none and not (tmp_path / "none.png").exists()
+
+
+def test_the_shield_episode_is_redrawn_from_a_run_directory(tfpp_run, tmp_path):
+    from vlaad_plugin.pipeline.diagnosis import redraw_shield_episode
+
+    out = tmp_path / "redraw"
+    shutil.copytree(tfpp_run, out)
+    assert "note" in redraw_shield_episode(out)  # no smoke episode had its collision avoided
+    results = json.loads((out / "results.json").read_text())
+    twin = results["rows"]["baseline"][0]  # pretend the baseline collided, the shield did not
+    twin["infractions"] = [{"type": "vehicle", "tick": twin["ticks"]}]
+    twin["outcome"] = "collision"
+    shielded = next(
+        r for r in results["rows"]["baseline_oracle_shield"] if r["route"] == twin["route"]
+    )
+    shielded["infractions"] = []
+    (out / "results.json").write_text(json.dumps(results))
+    drawn = redraw_shield_episode(out, tmp_path / "episode.png")
+    assert drawn["row"] in ("baseline_shield", "baseline_oracle_shield")
+    assert drawn["route"] == twin["route"] and (tmp_path / "episode.png").stat().st_size > 0
+    assert set(drawn["replay_matches"]) == {"baseline", drawn["row"]}

@@ -1,4 +1,5 @@
-"""Shield thresholds (Youden J on training episodes), intervention and false-intervention rates."""
+"""Shield thresholds (Youden J, or an intervention budget, on training episodes), intervention and
+false-intervention rates."""
 
 from __future__ import annotations
 
@@ -8,12 +9,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vlaad_plugin.closedloop.shield_metrics import (
+    budget_threshold,
     calibrate_thresholds,
     collision_steps,
     collision_within,
     intervention_summary,
+    replay_rates,
+    replay_shield,
     youden_threshold,
 )
+from vlaad_plugin.shield import ShieldConfig
 
 
 def _record(route, seed, ticks, crash_tick=None, risk=None, log=None, oracle=None):
@@ -105,3 +110,82 @@ def test_intervention_summary_against_the_baseline_twin():
     assert own["false_interventions"] == 5 and own["judged_on"] == "shielded episodes"
     with pytest.raises(ValueError, match="no shield log"):
         intervention_summary(baseline, None, 3)
+
+
+# -- the budget rule: the lowest threshold whose replayed shield fits an intervention budget ---
+
+# Hold 2: at 0.1 (release < 0.05) ticks 0-7 are overridden, at 0.5 (release < 0.4) ticks 5-7,
+# at 0.9 ticks 7-8 (the hold outlasts the risk): 8, 3 and 2 of 10 ticks.
+STEPS = [0.1] * 5 + [0.5] * 2 + [0.9] + [0.0] * 2
+
+
+def test_replay_rates_count_the_held_ticks():
+    rates = replay_rates([STEPS], [0.1, 0.5, 0.9], min_hold_ticks=2)
+    assert rates.tolist() == pytest.approx([0.8, 0.3, 0.2])
+    assert replay_shield(STEPS, ShieldConfig(0.9, min_hold_ticks=2)).nonzero()[0].tolist() == [7, 8]
+    assert replay_rates([], [0.5]).tolist() == [0.0]
+
+
+@pytest.mark.parametrize(
+    ("budget", "threshold"), [(0.8, 1e-3), (0.5, 0.5), (0.3, 0.5), (0.25, 0.9), (0.1, None)]
+)
+def test_budget_threshold_by_hand(budget, threshold):
+    r = budget_threshold([STEPS], budget, min_hold_ticks=2)
+    assert r["threshold"] == (None if threshold is None else pytest.approx(threshold))
+    assert r["budget"] == budget and r["candidates"] == 4  # 1e-3 (the floor), 0.1, 0.5, 0.9
+    if threshold is not None:
+        assert r["rate"] <= budget
+    with pytest.raises(ValueError, match="budget"):
+        budget_threshold([STEPS], 1.5)
+
+
+_traces = st.lists(
+    st.lists(st.sampled_from([0.0, 0.05, 0.1, 0.2, 0.35, 0.5, 0.7, 0.9, 1.0]), max_size=40),
+    min_size=1,
+    max_size=4,
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(traces=_traces, budget=st.floats(0.0, 1.0), hold=st.integers(1, 6))
+def test_the_budget_threshold_is_the_lowest_that_fits(traces, budget, hold):
+    r = budget_threshold(traces, budget, min_hold_ticks=hold)
+    flat = [x for t in traces for x in t]
+    cands = sorted({max(x, 1e-3) for x in flat})
+    ticks = len(flat)
+
+    def rate(thr):  # RiskShield itself, episode by episode
+        cfg = ShieldConfig(thr, min_hold_ticks=hold)
+        return sum(int(replay_shield(t, cfg).sum()) for t in traces) / ticks if ticks else 0.0
+
+    assert replay_rates(traces, cands, min_hold_ticks=hold) == pytest.approx(
+        [rate(c) for c in cands]
+    )
+    if r["threshold"] is None:
+        assert all(rate(c) > budget for c in cands)
+        return
+    assert rate(r["threshold"]) <= budget  # never over the budget
+    assert r["rate"] == pytest.approx(rate(r["threshold"]))
+    assert all(rate(c) > budget for c in cands if c < r["threshold"])  # the most recall
+
+
+def test_calibrate_budget_rule_records_the_replay_and_keeps_youden_beside_it():
+    records = [
+        _record("a", 0, 10, crash_tick=9, risk=STEPS),  # steps 6-8 positive with horizon 3
+        _record("b", 0, 10, risk=[0.1] * 10),
+    ]
+    youden = calibrate_thresholds(records, ["risk"], horizon_ticks=3)["risk"]
+    assert youden["rule"] == "youden" and youden["threshold"] == pytest.approx(0.5)
+    assert youden["j"] == pytest.approx(2 / 3 - 1 / 17)  # 0.5: 2 of 3 positives, 1 of 17 negatives
+    out = calibrate_thresholds(records, ["risk"], 3, rule="budget", budget=0.1, min_hold_ticks=2)[
+        "risk"
+    ]
+    # 0.1 overrides 18 of 20 ticks, 0.5 3 (ticks 5-7 of a), 0.9 2 (7-8): 0.9 fits 0.1
+    assert out["rule"] == "budget" and out["threshold"] == pytest.approx(0.9)
+    assert out["rate"] == pytest.approx(0.1) and out["youden"]["threshold"] == youden["threshold"]
+    rep = out["replay"]
+    assert rep["intervention_rate"] == pytest.approx(0.1)
+    assert rep["tick_recall"] == pytest.approx(2 / 3) and rep["false_share"] == 0.0
+    assert rep["events"] == 1 and rep["event_recall"] == 1.0
+    with pytest.raises(ValueError, match="rule"):
+        calibrate_thresholds(records, ["risk"], 3, rule="roc")

@@ -4,11 +4,22 @@
 after it: a collision logged at tick ``c`` (the rollout counts ticks from 1 after each step, so
 it happened in step ``c - 1``) makes ticks ``c - horizon .. c - 1`` positive.
 
-**Threshold** (`youden_threshold`, `calibrate_thresholds`): the risk level that maximises
-Youden's J = TPR - FPR of "risk >= threshold" against those labels, over the ticks of episodes
-driven on the *training* configurations (never the evaluation routes); ties go to the higher
-threshold (fewer interventions). No positive or no negative tick, or no level with J > 0: no
-threshold (``None``), and the caller says which default it used.
+**Threshold** (`calibrate_thresholds`), over the ticks of episodes driven on the *training*
+configurations (never the evaluation routes), by one of two rules (`THRESHOLD_RULES`):
+
+- ``"youden"`` (`youden_threshold`): the risk level that maximises Youden's J = TPR - FPR of
+  "risk >= threshold" against those labels; ties go to the higher threshold (fewer
+  interventions). No positive or no negative tick, or no level with J > 0: no threshold.
+- ``"budget"`` (`budget_threshold`): the *lowest* threshold (the most recall) whose simulated
+  intervention rate is <= an intervention budget (e.g. 0.10). The rate is the shield's own state
+  machine (`vlaad_plugin.shield.RiskShield`: threshold, hysteresis, minimum hold) replayed over
+  the recorded traces (`replay_rates`), so it counts the held ticks too. No level within the
+  budget: no threshold.
+
+No threshold is ``None``, and the caller says which default it used. Either rule reports the
+replayed shield at its threshold (`replay_summary`): intervention rate, tick recall (positive
+ticks overridden), the share of overridden ticks that are false, and event recall (collisions
+with an override within the horizon before them).
 
 **Interventions** (`intervention_summary`): the intervention rate is the fraction of ticks
 overridden; an override at tick ``t`` is a *false intervention* when the same route and seed
@@ -26,17 +37,30 @@ from typing import Any
 import numpy as np
 
 from vlaad_plugin.closedloop.metrics import COLLISION_TYPES  # contacts (``stuck`` is not)
+from vlaad_plugin.rates import DEFAULT_RATES
+from vlaad_plugin.shield import RiskShield, ShieldConfig, default_release
 from vlaad_plugin.sim.oracle import DEFAULT_HORIZON_S
 
 __all__ = [
+    "THRESHOLD_RULES",
+    "budget_threshold",
     "calibrate_thresholds",
     "collision_steps",
     "collision_within",
     "horizon_ticks",
     "intervention_summary",
+    "replay_rates",
+    "replay_shield",
+    "replay_summary",
     "shield_episode",
     "youden_threshold",
 ]
+
+
+THRESHOLD_RULES = ("youden", "budget")
+"""How `calibrate_thresholds` picks a shield threshold (see the module docstring)."""
+MIN_THRESHOLD = 1e-3
+"""The lowest threshold either rule returns (a shield's threshold must be > 0)."""
 
 
 def horizon_ticks(control_hz: float, horizon_s: float = DEFAULT_HORIZON_S) -> int:
@@ -61,7 +85,7 @@ def collision_within(n_ticks: int, steps: Sequence[int], horizon_ticks: int) -> 
     return label
 
 
-def youden_threshold(scores: Any, labels: Any, *, minimum: float = 1e-3) -> dict[str, Any]:
+def youden_threshold(scores: Any, labels: Any, *, minimum: float = MIN_THRESHOLD) -> dict[str, Any]:
     """The threshold of max Youden's J for "score >= threshold" (ties: the highest).
 
     Args:
@@ -105,17 +129,142 @@ def _trace(record: Mapping[str, Any], name: str) -> list[float] | None:
     return (record.get("token_stats") or {}).get("traces", {}).get(name)
 
 
+def replay_shield(trace: Any, config: ShieldConfig) -> np.ndarray:
+    """``(T,)`` bool: the ticks a `RiskShield` of ``config`` overrides over one episode's risks."""
+    shield = RiskShield(config=config)
+    return np.array([shield.update(r) for r in np.asarray(trace, np.float64)], dtype=bool)
+
+
+def replay_rates(
+    traces: Sequence[Any],
+    thresholds: Any,
+    *,
+    min_hold_ticks: int = DEFAULT_RATES.ticks(0.5),
+) -> np.ndarray:
+    """The intervention rate of a `RiskShield` at each threshold, replayed over episodes.
+
+    The shield's state machine vectorised over the thresholds (exactly `RiskShield.update`, with
+    its default release `vlaad_plugin.shield.default_release`); it resets at each episode.
+
+    Args:
+        traces: per-episode risk traces, each ``(T_e,)``.
+        thresholds: ``(K,)`` thresholds in (0, 1].
+        min_hold_ticks: the shield's minimum hold.
+
+    Returns:
+        ``(K,)`` overridden ticks / all ticks (0.0 for no tick).
+    """
+    thr = np.asarray(thresholds, np.float64).reshape(-1)  # (K,)
+    rel = np.array([default_release(float(t)) for t in thr], np.float64)  # (K,)
+    overridden = np.zeros(thr.shape, np.int64)
+    ticks = 0
+    for trace in traces:
+        engaged = np.zeros(thr.shape, bool)
+        held = np.zeros(thr.shape, np.int64)
+        for r in np.asarray(trace, np.float64).reshape(-1):
+            engage = ~engaged & (r >= thr)
+            release = engaged & (held >= min_hold_ticks) & (r < rel)
+            engaged = (engaged & ~release) | engage
+            held = np.where(engage, 0, held) + engaged
+            overridden += engaged
+            ticks += 1
+    return overridden / ticks if ticks else np.zeros(thr.shape)
+
+
+def budget_threshold(
+    traces: Sequence[Any],
+    budget: float,
+    *,
+    min_hold_ticks: int = DEFAULT_RATES.ticks(0.5),
+    minimum: float = MIN_THRESHOLD,
+) -> dict[str, Any]:
+    """The lowest threshold whose replayed intervention rate (`replay_rates`) is <= ``budget``.
+
+    The candidates are the traces' own values (floored at ``minimum``): between two of them the
+    shield does the same. Returns ``{"threshold", "rate", "budget", "candidates"}``; ``threshold``
+    is None when no candidate fits (every level overrides more than the budget).
+    """
+    if not 0.0 <= budget <= 1.0:
+        raise ValueError(f"budget: expected an intervention rate in [0, 1], got {budget!r}")
+    values = [np.asarray(t, np.float64).reshape(-1) for t in traces]
+    cands = np.unique(np.maximum(np.concatenate(values), minimum)) if values else np.array([])
+    cands = cands[cands <= 1.0]
+    rates = replay_rates(values, cands, min_hold_ticks=min_hold_ticks)
+    fits = np.flatnonzero(rates <= budget)
+    out: dict[str, Any] = {"budget": float(budget), "candidates": int(cands.size)}
+    if fits.size == 0:
+        return {**out, "threshold": None, "rate": None}
+    best = int(fits[0])
+    return {**out, "threshold": float(cands[best]), "rate": float(rates[best])}
+
+
+def replay_summary(
+    traces: Sequence[Any], labels: Sequence[Any], config: ShieldConfig
+) -> dict[str, Any]:
+    """How a shield of ``config`` would have overridden recorded episodes (`replay_shield`).
+
+    Args:
+        traces: per-episode risk traces.
+        labels: per-episode ``(T_e,)`` bool, "a collision within the horizon" (`collision_within`).
+        config: the shield.
+
+    Returns:
+        ``{"intervention_rate", "tick_recall" (positive ticks overridden), "false_share"
+        (overridden ticks that are negative), "events", "event_recall" (collision events, i.e.
+        runs of positive ticks, with an override in them)}``; a ratio of nothing is None.
+    """
+    engaged = [replay_shield(t, config) for t in traces]
+    ys = [np.asarray(y, bool).reshape(-1) for y in labels]
+    on = np.concatenate(engaged) if engaged else np.zeros(0, bool)
+    y = np.concatenate(ys) if ys else np.zeros(0, bool)
+    events = caught = 0
+    for e, lab in zip(engaged, ys, strict=True):
+        starts = np.flatnonzero(lab & ~np.r_[False, lab[:-1]])
+        ends = np.flatnonzero(lab & ~np.r_[lab[1:], False]) + 1
+        for a, b in zip(starts, ends, strict=True):
+            events += 1
+            caught += int(e[a:b].any())
+
+    def ratio(a: int, b: int) -> float | None:
+        return a / b if b else None
+
+    return {
+        "intervention_rate": ratio(int(on.sum()), on.size),
+        "tick_recall": ratio(int((on & y).sum()), int(y.sum())),
+        "false_share": ratio(int((on & ~y).sum()), int(on.sum())),
+        "events": events,
+        "event_recall": ratio(caught, events),
+    }
+
+
 def calibrate_thresholds(
-    records: Sequence[Mapping[str, Any]], names: Sequence[str], horizon_ticks: int
+    records: Sequence[Mapping[str, Any]],
+    names: Sequence[str],
+    horizon_ticks: int,
+    *,
+    rule: str = "youden",
+    budget: float = 0.10,
+    min_hold_ticks: int = DEFAULT_RATES.ticks(0.5),
 ) -> dict[str, dict[str, Any]]:
-    """`youden_threshold` per risk trace over the ticks of ``records`` (training episodes).
+    """A shield threshold per risk trace over the ticks of ``records`` (training episodes).
 
     Args:
         records: episode records with per-tick traces: ``"risk"`` (the rollout's token trace)
             or ``token_stats["traces"][name]`` (`vlaad_plugin.adapters.shield.TracedAgent`).
         names: which traces to calibrate.
         horizon_ticks: the label horizon in ticks.
+        rule: ``"youden"`` (`youden_threshold`) or ``"budget"`` (`budget_threshold`).
+        budget: the ``"budget"`` rule's intervention budget (a fraction of ticks).
+        min_hold_ticks: the shield's minimum hold (the budget replay and `replay_summary`).
+
+    Returns:
+        Per name: ``rule``, ``threshold`` (the rule's; None: none found), ``positives``,
+        ``negatives``, ``episodes``, ``horizon_ticks``; the youden rule's ``j`` / ``tpr`` /
+        ``fpr``, or the budget rule's ``budget`` / ``rate`` / ``candidates`` with Youden's point
+        under ``youden``; and ``replay`` (`replay_summary` at the threshold, absent without one).
     """
+    if rule not in THRESHOLD_RULES:
+        raise ValueError(f"rule: expected one of {THRESHOLD_RULES}, got {rule!r}")
     out = {}
     for name in names:
         scores, labels = [], []
@@ -128,7 +277,16 @@ def calibrate_thresholds(
         if not scores:
             raise ValueError(f"no episode record carries a {name!r} risk trace")
         result = youden_threshold(np.concatenate(scores), np.concatenate(labels))
-        out[name] = {**result, "episodes": len(scores), "horizon_ticks": int(horizon_ticks)}
+        result = {**result, "rule": rule}
+        if rule == "budget":  # Youden's point is kept beside it, for comparison
+            youden = {k: result.pop(k) for k in ("threshold", "j", "tpr", "fpr")}
+            found = budget_threshold(scores, budget, min_hold_ticks=min_hold_ticks)
+            result = {**result, **found, "youden": youden}
+        result.update(episodes=len(scores), horizon_ticks=int(horizon_ticks))
+        if result["threshold"] is not None:
+            config = ShieldConfig(threshold=result["threshold"], min_hold_ticks=min_hold_ticks)
+            result["replay"] = replay_summary(scores, labels, config)
+        out[name] = result
     return out
 
 

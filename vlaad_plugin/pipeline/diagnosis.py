@@ -7,36 +7,54 @@ are untouched), for the rows `PipelinePreset.rows` (or ``vlaad demo --rows``) na
    (`Recipe.finetune_diagnosis`);
 2. the shield thresholds are calibrated on the *training* configurations: the pretrained policy
    drives `calibration_routes` (train-split configurations, their own seeds) while the VLAAD-MIL
-   token and the oracle watch (`vlaad_plugin.adapters.shield.TraceAgentFactory`); each
-   threshold maximises Youden's J of "a collision within the horizon"
-   (`vlaad_plugin.sim.oracle.DEFAULT_HORIZON_S`, 3 s;
-   `vlaad_plugin.closedloop.shield_metrics.calibrate_thresholds`); no collision in those
-   episodes, or no level better than chance (J <= 0): the documented fallback
-   `FALLBACK_THRESHOLD`, marked ``fallback`` in the stage info;
+   token and the oracle watch (`vlaad_plugin.adapters.shield.TraceAgentFactory`; their traces
+   are kept in ``eval/calibration_records.json``); `DiagnosisConfig.shield_rule` picks each
+   threshold (`vlaad_plugin.closedloop.shield_metrics.calibrate_thresholds`, labels "a collision
+   within the horizon", `vlaad_plugin.sim.oracle.DEFAULT_HORIZON_S` = 3 s):
+
+   - ``"budget"`` (the default): the lowest threshold whose replayed shield (threshold,
+     hysteresis, minimum hold) overrides at most `DiagnosisConfig.shield_budget` of the
+     calibration ticks (10 %): the most recall that fits the budget. The default because the
+     issue's shield target is stated at <= 10 % interventions, and because Youden's J weighs a
+     false override no more than a missed tick: on TF++ quick it chose 0.025 (token) and 0.010
+     (oracle), which overrode 70 % and 39 % of the evaluation ticks.
+   - ``"youden"``: the level of max Youden's J (TPR - FPR over ticks).
+
+   No threshold (no level within the budget; for Youden no collision, or J <= 0): the documented
+   fallback `FALLBACK_THRESHOLD`, marked ``fallback`` in the stage info;
 3. the rows are evaluated on the evaluation routes and seeds; the placebo replays the
    ``finetune_vlaad_mil`` row's risk traces, deranged over the evaluation episodes;
 4. the shield rows' intervention rate and false interventions (judged on the baseline row's
-   twin episodes) go to the stage info (and results.json's ``config.diagnosis``).
+   twin episodes) go to the stage info (and results.json's ``config.diagnosis``);
+5. one evaluation episode where a shield avoided its baseline twin's collision is replayed
+   (rollouts are seeded and deterministic) with frames, for
+   `vlaad_plugin.closedloop.figures.plot_shield_episode` (``plots/shield_episode_frames.png``).
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from vlaad_plugin import recipes
 from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.adapters.shield import ShieldAgentFactory, TraceAgentFactory
-from vlaad_plugin.closedloop.rollout import evaluate
+from vlaad_plugin.closedloop.figures import avoided_collision, plot_shield_episode
+from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate, run_episode
 from vlaad_plugin.closedloop.routes import Route, make_routes
 from vlaad_plugin.closedloop.shield_metrics import (
+    THRESHOLD_RULES,
     calibrate_thresholds,
     horizon_ticks,
     intervention_summary,
     shield_episode,
 )
 from vlaad_plugin.pipeline.rundir import RunDir
-from vlaad_plugin.pipeline.stages import read_records
+from vlaad_plugin.pipeline.stages import Evaluation, read_records, scorer_dirs
+from vlaad_plugin.rates import DEFAULT_RATES
 from vlaad_plugin.recipes.base import Recipe, StageContext
 from vlaad_plugin.recipes.diagnosis import (
     DIAGNOSIS_FINETUNE_ROWS,
@@ -48,20 +66,50 @@ from vlaad_plugin.recipes.diagnosis import (
 )
 from vlaad_plugin.shield import ShieldConfig
 from vlaad_plugin.sim.oracle import DEFAULT_HORIZON_S
+from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
 
 __all__ = [
     "CALIBRATION_SEED_BASE",
     "FALLBACK_THRESHOLD",
+    "DiagnosisConfig",
     "calibration_routes",
     "calibrate_shields",
     "diagnosis_stage",
+    "redraw_shield_episode",
+    "replay_shield_episode",
     "run_diagnosis",
 ]
 
 CALIBRATION_SEED_BASE = 9_500_000
 """Route seeds of the calibration episodes (disjoint from evaluation routes and policy data)."""
 FALLBACK_THRESHOLD = 0.5
-"""The shield threshold when the calibration cannot choose one (no collision, or J <= 0)."""
+"""The shield threshold when the calibration cannot choose one (see the module docstring)."""
+
+
+@dataclass(frozen=True)
+class DiagnosisConfig(StrictConfig):
+    """How the diagnosis stage's shield rows pick and run their shield (module docstring, 2).
+
+    Attributes:
+        shield_rule: ``"budget"`` (default) or ``"youden"``
+            (`vlaad_plugin.closedloop.shield_metrics.THRESHOLD_RULES`).
+        shield_budget: the budget rule's intervention budget, a fraction of calibration ticks.
+        shield_min_hold_ticks: the shield's minimum hold, in the calibration replay and in the
+            evaluated rows (`vlaad_plugin.shield.ShieldConfig.min_hold_ticks`).
+    """
+
+    shield_rule: str = "budget"
+    shield_budget: float = 0.10
+    shield_min_hold_ticks: int = DEFAULT_RATES.ticks(0.5)
+
+    def __post_init__(self) -> None:
+        check_choice(self, "shield_rule", THRESHOLD_RULES)
+        check_float(self, "shield_budget", minimum=0.0, maximum=1.0)
+        check_int(self, "shield_min_hold_ticks", minimum=1)
+
+    def shield(self, threshold: float) -> ShieldConfig:
+        """The rows' `ShieldConfig` at ``threshold``."""
+        return ShieldConfig(threshold=float(threshold), min_hold_ticks=self.shield_min_hold_ticks)
 
 
 def _resolved(path: Path | None) -> str | None:
@@ -79,10 +127,17 @@ def calibration_routes(train_configs: Sequence[str], preset: Any) -> list[Route]
 
 
 def calibrate_shields(
-    recipe: Recipe, ctx: StageContext, rollout: Any, *, executor: Any, progress: bool
+    recipe: Recipe,
+    ctx: StageContext,
+    rollout: Any,
+    *,
+    executor: Any,
+    progress: bool,
+    config: DiagnosisConfig | None = None,
 ) -> dict[str, Any]:
     """Thresholds of the token and oracle shields from the pretrained policy's training-config
-    episodes (see the module docstring)."""
+    episodes (see the module docstring); the episodes go to ``eval/calibration_records.json``."""
+    config = config or DiagnosisConfig()
     base = recipe.agent_factory(_resolved(ctx.policy_dirs["baseline"]), None)
     factory = TraceAgentFactory(
         base, _resolved(ctx.scorer_dirs["vlaad_mil"]), True, rollout.frame_stride
@@ -91,12 +146,25 @@ def calibrate_shields(
     records = evaluate(
         {"calibration": factory}, routes, [0], rollout, executor=executor, progress=progress
     )["calibration"]
-    found = calibrate_thresholds(records, ["token", "oracle"], horizon_ticks(rollout.control_hz))
+    atomic_write_json(ctx.root / "eval" / "calibration_records.json", records)
+    found = calibrate_thresholds(
+        records,
+        ["token", "oracle"],
+        horizon_ticks(rollout.control_hz),
+        rule=config.shield_rule,
+        budget=config.shield_budget,
+        min_hold_ticks=config.shield_min_hold_ticks,
+    )
+    criterion = {
+        "youden": "max Youden J of 'collision within horizon_s' over calibration ticks",
+        "budget": "lowest threshold whose replayed shield overrides <= budget of calibration ticks",
+    }[config.shield_rule]
     out: dict[str, Any] = {
         "routes": [r.name for r in routes],
         "collisions": sum(r["outcome"] == "collision" for r in records),
         "horizon_s": DEFAULT_HORIZON_S,
-        "criterion": "max Youden J of 'collision within horizon_s' over calibration ticks",
+        "criterion": criterion,
+        "config": config.to_dict(),
     }
     for name, result in found.items():
         threshold = result["threshold"]
@@ -109,7 +177,12 @@ def calibrate_shields(
 
 
 def _factories(
-    recipe: Recipe, ctx: StageContext, rows: Sequence[str], calibration: Mapping[str, Any], donor
+    recipe: Recipe,
+    ctx: StageContext,
+    rows: Sequence[str],
+    calibration: Mapping[str, Any],
+    donor: Any,
+    config: DiagnosisConfig,
 ) -> dict[str, Any]:
     mil_dir = _resolved(ctx.scorer_dirs["vlaad_mil"])
     factories: dict[str, Any] = {}
@@ -124,11 +197,105 @@ def _factories(
     base = recipe.agent_factory(_resolved(ctx.policy_dirs["baseline"]), None)
     for row, kind in SHIELD_ROWS:
         if row in rows:
-            config = ShieldConfig(threshold=float(calibration[kind]["used"]))
             factories[row] = ShieldAgentFactory(
-                base, kind, config, scorer_dir=mil_dir if kind == "token" else None
+                base,
+                kind,
+                config.shield(calibration[kind]["used"]),
+                scorer_dir=mil_dir if kind == "token" else None,
             )
     return factories
+
+
+def replay_shield_episode(
+    ev: Any,
+    factories: Mapping[str, Any],
+    records: Mapping[str, Sequence[Mapping[str, Any]]],
+    out: Mapping[str, Sequence[Mapping[str, Any]]],
+    path: Path,
+    thresholds: Mapping[str, float] | None = None,
+) -> dict[str, Any]:
+    """Replay, with frames, the episode a shield saved (`avoided_collision`) for the baseline
+    and the shield row, and plot both strips over the risk trace at ``path`` (``thresholds``:
+    the shield rows' thresholds, drawn as a line).
+
+    Returns:
+        What was drawn: ``row``, ``route``, ``seed``, whether each replay reproduced its
+        evaluation record (``replay_matches``: km and outcome), ``path``; or a ``note``.
+    """
+    rows = {"baseline": list(records.get("baseline", [])), **{k: list(v) for k, v in out.items()}}
+    found = avoided_collision({"rows": rows}, horizon_ticks=horizon_ticks(ev.rollout.control_hz))
+    if found is None:
+        return {"note": "no evaluation episode where a shield avoided its twin's collision"}
+    row, rec, twin = found
+    route = next(rt for rt in ev.routes if rt.name == rec["route"])
+    cfg = ev.rollout.replace(record_frames=True)
+    frames: dict[str, Any] = {}
+    matches: dict[str, bool] = {}
+    for name, factory, want in (
+        ("baseline", ev.factories["baseline"], twin),
+        (row, factories[row], rec),
+    ):
+        replay = run_episode(factory.build(), route, rec["seed"], cfg)
+        frames["baseline" if name == "baseline" else "shielded"] = replay.pop("frames")
+        matches[name] = bool(
+            abs(replay["km"] - want["km"]) < 1e-6 and replay["outcome"] == want["outcome"]
+        )
+    plot_shield_episode(
+        {"rows": rows},
+        path,
+        control_hz=cfg.control_hz,
+        frames=frames,
+        frame_stride=cfg.frame_stride,
+        episode=found,
+        threshold=(thresholds or {}).get(row),
+    )
+    return {
+        "row": row,
+        "route": rec["route"],
+        "seed": rec["seed"],
+        "replay_matches": matches,
+        "path": str(path),
+    }
+
+
+def redraw_shield_episode(root: str | Path, path: str | Path | None = None) -> dict[str, Any]:
+    """`replay_shield_episode` again from a finished run directory (its ``results.json``).
+
+    The agents are rebuilt from the run's checkpoints and the thresholds it recorded, so the
+    figure can be redrawn (e.g. for ``docs/``) without re-running the stage. ``path`` defaults
+    to ``ROOT/plots/shield_episode_frames.png``.
+    """
+    root = Path(root)
+    results = json.loads((root / "results.json").read_text())
+    recipe = recipes.get(results.get("policy", "tfpp"))
+    diag = results["config"]["diagnosis"]
+    config = DiagnosisConfig.from_dict(
+        diag["shield_calibration"].get("config", {"shield_rule": "youden"})
+    )
+    policies = root / f"policies{recipe.dir_suffix}"
+    base = recipe.agent_factory(_resolved(policies / "pretrained"), None)
+    mil_dir = _resolved(scorer_dirs(root)["vlaad_mil"])
+    factories = {
+        row: ShieldAgentFactory(
+            base,
+            kind,
+            config.shield(diag["shield"][row]["threshold"]),
+            scorer_dir=mil_dir if kind == "token" else None,
+        )
+        for row, kind in SHIELD_ROWS
+        if row in results["rows"]
+    }
+    ev = Evaluation(
+        routes=[Route.from_dict(r) for r in results["routes"]],
+        seeds=results["seeds"],
+        rollout=RolloutConfig.from_dict(results["config"]["rollout"]),
+        factories={"baseline": recipe.agent_factory(_resolved(policies / "pretrained"), None)},
+    )
+    rows = results["rows"]
+    thresholds = {row: diag["shield"][row]["threshold"] for row in factories}
+    path = Path(path) if path is not None else root / "plots" / "shield_episode_frames.png"
+    shielded = {row: rows[row] for row in factories}
+    return replay_shield_episode(ev, factories, rows, shielded, path, thresholds)
 
 
 def diagnosis_stage(
@@ -141,6 +308,7 @@ def diagnosis_stage(
     out_path: Path,
     executor: Any,
     progress: bool,
+    config: DiagnosisConfig | None = None,
 ) -> dict[str, Any]:
     """Train, calibrate and evaluate the diagnosis ``rows``; their records go to ``out_path``.
 
@@ -153,7 +321,9 @@ def diagnosis_stage(
         out_path: where the rows' records are written.
         executor: ``executor(fn, items)`` for episodes.
         progress: progress bars.
+        config: the shield rule (None: `DiagnosisConfig()`).
     """
+    config = config or DiagnosisConfig()
     info: dict[str, Any] = {"rows": list(rows)}
     if not rows:
         return info
@@ -163,10 +333,12 @@ def diagnosis_stage(
     calibration: dict[str, Any] = {}
     if any(r in rows for r, _ in SHIELD_ROWS):
         calibration = calibrate_shields(
-            recipe, ctx, ev.rollout, executor=executor, progress=progress
+            recipe, ctx, ev.rollout, executor=executor, progress=progress, config=config
         )
         info["shield_calibration"] = calibration
-    factories = _factories(recipe, ctx, rows, calibration, lambda: records[PLACEBO_DONOR_ROW])
+    factories = _factories(
+        recipe, ctx, rows, calibration, lambda: records[PLACEBO_DONOR_ROW], config
+    )
     out = evaluate(factories, ev.routes, ev.seeds, ev.rollout, executor=executor, progress=progress)
     for row, _ in SHIELD_ROWS:
         for rec in out.get(row, []):  # a key of its own: published results keep it
@@ -182,6 +354,13 @@ def diagnosis_stage(
         for row, kind in SHIELD_ROWS
         if row in out
     }
+    if info["shield"]:
+        shielded = {row: out[row] for row in info["shield"]}
+        path = ctx.root / "plots" / "shield_episode_frames.png"
+        thresholds = {row: s["threshold"] for row, s in info["shield"].items()}
+        info["shield_episode"] = replay_shield_episode(
+            ev, factories, records, shielded, path, thresholds
+        )
     info["episodes"] = sum(len(v) for v in out.values())
     return info
 
@@ -195,8 +374,12 @@ def run_diagnosis(
     *,
     executor: Any,
     progress: bool,
+    config: DiagnosisConfig | None = None,
 ) -> tuple[dict[str, list[dict[str, Any]]], dict[str, Any]]:
     """The ``diagnosis`` stage of a run (cached in ``run``) for the preset's rows.
+
+    Args:
+        config: the shield rule (None: `DiagnosisConfig()`, the budget rule at 10 %).
 
     Returns:
         ``(records of every row: the evaluate stage's and the diagnosis rows', stage info)``.
@@ -213,6 +396,7 @@ def run_diagnosis(
             out_path=out_path,
             executor=executor,
             progress=progress,
+            config=config,
         ),
     )
     rows = read_records(eval_path)
