@@ -8,15 +8,26 @@ per-episode records (`closedloop.tables`) and must appear verbatim in README.md.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 
 from vlaad_plugin.closedloop import tables
 from vlaad_plugin.closedloop.published import load_results
+from vlaad_plugin.closedloop.report import FORMAT as RESULTS_FORMAT
+from vlaad_plugin.pipeline import levers
 
 ROOT = Path(__file__).resolve().parents[1]
-RESULT_FILES = sorted((ROOT / "docs" / "results").glob("*.json"))
+
+
+def _is_closedloop(path: Path) -> bool:
+    """A closed-loop results file (the other files there hold scorer, camera or lever figures)."""
+    data = json.loads(path.read_text())
+    return isinstance(data, dict) and data.get("format") == RESULTS_FORMAT
+
+
+RESULT_FILES = [p for p in sorted((ROOT / "docs" / "results").glob("*.json")) if _is_closedloop(p)]
 
 
 def test_results_files_are_committed():
@@ -39,3 +50,20 @@ def test_readme_shows_the_tables_its_results_file_regenerates(path):
             f"README.md does not show the {name} that {path.relative_to(ROOT)} regenerates; "
             f"print it with `./run vlaad report {path.relative_to(ROOT)}`:\n{table}"
         )
+
+
+LEVER_FILES = [
+    p
+    for p in sorted((ROOT / "docs" / "results").glob("*.json"))
+    if json.loads(p.read_text()).get("format") == levers.FORMAT
+]
+
+
+@pytest.mark.parametrize("path", LEVER_FILES, ids=[p.stem for p in LEVER_FILES])
+def test_readme_shows_the_lever_table_its_results_file_regenerates(path):
+    readme = (ROOT / "README.md").read_text()
+    table = levers.lever_table(json.loads(path.read_text()))
+    assert table in readme, (
+        f"README.md does not show the lever table that {path.relative_to(ROOT)} regenerates:\n"
+        f"{table}"
+    )

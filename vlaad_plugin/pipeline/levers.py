@@ -506,7 +506,7 @@ def lever_table(results: Mapping[str, Any]) -> str:
     rows, cells = results["rows"], results["cells"]
     lines = [
         "| lever | row | DS | Col/km | ΔDS vs w/o [95 % CI] | p (> w/o) | ΔDS vs paper row (p) "
-        "| steps | risk max |Δw| / spread |",
+        "| steps | risk max Δw / spread |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     reference = results.get("reference", {})
@@ -538,8 +538,8 @@ def lever_table(results: Mapping[str, Any]) -> str:
     lines.append(
         f"{len(results['routes'])} routes x {len(results['seeds'])} seeds = {n} episodes per row; "
         "tests are route-paired (mean DS over seeds), one-sided Wilcoxon, bootstrap ci95 over "
-        "routes. risk max |Δw|: the largest change of any risk parameter; spread: "
-        "||Δ(1) - Δ(0)||, how far apart the token puts risk 0 and 1."
+        "routes. risk max Δw: the largest absolute change of any risk parameter; spread: "
+        "the norm of Δ(1) - Δ(0), how far apart the token puts risk 0 and 1."
     )
     return "\n".join(lines)
 
