@@ -194,3 +194,22 @@ def test_the_shield_episode_is_redrawn_from_a_run_directory(tfpp_run, tmp_path):
     assert drawn["row"] in ("baseline_shield", "baseline_oracle_shield")
     assert drawn["route"] == twin["route"] and (tmp_path / "episode.png").stat().st_size > 0
     assert set(drawn["replay_matches"]) == {"baseline", drawn["row"]}
+
+
+def test_shield_rule_flags_reach_the_preset_and_are_validated():
+    import argparse
+
+    from vlaad_plugin.pipeline import cli as demo_cli
+    from vlaad_plugin.pipeline.presets import DIAGNOSIS_FIELDS, PRESETS
+
+    parser = argparse.ArgumentParser()
+    demo_cli.add_arguments(parser)
+    args = parser.parse_args(["--shield-rule", "youden", "--shield-budget", "0.05"])
+    assert (args.shield_rule, args.shield_budget) == ("youden", 0.05)
+    preset = PRESETS["quick"]
+    assert (preset.shield_rule, preset.shield_budget) == ("budget", 0.10)
+    assert {"shield_rule", "shield_budget"} <= set(DIAGNOSIS_FIELDS)  # re-runs diagnosis only
+    with pytest.raises(ValueError, match="shield_rule"):
+        preset.replace(shield_rule="median")
+    with pytest.raises(ValueError, match="shield_budget"):
+        preset.replace(shield_budget=1.5)

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from vlaad_plugin import recipes
+from vlaad_plugin.closedloop.shield_metrics import THRESHOLD_RULES
 from vlaad_plugin.executors import add_executor_arguments, executor_from_args
 from vlaad_plugin.pipeline.presets import PRESETS
 from vlaad_plugin.pipeline.run import run_pipeline
@@ -59,6 +60,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "finetune_placebo, baseline_shield, baseline_oracle_shield (default: the preset's, none)",
     )
     parser.add_argument(
+        "--shield-rule",
+        default=None,
+        choices=THRESHOLD_RULES,
+        help="how the shield rows pick their threshold on the training configurations: budget "
+        "(the lowest whose replayed shield overrides at most --shield-budget of the ticks; the "
+        "default) or youden",
+    )
+    parser.add_argument(
+        "--shield-budget",
+        type=float,
+        default=None,
+        help="the budget rule's intervention budget, a fraction of ticks (default 0.10)",
+    )
+    parser.add_argument(
         "--scorers",
         default="train",
         choices=SCORER_SOURCES,
@@ -84,6 +99,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.rows is not None:
             preset = preset.replace(rows=parse_rows(args.rows))
+        if args.shield_rule is not None:
+            preset = preset.replace(shield_rule=args.shield_rule)
+        if args.shield_budget is not None:
+            preset = preset.replace(shield_budget=args.shield_budget)
         run_pipeline(
             preset,
             out,

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from vlaad_plugin.closedloop.shield_metrics import THRESHOLD_RULES
 from vlaad_plugin.recipes.base import RISK_INPUTS
 from vlaad_plugin.recipes.diagnosis import parse_rows
 from vlaad_plugin.strict import (
@@ -20,7 +21,7 @@ __all__ = ["DIAGNOSIS_FIELDS", "EVALUATION_FIELDS", "PRESETS", "PipelinePreset"]
 # Preset fields that only change the evaluation: a run directory can be re-evaluated with them.
 EVALUATION_FIELDS = ("n_routes", "n_seeds", "route_seconds", "workers")
 # Preset fields that only change the diagnosis rows: the diagnosis stage and the report re-run.
-DIAGNOSIS_FIELDS = ("rows",)
+DIAGNOSIS_FIELDS = ("rows", "shield_rule", "shield_budget")
 
 
 @dataclass(frozen=True)
@@ -57,6 +58,11 @@ class PipelinePreset(StrictConfig):
         rows: the optional diagnosis rows to run (`vlaad_plugin.recipes.diagnosis.DIAGNOSIS_ROWS`:
             ``finetune_oracle``, ``finetune_placebo``, ``baseline_shield``,
             ``baseline_oracle_shield``); none by default (``vlaad demo --rows all`` adds them).
+        shield_rule: how the shield rows' thresholds are chosen on the training configurations:
+            ``"budget"`` (the lowest threshold whose replayed shield overrides at most
+            ``shield_budget`` of the calibration ticks) or ``"youden"``
+            (`vlaad_plugin.pipeline.diagnosis.DiagnosisConfig`).
+        shield_budget: the budget rule's intervention budget, a fraction of ticks.
         notes: free-form notes.
     """
 
@@ -82,6 +88,8 @@ class PipelinePreset(StrictConfig):
     risk_lr_scale: float = 1.0
     risk_input: str = "probability"
     rows: tuple[str, ...] = ()
+    shield_rule: str = "budget"
+    shield_budget: float = 0.10
     notes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
@@ -92,6 +100,8 @@ class PipelinePreset(StrictConfig):
         check_choice(self, "scorer", ("embedded", "tiny"))
         check_choice(self, "policy", ("small", "default", "tiny"))
         check_choice(self, "risk_input", RISK_INPUTS)
+        check_choice(self, "shield_rule", THRESHOLD_RULES)
+        check_float(self, "shield_budget", minimum=0.0, maximum=1.0)
         check_float(self, "risk_lr_scale", minimum=0.0, inclusive=False)
         for name in (
             "head_epochs",

@@ -15,7 +15,7 @@ from vlaad_plugin import recipes
 from vlaad_plugin.closedloop.routes import make_routes
 from vlaad_plugin.executors import LocalExecutor
 from vlaad_plugin.pipeline import stages as S
-from vlaad_plugin.pipeline.diagnosis import run_diagnosis
+from vlaad_plugin.pipeline.diagnosis import DiagnosisConfig, run_diagnosis
 from vlaad_plugin.pipeline.presets import PipelinePreset
 from vlaad_plugin.pipeline.report import finalise_timings, write_report
 from vlaad_plugin.pipeline.rundir import RunDir
@@ -170,7 +170,10 @@ def run_pipeline(
         "evaluate",
         lambda: S.evaluate_stage(ev, eval_path, executor=pool, progress=progress),
     )
-    rows, dinfo = run_diagnosis(run, recipe, ctx, ev, eval_path, executor=pool, progress=progress)
+    shield = DiagnosisConfig(shield_rule=preset.shield_rule, shield_budget=preset.shield_budget)
+    rows, dinfo = run_diagnosis(
+        run, recipe, ctx, ev, eval_path, executor=pool, progress=progress, config=shield
+    )
     notes, extra = _report_inputs(recipe, ctx, preset, clips, ev, sinfo)
     extra.update(workers=workers, seed=seed)
     if dinfo.get("rows"):
