@@ -43,6 +43,8 @@ from vlaad_plugin.sim.oracle import DEFAULT_HORIZON_S
 
 __all__ = [
     "THRESHOLD_RULES",
+    "DEFAULT_BUDGET",
+    "DEFAULT_SHIELD_RULE",
     "budget_threshold",
     "calibrate_thresholds",
     "collision_steps",
@@ -58,6 +60,10 @@ __all__ = [
 
 
 THRESHOLD_RULES = ("youden", "budget")
+DEFAULT_BUDGET = 0.10
+"""The ``"budget"`` rule's default intervention budget: the issue's target is stated at 10 %."""
+DEFAULT_SHIELD_RULE = "budget"
+"""The rule the diagnosis rows use unless told otherwise (Youden picked 70 % / 39 % overrides)."""
 """How `calibrate_thresholds` picks a shield threshold (see the module docstring)."""
 MIN_THRESHOLD = 1e-3
 """The lowest threshold either rule returns (a shield's threshold must be > 0)."""
@@ -243,7 +249,7 @@ def calibrate_thresholds(
     horizon_ticks: int,
     *,
     rule: str = "youden",
-    budget: float = 0.10,
+    budget: float = DEFAULT_BUDGET,
     min_hold_ticks: int = DEFAULT_RATES.ticks(0.5),
 ) -> dict[str, dict[str, Any]]:
     """A shield threshold per risk trace over the ticks of ``records`` (training episodes).

@@ -46,6 +46,8 @@ from vlaad_plugin.closedloop.figures import avoided_collision, plot_shield_episo
 from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate, run_episode
 from vlaad_plugin.closedloop.routes import Route, make_routes
 from vlaad_plugin.closedloop.shield_metrics import (
+    DEFAULT_BUDGET,
+    DEFAULT_SHIELD_RULE,
     THRESHOLD_RULES,
     calibrate_thresholds,
     horizon_ticks,
@@ -98,8 +100,8 @@ class DiagnosisConfig(StrictConfig):
             evaluated rows (`vlaad_plugin.shield.ShieldConfig.min_hold_ticks`).
     """
 
-    shield_rule: str = "budget"
-    shield_budget: float = 0.10
+    shield_rule: str = DEFAULT_SHIELD_RULE
+    shield_budget: float = DEFAULT_BUDGET
     shield_min_hold_ticks: int = DEFAULT_RATES.ticks(0.5)
 
     def __post_init__(self) -> None:

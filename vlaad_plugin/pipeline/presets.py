@@ -5,7 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from vlaad_plugin.closedloop.shield_metrics import THRESHOLD_RULES
+from vlaad_plugin.closedloop.shield_metrics import (
+    DEFAULT_BUDGET,
+    DEFAULT_SHIELD_RULE,
+    THRESHOLD_RULES,
+)
 from vlaad_plugin.recipes.base import RISK_INPUTS
 from vlaad_plugin.recipes.diagnosis import parse_rows
 from vlaad_plugin.strict import (
@@ -88,8 +92,8 @@ class PipelinePreset(StrictConfig):
     risk_lr_scale: float = 1.0
     risk_input: str = "probability"
     rows: tuple[str, ...] = ()
-    shield_rule: str = "budget"
-    shield_budget: float = 0.10
+    shield_rule: str = DEFAULT_SHIELD_RULE
+    shield_budget: float = DEFAULT_BUDGET
     notes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
