@@ -30,7 +30,7 @@ def data(tmp_path_factory):
 
 
 def test_objective_choices_and_validation():
-    assert BACKBONE_OBJECTIVES == ("detect", "anticipate", "causal")
+    assert BACKBONE_OBJECTIVES == ("detect", "anticipate", "causal", "oracle")
     assert BackboneTrainConfig().objective == "detect"  # the paper's stays the default
     with pytest.raises(ValueError, match="objective"):
         BackboneTrainConfig(objective="dense")

@@ -51,6 +51,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "camera_scaling_range=[0.8,1.25] --set camera_centering_jitter=0.05",
     )
     parser.add_argument(
+        "--record-oracle",
+        action="store_true",
+        default=None,
+        help="record the privileged oracle risk of every clip frame (meta['oracle_risk']): the "
+        "target of --backbone-objective oracle and the streaming metrics' oracle row",
+    )
+    parser.add_argument(
         "--set",
         action="append",
         default=[],
@@ -64,7 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     config = preset(args.preset)
     changes = {}
-    for name in ("seed", "frame_size", "captions", "failing_agent", "camera"):
+    for name in ("seed", "frame_size", "captions", "failing_agent", "camera", "record_oracle"):
         value = getattr(args, name)
         if value is not None:
             changes[name] = value

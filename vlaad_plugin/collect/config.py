@@ -10,7 +10,7 @@ from vlaad_plugin.rates import DEFAULT_RATES, Rates
 from vlaad_plugin.sim.cameras import CAMERAS
 from vlaad_plugin.sim.clocks import check_simulation_hz
 from vlaad_plugin.sim.scenarios import SCENARIOS
-from vlaad_plugin.strict import StrictConfig, check_choice, check_int
+from vlaad_plugin.strict import StrictConfig, check_bool, check_choice, check_int
 
 __all__ = ["CollectConfig", "PRESETS", "preset"]
 
@@ -27,8 +27,8 @@ _TUPLE_FIELDS = (
     "camera_scaling_range",
 )
 # written by `to_dict` only when not at their defaults: a default collection's config, card and
-# resume check stay as before the camera option existed
-_CAMERA_FIELDS = ("camera", "camera_scaling_range", "camera_centering_jitter")
+# resume check stay as before the camera and oracle options existed
+_OPTIONAL_FIELDS = ("camera", "camera_scaling_range", "camera_centering_jitter", "record_oracle")
 _INT_BOUNDS = (
     ("failure_episodes", 0, 100_000),
     ("val_failure_episodes", 0, 100_000),
@@ -106,6 +106,11 @@ class CollectConfig(StrictConfig):
             log-uniformly per episode from this range (``(1, 1)``: stock exactly).
         camera_centering_jitter: stock cameras move each centering coordinate by up to this
             much (uniform, per episode).
+        record_oracle: also record, per clip frame, the privileged oracle risk of the filmed
+            vehicle (`vlaad_plugin.sim.oracle.oracle_risk`, read off the simulator's state at
+            that frame) in ``meta["oracle_risk"]``: the dense target of the ``"oracle"``
+            backbone objective and the oracle reference row of the streaming metrics. Off by
+            default (a default collection stays byte-identical).
     """
 
     name: str = "custom"
@@ -151,6 +156,7 @@ class CollectConfig(StrictConfig):
     camera: str = "sim"
     camera_scaling_range: tuple[float, float] = (1.0, 1.0)
     camera_centering_jitter: float = 0.0
+    record_oracle: bool = False
 
     def __post_init__(self) -> None:
         for name in _TUPLE_FIELDS:  # from_dict / JSON give lists
@@ -176,6 +182,7 @@ class CollectConfig(StrictConfig):
                 f"{_MULTI_AGENT_SCENARIOS}, got {bad}"
             )
         check_choice(self, "captions", ("template", "ollama"))
+        check_bool(self, "record_oracle")
         self._check_camera()
         # The clocks must fit together (checked again by make_env, but fail before any work).
         check_simulation_hz(self.rates, self.simulation_hz)
@@ -219,10 +226,10 @@ class CollectConfig(StrictConfig):
         check_number(self, "camera_centering_jitter", minimum=0.0, maximum=0.4)
 
     def to_dict(self) -> dict[str, Any]:
-        """Every field as JSON types; the camera fields only when not at their defaults."""
+        """Every field as JSON types; the camera and oracle fields only when not at their defaults."""
         d = super().to_dict()
         for f in fields(self):
-            if f.name in _CAMERA_FIELDS and getattr(self, f.name) == f.default:
+            if f.name in _OPTIONAL_FIELDS and getattr(self, f.name) == f.default:
                 del d[f.name]
         return d
 

@@ -31,6 +31,7 @@ from vlaad_plugin.sim import (
     render_frame,
     stock_camera,
 )
+from vlaad_plugin.sim.oracle import oracle_risk
 
 __all__ = [
     "Shard",
@@ -179,6 +180,14 @@ def _film(env, cameras, vehicle) -> list[np.ndarray]:
     ]
 
 
+def _oracle(env, vehicle) -> float:
+    """The filmed vehicle's privileged oracle risk now, rounded for the manifest (a crashed
+    vehicle has no risk left to predict: 1)."""
+    if vehicle.crashed:
+        return 1.0
+    return round(oracle_risk(env, vehicle=vehicle), 4)
+
+
 def _json_safe(obj):
     return json.loads(
         json.dumps(obj, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
@@ -228,6 +237,7 @@ def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int
     stride = env.frame_stride
     frames = [[_film(env, cameras, v if n > 1 else None)] for v in vehicles]
     facts = [[frame_facts(env, k)] for k in range(n)]
+    oracle = [[_oracle(env, v)] for v in vehicles] if config.record_oracle else None
     collisions: list[dict | None] = [None] * n
     ticks = 0
     while True:
@@ -253,6 +263,8 @@ def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int
             for k, v in enumerate(vehicles):
                 frames[k].append(_film(env, cameras, v if n > 1 else None))
                 facts[k].append(frame_facts(env, k))
+                if oracle is not None:
+                    oracle[k].append(_oracle(env, v))
         n_frames = len(frames[0])
         done = [c is not None and n_frames > c["frame"] + post_frames for c in collisions]
         if shard.role == "failure" and all(done):
@@ -266,12 +278,10 @@ def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int
     sim_s = float(env.unwrapped.time)
     scenario_config = env.scenario_config
     (penv or env).close()
-    return (
-        frames,
-        facts,
-        collisions,
-        {"sim_s": round(sim_s, 3), "ticks": ticks, "scenario_config": scenario_config},
-    )
+    ep = {"sim_s": round(sim_s, 3), "ticks": ticks, "scenario_config": scenario_config}
+    if oracle is not None:
+        ep["oracle_risk"] = oracle  # per vehicle, per frame
+    return frames, facts, collisions, ep
 
 
 def run_shard(
@@ -371,6 +381,8 @@ class _ShardClips:
         }
         if shard.agents > 1:
             meta.update({"agent_index": k, "controlled_vehicles": shard.agents})
+        if "oracle_risk" in self.ep:
+            meta["oracle_risk"] = self.ep["oracle_risk"][k][start : start + L]
         source = "highway-env" if shard.agents == 1 else "highway-env-multiagent"
         if self.camera is not None:
             meta["frame_size"] = [self.camera.screen_height, self.camera.screen_width]

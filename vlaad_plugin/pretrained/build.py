@@ -36,6 +36,7 @@ from vlaad_plugin.data.manifest import read_manifest
 from vlaad_plugin.pipeline.stages import split_counts
 from vlaad_plugin.scorer import VLAADScorer
 from vlaad_plugin.training import cli as train_cli
+from vlaad_plugin.training.streaming_eval import ORACLE_ROW
 
 __all__ = [
     "COLLECT_PRESET",
@@ -232,7 +233,7 @@ def _seed_line(stream: dict[str, Any]) -> str:
     """The shipped head's own streaming figures (one seed, not the mean) and how firm the choice
     is against the runner-up."""
     one = stream["variants"][MAIN_VARIANT]["per_seed"][SEED]["overall"]
-    means = {v: _means(stream, v)["window_auc"] for v in stream["variants"]}
+    means = {v: _means(stream, v)["window_auc"] for v in stream["variants"] if v != ORACLE_ROW}
     runner = max((v for v in means if v != MAIN_VARIANT), key=means.get)
     std = stream["variants"][MAIN_VARIANT]["mean_std"]["window_auc"]["std"]
     return (

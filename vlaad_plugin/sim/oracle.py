@@ -94,12 +94,14 @@ def _axis_window(p: np.ndarray, v: np.ndarray, bound: np.ndarray) -> tuple[np.nd
     return lo, hi
 
 
-def time_to_collision(env: Any, config: OracleConfig | None = None) -> float:
+def time_to_collision(env: Any, config: OracleConfig | None = None, vehicle: Any = None) -> float:
     """Seconds until the ego's box first overlaps an actor's under constant velocities.
 
     Args:
         env: a `vlaad_plugin.sim.make_env` env (or its unwrapped highway-env env).
         config: the horizon and margin (default `OracleConfig()`).
+        vehicle: whose time to collision (default: the env's ego, ``unwrapped.vehicle``; any
+            other controlled vehicle of a multi-agent env).
 
     Returns:
         The time to collision in ``[0, horizon_s]``, or ``inf`` when no contact is predicted
@@ -107,7 +109,7 @@ def time_to_collision(env: Any, config: OracleConfig | None = None) -> float:
     """
     config = config or OracleConfig()
     u = env.unwrapped if hasattr(env, "unwrapped") else env
-    ego = u.vehicle
+    ego = u.vehicle if vehicle is None else vehicle
     actors = _actors(u, ego)
     if not actors:
         return math.inf
@@ -122,10 +124,10 @@ def time_to_collision(env: Any, config: OracleConfig | None = None) -> float:
     return float(hits.min()) if hits.size else math.inf
 
 
-def oracle_risk(env: Any, config: OracleConfig | None = None) -> float:
+def oracle_risk(env: Any, config: OracleConfig | None = None, vehicle: Any = None) -> float:
     """``clip(1 - ttc / horizon_s, 0, 1)`` of `time_to_collision` (see the module docstring)."""
     config = config or OracleConfig()
-    ttc = time_to_collision(env, config)
+    ttc = time_to_collision(env, config, vehicle)
     if math.isinf(ttc):
         return 0.0
     return float(min(1.0, max(0.0, 1.0 - ttc / config.horizon_s)))

@@ -7,7 +7,11 @@ of `ScorerConfig.embedded()` on the training split with a temporary adapter + de
 Objectives (`BackboneTrainConfig.objective`): ``"detect"`` (the paper's, the default) and
 ``"anticipate"`` draw two windows per training clip; ``"causal"`` draws the token's own windows
 (K consecutive frames ending at a frame of a whole training episode, `training.episodes`),
-labelled by whether a collision follows within the horizon, balanced positive / negative.
+labelled by whether a collision follows within the horizon, balanced positive / negative;
+``"oracle"`` draws the same windows with a dense soft target instead: the privileged oracle risk
+(`vlaad_plugin.sim.oracle`, recorded at collection with ``record_oracle``) at the window's last
+frame, half of each step from windows with a nonzero oracle risk. The oracle is a training
+signal only (simulation-privileged, like a teacher): the scorer still sees frames alone.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from vlaad_plugin.training.anticipation import window_labels
 from vlaad_plugin.training.cache import LoadedManifest, clip_window_indices, pad_to_window
 from vlaad_plugin.training.episodes import (
     causal_window_index,
+    episode_oracle,
     load_episode_frames,
     stitch_episodes,
 )
@@ -40,7 +45,7 @@ __all__ = [
     "train_backbone",
 ]
 
-BACKBONE_OBJECTIVES = ("detect", "anticipate", "causal")
+BACKBONE_OBJECTIVES = ("detect", "anticipate", "causal", "oracle")
 """Values of `BackboneTrainConfig.objective` (``"detect"``: the paper's)."""
 
 
@@ -60,7 +65,10 @@ class BackboneTrainConfig(StrictConfig):
             positive and ``batch_clips`` negative causal windows of whole training episodes
             (the windows the token scores; positive iff a collision follows within
             ``horizon_s`` after the last frame, windows at or after impact left out), each
-            aligned to its episode's caption.
+            aligned to its episode's caption; or ``"oracle"``: the same windows, each with its
+            last frame's recorded oracle risk in [0, 1] as a soft BCE target (``batch_clips``
+            windows with a nonzero risk and ``batch_clips`` with zero risk per step; needs a
+            collection made with ``record_oracle``).
         horizon_s: H for ``"anticipate"`` and ``"causal"``.
     """
 
@@ -95,9 +103,20 @@ def model_input_frames(scorer, frames: np.ndarray) -> torch.Tensor:
 
 class CausalWindows:
     """The training episodes' frames (model input, uint8) and their causal windows, split into
-    anticipation positives and negatives (the ``"causal"`` objective)."""
+    anticipation positives and negatives (the ``"causal"`` objective), or with ``oracle`` into
+    windows with a nonzero / zero oracle risk at their last frame, the risk as the target (the
+    ``"oracle"`` objective)."""
 
-    def __init__(self, scorer, manifest, records, train_idx, horizon_s: float, skip_bad: bool):
+    def __init__(
+        self,
+        scorer,
+        manifest,
+        records,
+        train_idx,
+        horizon_s: float,
+        skip_bad: bool,
+        oracle: bool = False,
+    ):
         k = scorer.config.num_frames
         picked = [records[i] for i in train_idx]
         row = {id(r): j for j, r in enumerate(picked)}  # record -> its row in train_idx
@@ -105,8 +124,15 @@ class CausalWindows:
         self.windows: list[torch.Tensor] = []  # per episode (L, K) frame indices
         self.caption_row: list[int] = []  # per episode: the clip whose caption it is aligned to
         self.bad: list[str] = []
+        self.targets: list[np.ndarray] = []  # per episode (L,) float32 target of each window end
         pos, neg = [], []
         for ep in stitch_episodes(picked):
+            risk = episode_oracle(ep) if oracle else None
+            if oracle and risk is None:
+                raise ValueError(
+                    f"{manifest.path}: episode {ep.episode_id!r} has no recorded oracle risk; "
+                    "the 'oracle' objective needs a collection made with --record-oracle"
+                )
             try:
                 frames = load_episode_frames(ep, manifest.root)
             except (ValueError, OSError) as err:
@@ -124,6 +150,11 @@ class CausalWindows:
             self.caption_row.append(row[id(rec)])
             ends = np.arange(len(frames))
             labels, valid = window_labels(ends, ep.collision_frame, ep.fps, horizon_s)
+            target = labels.astype(np.float32)
+            if risk is not None:  # the oracle's risk, and "nonzero" as the stratum
+                target = risk[: len(frames)]
+                labels = (target > 0).astype(np.int8)
+            self.targets.append(target)
             for t in ends[valid]:
                 (pos if labels[t] else neg).append((e, int(t)))
         self.pos = np.asarray(pos, dtype=np.int64).reshape(-1, 2)  # (n_pos, 2) episode, end
@@ -133,12 +164,13 @@ class CausalWindows:
 
     def draw(self, rng: np.random.Generator, n: int):
         """``n`` positive and ``n`` negative windows (all from one class when the other is
-        missing): ``(windows (2n, K, S, S, 3) uint8, labels (2n,), caption rows (2n,))``."""
-        pools = [(p, v) for p, v in ((self.pos, 1.0), (self.neg, 0.0)) if len(p)]
+        missing): ``(windows (2n, K, S, S, 3) uint8, targets (2n,), caption rows (2n,))``;
+        targets are 0/1 labels, or the oracle risks with ``oracle``."""
+        pools = [p for p in (self.pos, self.neg) if len(p)]
         per = 2 * n // len(pools)
-        drawn = np.concatenate([p[rng.integers(0, len(p), per)] for p, _ in pools])  # (2n, 2)
+        drawn = np.concatenate([p[rng.integers(0, len(p), per)] for p in pools])  # (2n, 2)
         x = torch.stack([self.frames[e][self.windows[e][t]] for e, t in drawn])  # (2n, K, S, S, 3)
-        y = torch.cat([torch.full((per,), v) for _, v in pools])  # (2n,)
+        y = torch.tensor([float(self.targets[e][t]) for e, t in drawn])  # (2n,)
         rows = torch.tensor([self.caption_row[e] for e, _ in drawn])
         return x, y, rows
 
@@ -235,8 +267,11 @@ def _optimizer(scorer, weighting, config: BackboneTrainConfig) -> torch.optim.Ad
 def _batch_source(scorer, manifest, records, train_idx, config, rng, skip_bad, hold_bytes):
     """``(draw, pos_weight, skipped)`` of the objective: ``draw()`` gives one step's
     ``(windows, labels, caption rows)`` or None, ``skipped()`` the unreadable clips' ids."""
-    if config.objective == "causal":
-        windows = CausalWindows(scorer, manifest, records, train_idx, config.horizon_s, skip_bad)
+    if config.objective in ("causal", "oracle"):
+        oracle = config.objective == "oracle"
+        windows = CausalWindows(
+            scorer, manifest, records, train_idx, config.horizon_s, skip_bad, oracle
+        )
         return (lambda: windows.draw(rng, config.batch_clips)), None, lambda: sorted(windows.bad)
     k = scorer.config.num_frames
     horizon = config.horizon_s if config.objective == "anticipate" else None

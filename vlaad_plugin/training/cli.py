@@ -95,12 +95,13 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         "--backbone-objective",
         # = backbone_training.BACKBONE_OBJECTIVES (not imported: it loads torch; `--help` stays
         # instant); tests/test_train_cli.py checks that the two agree.
-        choices=("detect", "anticipate", "causal"),
+        choices=("detect", "anticipate", "causal", "oracle"),
         default="detect",
         help="positive snippet of the backbone training: containing the collision (detect, the "
         "paper's), ending within the horizon before it (anticipate), or causal: the token's own "
         "windows over whole training episodes, positive iff a collision follows within the "
-        "horizon, balanced",
+        "horizon, balanced; oracle: the same windows regressed to the privileged oracle risk "
+        "recorded by `vlaad collect --record-oracle` (a training signal only)",
     )
     parser.add_argument(
         "--balance-agents",

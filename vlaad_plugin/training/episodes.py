@@ -38,6 +38,7 @@ __all__ = [
     "EpisodeEmbeddings",
     "stitch_episodes",
     "load_episode_frames",
+    "episode_oracle",
     "causal_window_index",
     "embed_episodes",
     "episode_traces",
@@ -154,6 +155,20 @@ def load_episode_frames(
             frames = np.zeros((episode.length, *clip.shape[1:]), dtype=clip.dtype)
         frames[offset : offset + len(clip)] = clip[: episode.length - offset]
     return frames
+
+
+def episode_oracle(episode: Episode) -> np.ndarray | None:
+    """The stretch's per-frame oracle risk ``(length,)`` from its clips' ``meta["oracle_risk"]``
+    (collected with ``record_oracle``), or None when any clip lacks it."""
+    if not episode.parts:
+        return None
+    out = np.zeros(episode.length, dtype=np.float32)
+    for rec, offset in episode.parts:
+        risk = (rec.meta or {}).get("oracle_risk")
+        if not isinstance(risk, list):
+            return None
+        out[offset : offset + len(risk)] = np.asarray(risk, np.float32)[: episode.length - offset]
+    return out
 
 
 def causal_window_index(length: int, num_frames: int) -> np.ndarray:

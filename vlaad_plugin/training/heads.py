@@ -75,6 +75,7 @@ ROW_NAMES = {
     "full": "**VLAAD (Full Model, MIL)**",
     "anticipation": "Anticipation (windows, H)",
     "anticipation_mil": "Anticipation-MIL (bags within H)",
+    "oracle": "oracle risk (privileged reference, not a scorer)",
 }
 
 

@@ -28,6 +28,7 @@ from vlaad_plugin.training.cache import LoadedManifest
 from vlaad_plugin.training.episodes import (
     EpisodeEmbeddings,
     embed_episodes,
+    episode_oracle,
     episode_traces,
     stitch_episodes,
 )
@@ -40,7 +41,9 @@ from vlaad_plugin.training.streaming import (
 )
 
 __all__ = [
+    "ORACLE_ROW",
     "STREAM_KEYS",
+    "oracle_traces",
     "StreamingConfig",
     "resolve_horizon",
     "episode_captions",
@@ -141,6 +144,26 @@ def _split_index(emb: EpisodeEmbeddings, split: str) -> list[int]:
     return [i for i, e in enumerate(emb.episodes) if e.split == split]
 
 
+ORACLE_ROW = "oracle"
+"""Variant key of the streaming reference row read off the recorded oracle risk (a collection
+made with ``record_oracle``): what a scorer that matched the privileged oracle would score."""
+
+
+def oracle_traces(emb: EpisodeEmbeddings, select: Sequence[int]) -> list[RiskTrace] | None:
+    """`RiskTrace` of the recorded oracle risk per selected episode, or None when any lacks it."""
+    traces = []
+    for i in select:
+        ep = emb.episodes[i]
+        risk = episode_oracle(ep)
+        if risk is None:
+            return None
+        meta = {"split": ep.split}
+        traces.append(
+            RiskTrace(ep.episode_id, risk, ep.fps, ep.collision_frame, ep.scenario, ep.agent, meta)
+        )
+    return traces
+
+
 def _aggregate(per_seed: list[dict]) -> dict[str, dict[str, float]]:
     out = {}
     for key in STREAM_KEYS:
@@ -156,7 +179,8 @@ def streaming_evaluation(
     config: StreamingConfig,
     horizon_s: float,
 ) -> tuple[dict[str, Any], dict[str, list[RiskTrace]]]:
-    """Streaming metrics of every trained head (zero-shot rows are left out).
+    """Streaming metrics of every trained head (zero-shot rows are left out), plus the
+    `ORACLE_ROW` reference when every episode has a recorded oracle risk.
 
     Returns:
         ``(summary, traces)``: the JSON-ready summary (per variant: per seed overall / per
@@ -187,13 +211,9 @@ def streaming_evaluation(
         "variants": {},
     }
     traces_out: dict[str, list[RiskTrace]] = {}
-    for res in results:
-        if res.variant == "zero_shot":
-            continue
-        head = head_from_result(scorer, res)
-        val_traces = episode_traces(head, emb, val)
+
+    def add(variant: str, seed: int, val_traces, test_traces) -> None:
         threshold = select_threshold(val_traces, horizon_s, config.rule, config.recall)
-        test_traces = episode_traces(head, emb, test)
         report = streaming_report(
             test_traces,
             threshold,
@@ -201,9 +221,18 @@ def streaming_evaluation(
             tolerance_s=config.tolerance_s,
             recall=config.recall,
         )
-        bucket = summary["variants"].setdefault(res.variant, {"per_seed": []})
-        bucket["per_seed"].append({"seed": res.seed, "threshold": threshold, **report})
-        traces_out.setdefault(res.variant, test_traces)
+        bucket = summary["variants"].setdefault(variant, {"per_seed": []})
+        bucket["per_seed"].append({"seed": seed, "threshold": threshold, **report})
+        traces_out.setdefault(variant, test_traces)
+
+    for res in results:
+        if res.variant == "zero_shot":
+            continue
+        head = head_from_result(scorer, res)
+        add(res.variant, res.seed, episode_traces(head, emb, val), episode_traces(head, emb, test))
+    oracle_val, oracle_test = oracle_traces(emb, val), oracle_traces(emb, test)
+    if oracle_val is not None and oracle_test is not None:  # the privileged reference row
+        add(ORACLE_ROW, 0, oracle_val, oracle_test)
     for bucket in summary["variants"].values():
         bucket["mean_std"] = _aggregate(bucket["per_seed"])
     return summary, traces_out
