@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
-from golden.regenerate import golden_rows
+from golden.regenerate import golden_rows, mismatch
 
 from vlaad_plugin import pipeline
 from vlaad_plugin.closedloop import report as R
@@ -15,7 +15,8 @@ GOLDEN = Path(__file__).resolve().parent / "golden"
 
 
 def assert_matches_golden(results: dict, policy: str) -> None:
-    """Every per-episode record equals the committed golden smoke run of ``policy``.
+    """Every per-episode record equals the committed golden smoke run of ``policy`` (floats to
+    `golden.regenerate.FLOAT_REL_TOL`).
 
     Regenerate with ``./run python tests/golden/regenerate.py`` when a change is meant to alter
     the smoke results, and say why in the commit.
@@ -25,7 +26,8 @@ def assert_matches_golden(results: dict, policy: str) -> None:
     got = json.loads(json.dumps(golden_rows(results), sort_keys=True))
     assert got.keys() == golden["rows"].keys()
     for row, records in golden["rows"].items():
-        assert got[row] == records, f"{policy} row {row}: per-episode records differ from golden"
+        diff = mismatch(got[row], records, row)
+        assert diff is None, f"{policy}: per-episode records differ from golden at {diff}"
 
 
 @pytest.fixture(scope="module")

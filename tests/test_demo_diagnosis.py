@@ -8,7 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from golden.regenerate import golden_rows
+from golden.regenerate import golden_rows, mismatch
 
 from vlaad_plugin import pipeline
 from vlaad_plugin.closedloop import report as R
@@ -33,7 +33,8 @@ def _check_run(out: Path, policy: str) -> dict:
     golden = json.loads((GOLDEN / f"smoke-{policy}.json").read_text())["rows"]
     got = json.loads(json.dumps(golden_rows(results), sort_keys=True))
     for row in R.ROWS:  # the paper's rows are untouched by the diagnosis rows
-        assert got[row] == golden[row], f"{policy} {row} differs from golden"
+        diff = mismatch(got[row], golden[row], row)
+        assert diff is None, f"{policy}: differs from golden at {diff}"
     diag = results["config"]["diagnosis"]
     stages = json.loads((out / "stages.json").read_text())
     token_steps = stages["finetune"]["info"]["finetune_vlaad_mil"]["steps"]

@@ -12,6 +12,7 @@ says why.
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import sys
 import tempfile
@@ -23,6 +24,40 @@ HERE = Path(__file__).resolve().parent
 POLICIES = ("tfpp", "sb3", "lerobot")
 # Wall-clock measurements in an episode record: they differ on every run.
 VOLATILE_KEYS = frozenset({"timing_ms", "seconds", "wall_s", "per_tick_ms"})
+
+
+# Floats agree to this relative tolerance across machines: the same code and seeds gave driving
+# scores up to 1.4e-5 apart (relative; a LeRobot fine-tune, 1.3e-7 for TF++) on two CPU models,
+# whose BLAS kernels differ; structure, outcomes, ticks and infractions must still match exactly.
+FLOAT_REL_TOL = 1e-3
+
+
+def mismatch(got, golden, where: str = "") -> str | None:
+    """Where ``got`` first differs from ``golden`` (None: equal): structure, strings, ints and
+    bools exactly, floats within `FLOAT_REL_TOL` (relative) or 1e-9 (absolute)."""
+    if isinstance(golden, float) and isinstance(got, (int, float)) and not isinstance(got, bool):
+        if math.isclose(got, golden, rel_tol=FLOAT_REL_TOL, abs_tol=1e-9):
+            return None
+        return f"{where}: {got!r} != {golden!r}"
+    if isinstance(golden, dict) and isinstance(got, dict):
+        if got.keys() != golden.keys():
+            return f"{where}: keys {sorted(got)} != {sorted(golden)}"
+        for k in golden:
+            found = mismatch(got[k], golden[k], f"{where}.{k}")
+            if found:
+                return found
+        return None
+    if isinstance(golden, list) and isinstance(got, list):
+        if len(got) != len(golden):
+            return f"{where}: {len(got)} items != {len(golden)}"
+        for i, (a, b) in enumerate(zip(got, golden, strict=True)):
+            found = mismatch(a, b, f"{where}[{i}]")
+            if found:
+                return found
+        return None
+    return (
+        None if got == golden and type(got) is type(golden) else f"{where}: {got!r} != {golden!r}"
+    )
 
 
 def golden_rows(results: dict) -> dict[str, list[dict]]:
