@@ -61,3 +61,10 @@ def test_failing_agent_gives_normal_clips_of_its_collision_free_stretch(tmp_path
     # the same shard without the flag writes exactly the collision clips, unchanged
     again = collect_shard(plain, shard, tmp_path / "b")
     assert [r.to_json() for r in again] == [r.to_json() for r in col]
+
+
+def test_large_is_medium_with_twice_the_events_and_the_oracle_recorded():
+    large, medium = PRESETS["large"], PRESETS["medium"]
+    same = medium.replace(failure_episodes=7, val_failure_episodes=3, test_failure_episodes=4)
+    assert make_shards(large) == make_shards(same)  # the same episodes as `--preset medium --set`
+    assert large.record_oracle and not medium.record_oracle
