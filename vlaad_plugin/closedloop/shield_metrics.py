@@ -5,7 +5,7 @@ after it: a collision logged at tick ``c`` (the rollout counts ticks from 1 afte
 it happened in step ``c - 1``) makes ticks ``c - horizon .. c - 1`` positive.
 
 **Threshold** (`calibrate_thresholds`), over the ticks of episodes driven on the *training*
-configurations (never the evaluation routes), by one of two rules (`THRESHOLD_RULES`):
+configurations (never the evaluation routes), by one of three rules (`THRESHOLD_RULES`):
 
 - ``"youden"`` (`youden_threshold`): the risk level that maximises Youden's J = TPR - FPR of
   "risk >= threshold" against those labels; ties go to the higher threshold (fewer
@@ -15,6 +15,13 @@ configurations (never the evaluation routes), by one of two rules (`THRESHOLD_RU
   machine (`vlaad_plugin.shield.RiskShield`: threshold, hysteresis, minimum hold) replayed over
   the recorded traces (`replay_rates`), so it counts the held ticks too. No level within the
   budget: no threshold.
+- ``"driven"``: the budget rule's threshold is only the start of an ascending ladder
+  (`driven_ladder`: it, then the calibration risk quantiles at 1 - budget/2, 1 - budget/4, ...)
+  that the caller *drives*: the shield in closed loop on the same training configurations
+  (`vlaad_plugin.pipeline.diagnosis`; no simulation here). A replayed shield under-counts its
+  overrides: braking keeps the time to collision short, and the shielded car outlives its
+  unshielded twin. Given the driven rate of each candidate, the threshold is the first that fits
+  the budget (`driven_threshold`); none fits: the last, marked as not ``within_budget``.
 
 No threshold is ``None``, and the caller says which default it used. Either rule reports the
 replayed shield at its threshold (`replay_summary`): intervention rate, tick recall (positive
@@ -25,7 +32,10 @@ with an override within the horizon before them).
 overridden; an override at tick ``t`` is a *false intervention* when the same route and seed
 driven without the shield (the baseline row: the same episode up to the first override, the sim
 is deterministic) has no collision within the horizon after ``t``. Also reported: the share of
-shielded episodes whose unshielded twin never collided (``false_episode_rate``).
+shielded episodes whose unshielded twin never collided (``false_episode_rate``). Beside them
+(additive): ``unjudged_interventions``, overrides at ticks at or after the twin's end (the shielded
+car outlived it: no label exists there, and they count as false above), and the intervention rate
+over the ticks the twin also drove (``paired_ticks``, ``paired_intervention_rate``).
 """
 
 from __future__ import annotations
@@ -49,6 +59,8 @@ __all__ = [
     "calibrate_thresholds",
     "collision_steps",
     "collision_within",
+    "driven_ladder",
+    "driven_threshold",
     "horizon_ticks",
     "intervention_summary",
     "replay_rates",
@@ -59,12 +71,14 @@ __all__ = [
 ]
 
 
-THRESHOLD_RULES = ("youden", "budget")
+THRESHOLD_RULES = ("youden", "budget", "driven")
+"""How `calibrate_thresholds` picks a shield threshold (see the module docstring)."""
 DEFAULT_BUDGET = 0.10
 """The ``"budget"`` rule's default intervention budget: the issue's target is stated at 10 %."""
 DEFAULT_SHIELD_RULE = "budget"
 """The rule the diagnosis rows use unless told otherwise (Youden picked 70 % / 39 % overrides)."""
-"""How `calibrate_thresholds` picks a shield threshold (see the module docstring)."""
+DRIVEN_LADDER_SIZE = 6
+"""At most this many candidates the ``"driven"`` rule drives (the replayed threshold included)."""
 MIN_THRESHOLD = 1e-3
 """The lowest threshold either rule returns (a shield's threshold must be > 0)."""
 
@@ -204,6 +218,77 @@ def budget_threshold(
     return {**out, "threshold": float(cands[best]), "rate": float(rates[best])}
 
 
+def driven_ladder(
+    traces: Sequence[Any],
+    start: float | None,
+    budget: float,
+    *,
+    size: int = DRIVEN_LADDER_SIZE,
+    minimum: float = MIN_THRESHOLD,
+) -> list[float]:
+    """The ``"driven"`` rule's candidate thresholds, ascending: ``start``, then risk quantiles.
+
+    After ``start`` (the budget rule's replayed threshold) come the quantiles of the pooled
+    calibration risks at 1 - budget/2, 1 - budget/4, ... (the ticks' own values, floored at
+    ``minimum``, at most 1), each kept only when above the last kept one; at most ``size`` in all.
+
+    Args:
+        traces: per-episode risk traces, each ``(T_e,)``.
+        start: the first candidate; None (the budget rule found none): no ladder.
+        budget: the intervention budget in [0, 1].
+        size: the most candidates.
+        minimum: the lowest threshold.
+
+    Returns:
+        Strictly increasing thresholds in (0, 1], ``start`` first (empty when ``start`` is None).
+    """
+    if not 0.0 <= budget <= 1.0:
+        raise ValueError(f"budget: expected an intervention rate in [0, 1], got {budget!r}")
+    if size < 1:
+        raise ValueError(f"size: expected at least 1 candidate, got {size!r}")
+    if start is None:
+        return []
+    values = np.concatenate([np.asarray(t, np.float64).reshape(-1) for t in traces] or [[]])
+    ladder = [float(start)]
+    if values.size == 0:
+        return ladder
+    for k in range(1, 53):  # 1 - budget / 2**k reaches 1.0 in float64 by k = 53
+        level = 1.0 - budget / 2.0**k
+        q = float(min(1.0, max(minimum, np.quantile(values, level, method="higher"))))
+        if q > ladder[-1]:
+            ladder.append(q)
+        if len(ladder) == size or level >= 1.0:
+            break
+    return ladder
+
+
+def driven_threshold(ladder: Sequence[Mapping[str, Any]], budget: float) -> dict[str, Any]:
+    """The first candidate of a driven ladder whose driven intervention rate is <= ``budget``.
+
+    Args:
+        ladder: the candidates driven, ascending: each ``{"threshold", "rate", ...}`` (``rate``:
+            interventions / ticks over the driven calibration episodes).
+        budget: the intervention budget.
+
+    Returns:
+        ``{"threshold", "rate", "index", "within_budget"}``: the first that fits; none fits: the
+        last, with ``within_budget`` False; an empty ladder: ``threshold`` None.
+    """
+    thresholds = [float(c["threshold"]) for c in ladder]
+    if any(b <= a for a, b in zip(thresholds, thresholds[1:], strict=False)):
+        raise ValueError(f"ladder: expected strictly increasing thresholds, got {thresholds}")
+    if not ladder:
+        return {"threshold": None, "rate": None, "index": None, "within_budget": False}
+    fits = [i for i, c in enumerate(ladder) if float(c["rate"]) <= budget]
+    index = fits[0] if fits else len(ladder) - 1
+    return {
+        "threshold": thresholds[index],
+        "rate": float(ladder[index]["rate"]),
+        "index": index,
+        "within_budget": bool(fits),
+    }
+
+
 def replay_summary(
     traces: Sequence[Any], labels: Sequence[Any], config: ShieldConfig
 ) -> dict[str, Any]:
@@ -251,6 +336,7 @@ def calibrate_thresholds(
     rule: str = "youden",
     budget: float = DEFAULT_BUDGET,
     min_hold_ticks: int = DEFAULT_RATES.ticks(0.5),
+    driven: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
 ) -> dict[str, dict[str, Any]]:
     """A shield threshold per risk trace over the ticks of ``records`` (training episodes).
 
@@ -259,15 +345,22 @@ def calibrate_thresholds(
             or ``token_stats["traces"][name]`` (`vlaad_plugin.adapters.shield.TracedAgent`).
         names: which traces to calibrate.
         horizon_ticks: the label horizon in ticks.
-        rule: ``"youden"`` (`youden_threshold`) or ``"budget"`` (`budget_threshold`).
-        budget: the ``"budget"`` rule's intervention budget (a fraction of ticks).
+        rule: ``"youden"`` (`youden_threshold`), ``"budget"`` (`budget_threshold`) or
+            ``"driven"`` (the module docstring).
+        budget: the ``"budget"`` / ``"driven"`` rules' intervention budget (a fraction of ticks).
         min_hold_ticks: the shield's minimum hold (the budget replay and `replay_summary`).
+        driven: the ``"driven"`` rule's driven candidates per name (a prefix of its ``ladder``,
+            each ``{"threshold", "rate", ...}``); a name without them keeps the ladder's start.
 
     Returns:
         Per name: ``rule``, ``threshold`` (the rule's; None: none found), ``positives``,
         ``negatives``, ``episodes``, ``horizon_ticks``; the youden rule's ``j`` / ``tpr`` /
         ``fpr``, or the budget rule's ``budget`` / ``rate`` / ``candidates`` with Youden's point
-        under ``youden``; and ``replay`` (`replay_summary` at the threshold, absent without one).
+        under ``youden``; the driven rule has the budget rule's keys, its replayed point under
+        ``replayed`` (``threshold``, ``rate``), the candidates under ``ladder``, the driven ones
+        under ``driven`` (None: not driven) and ``within_budget`` (`driven_threshold`), with
+        ``rate`` the driven rate at ``threshold``; and ``replay`` (`replay_summary` at the
+        threshold, absent without one).
     """
     if rule not in THRESHOLD_RULES:
         raise ValueError(f"rule: expected one of {THRESHOLD_RULES}, got {rule!r}")
@@ -284,16 +377,47 @@ def calibrate_thresholds(
             raise ValueError(f"no episode record carries a {name!r} risk trace")
         result = youden_threshold(np.concatenate(scores), np.concatenate(labels))
         result = {**result, "rule": rule}
-        if rule == "budget":  # Youden's point is kept beside it, for comparison
+        if rule in ("budget", "driven"):  # Youden's point is kept beside it, for comparison
             youden = {k: result.pop(k) for k in ("threshold", "j", "tpr", "fpr")}
             found = budget_threshold(scores, budget, min_hold_ticks=min_hold_ticks)
             result = {**result, **found, "youden": youden}
+        if rule == "driven":
+            result.update(_driven(result, scores, budget, (driven or {}).get(name)))
         result.update(episodes=len(scores), horizon_ticks=int(horizon_ticks))
         if result["threshold"] is not None:
             config = ShieldConfig(threshold=result["threshold"], min_hold_ticks=min_hold_ticks)
             result["replay"] = replay_summary(scores, labels, config)
         out[name] = result
     return out
+
+
+def _driven(
+    replayed: Mapping[str, Any],
+    scores: Sequence[Any],
+    budget: float,
+    rows: Sequence[Mapping[str, Any]] | None,
+) -> dict[str, Any]:
+    """The driven rule's keys from the budget rule's result and the driven candidates."""
+    ladder = driven_ladder(scores, replayed["threshold"], budget)
+    out: dict[str, Any] = {
+        "replayed": {"threshold": replayed["threshold"], "rate": replayed["rate"]},
+        "ladder": ladder,
+        "driven": None,
+        "within_budget": replayed["threshold"] is not None,
+    }
+    if rows is None:  # not driven (yet): the ladder's start, the replayed point
+        return out
+    got = [float(r["threshold"]) for r in rows]
+    if got != ladder[: len(got)]:
+        raise ValueError(f"driven: expected a prefix of the ladder {ladder}, got thresholds {got}")
+    pick = driven_threshold(rows, budget)
+    return {
+        **out,
+        "driven": [dict(r) for r in rows],
+        "threshold": pick["threshold"],
+        "rate": pick["rate"],
+        "within_budget": pick["within_budget"],
+    }
 
 
 def shield_episode(record: Mapping[str, Any]) -> dict[str, Any] | None:
@@ -317,26 +441,43 @@ def intervention_summary(
             interventions are judged on the shielded episodes themselves (an undercount of the
             right calls: an avoided collision leaves no label).
         horizon_ticks: the horizon of "a collision within" in ticks.
+
+    Returns:
+        ``episodes``, ``ticks``, ``interventions``, ``intervention_rate``,
+        ``false_interventions`` (overrides at ticks without a twin collision within the horizon
+        after them, the unjudged ones included), ``false_intervention_rate`` (of the
+        interventions), ``episodes_with_interventions``, ``false_episode_rate``, ``judged_on``,
+        ``horizon_ticks``; and ``unjudged_interventions`` (overrides at ticks at or after the
+        twin's end), ``paired_ticks`` (ticks the twin also drove; an episode that never
+        intervened and has no twin is left out) and ``paired_intervention_rate`` (overrides
+        at those ticks / ``paired_ticks``).
     """
     twins = {(r["route"], r["seed"]): r for r in (baseline or [])}
     ticks = interventions = false = 0
     shielded_eps = false_eps = 0
+    unjudged = paired_ticks = paired_interventions = 0
     for rec in records:
         log = shield_episode(rec)
         if log is None:
             raise ValueError(f"record {rec.get('route')}#{rec.get('seed')} has no shield log")
         ticks += int(log["ticks"])
         interventions += int(log["interventions"])
-        if not log["interventions"]:
-            continue
         twin = twins.get((rec["route"], rec["seed"])) if baseline is not None else rec
+        if not log["interventions"]:
+            if twin is not None:
+                paired_ticks += min(int(log["ticks"]), int(twin.get("ticks", log["ticks"])))
+            continue
         if twin is None:
             raise ValueError(f"no baseline episode for {rec['route']} seed {rec['seed']}")
         steps = collision_steps(twin)
         n = max(int(log["ticks"]), int(twin.get("ticks", 0)))
         label = collision_within(n, steps, horizon_ticks)
+        twin_end = int(twin.get("ticks", log["ticks"]))  # the twin drove ticks 0 .. twin_end - 1
+        paired_ticks += min(int(log["ticks"]), twin_end)
         for start, end in log["intervals"]:
             false += int((~label[start:end]).sum())
+            unjudged += max(0, int(end) - max(int(start), twin_end))
+            paired_interventions += max(0, min(int(end), twin_end) - int(start))
         shielded_eps += 1
         false_eps += int(not steps)
     return {
@@ -350,4 +491,7 @@ def intervention_summary(
         "false_episode_rate": false_eps / shielded_eps if shielded_eps else 0.0,
         "judged_on": "baseline" if baseline is not None else "shielded episodes",
         "horizon_ticks": int(horizon_ticks),
+        "unjudged_interventions": unjudged,
+        "paired_ticks": paired_ticks,
+        "paired_intervention_rate": (paired_interventions / paired_ticks if paired_ticks else 0.0),
     }

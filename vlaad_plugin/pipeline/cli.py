@@ -65,13 +65,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=THRESHOLD_RULES,
         help="how the shield rows pick their threshold on the training configurations: budget "
         "(the lowest whose replayed shield overrides at most --shield-budget of the ticks; the "
-        "default) or youden",
+        "default), youden, or driven (from budget's threshold up a ladder until the shield driven "
+        "on the calibration routes overrides at most --shield-budget)",
     )
     parser.add_argument(
         "--shield-budget",
         type=float,
         default=None,
-        help="the budget rule's intervention budget, a fraction of ticks (default 0.10)",
+        help="the budget / driven rules' intervention budget, a fraction of ticks (default 0.10)",
     )
     parser.add_argument(
         "--scorers",

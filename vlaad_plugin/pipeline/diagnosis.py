@@ -19,6 +19,17 @@ are untouched), for the rows `PipelinePreset.rows` (or ``vlaad demo --rows``) na
      false override no more than a missed tick: on TF++ quick it chose 0.025 (token) and 0.010
      (oracle), which overrode 70 % and 39 % of the evaluation ticks.
    - ``"youden"``: the level of max Youden's J (TPR - FPR over ticks).
+   - ``"driven"``: the budget rule's replayed threshold starts an ascending ladder
+     (`vlaad_plugin.closedloop.shield_metrics.driven_ladder`: it, then the calibration risk
+     quantiles at 1 - budget/2, 1 - budget/4, ..., at most 6) that is *driven*: the shield
+     (built as the shield rows are) drives the same calibration routes at each candidate in
+     turn (`drive_ladder`), and the first whose driven intervention rate (interventions / ticks
+     of the driven episodes' shield logs) is <= the budget is taken; none fits: the last, marked
+     ``fallback``. A replayed shield under-counts: braking keeps the time to collision short and
+     the shielded car outlives its unshielded twin (TF++ oracle shield: 9.9 % replayed, 30.2 %
+     driven). The driven candidates (threshold, driven rate, episodes, collisions, ...) are
+     recorded under ``driven`` in the stage info, their episodes in
+     ``eval/calibration_driven_records.json``.
 
    No threshold (no level within the budget; for Youden no collision, or J <= 0): the documented
    fallback `FALLBACK_THRESHOLD`, marked ``fallback`` in the stage info;
@@ -77,6 +88,7 @@ __all__ = [
     "calibration_routes",
     "calibrate_shields",
     "diagnosis_stage",
+    "drive_ladder",
     "redraw_shield_episode",
     "replay_shield_episode",
     "run_diagnosis",
@@ -93,9 +105,11 @@ class DiagnosisConfig(StrictConfig):
     """How the diagnosis stage's shield rows pick and run their shield (module docstring, 2).
 
     Attributes:
-        shield_rule: ``"budget"`` (default) or ``"youden"``
-            (`vlaad_plugin.closedloop.shield_metrics.THRESHOLD_RULES`).
-        shield_budget: the budget rule's intervention budget, a fraction of calibration ticks.
+        shield_rule: ``"budget"`` (default), ``"youden"`` or ``"driven"`` (the budget rule's
+            threshold, raised along a ladder until the *driven* shield fits the budget; module
+            docstring, 2; `vlaad_plugin.closedloop.shield_metrics.THRESHOLD_RULES`).
+        shield_budget: the budget / driven rules' intervention budget, a fraction of
+            calibration ticks.
         shield_min_hold_ticks: the shield's minimum hold, in the calibration replay and in the
             evaluated rows (`vlaad_plugin.shield.ShieldConfig.min_hold_ticks`).
     """
@@ -128,6 +142,96 @@ def calibration_routes(train_configs: Sequence[str], preset: Any) -> list[Route]
     )
 
 
+def _shield_factory(
+    base: Any, kind: str, threshold: float, mil_dir: str | None, config: DiagnosisConfig
+) -> ShieldAgentFactory:
+    """The shield row of risk source ``kind`` over the pretrained policy ``base``."""
+    return ShieldAgentFactory(
+        base,
+        kind,
+        config.shield(threshold),
+        scorer_dir=mil_dir if kind == "token" else None,
+    )
+
+
+def _driven_row(
+    threshold: float,
+    records: Sequence[Mapping[str, Any]],
+    twins: Sequence[Mapping[str, Any]],
+    horizon: int,
+) -> dict[str, Any]:
+    """One driven ladder candidate: its driven intervention rate and what the episodes did."""
+    summary = intervention_summary(records, twins, horizon)
+    return {
+        "threshold": float(threshold),
+        "rate": summary["intervention_rate"],
+        "episodes": len(records),
+        "collisions": sum(r["outcome"] == "collision" for r in records),
+        "ticks": summary["ticks"],
+        "interventions": summary["interventions"],
+        "paired_intervention_rate": summary["paired_intervention_rate"],
+        "unjudged_interventions": summary["unjudged_interventions"],
+        "false_intervention_rate": summary["false_intervention_rate"],
+    }
+
+
+def drive_ladder(
+    recipe: Recipe,
+    ctx: StageContext,
+    rollout: Any,
+    routes: Sequence[Route],
+    twins: Sequence[Mapping[str, Any]],
+    ladders: Mapping[str, Sequence[float]],
+    *,
+    executor: Any,
+    progress: bool,
+    config: DiagnosisConfig,
+) -> tuple[dict[str, list[dict[str, Any]]], dict[str, list[dict[str, Any]]]]:
+    """Drive the ``"driven"`` rule's ladders on the calibration ``routes`` (seed 0).
+
+    Each step drives, for every risk source still over the budget, its next candidate (all
+    sources in one `evaluate`); a source stops at its first candidate whose driven intervention
+    rate is <= ``config.shield_budget``, or at the end of its ladder.
+
+    Args:
+        recipe: the stack's recipe (the pretrained policy under the shield).
+        ctx: the recipe's stage context.
+        rollout: the rollout settings of the evaluation.
+        routes: the calibration routes (`calibration_routes`), never the evaluation routes.
+        twins: the unshielded calibration records of ``routes`` (the paired rates).
+        ladders: per risk source (``"token"`` / ``"oracle"``), its ascending candidates.
+        executor: ``executor(fn, items)`` for episodes.
+        progress: progress bars.
+        config: the shield (minimum hold) and the budget.
+
+    Returns:
+        ``(driven candidates per source: `_driven_row`, their episodes keyed "SOURCE@THRESHOLD")``.
+    """
+    base = recipe.agent_factory(_resolved(ctx.policy_dirs["baseline"]), None)
+    mil_dir = _resolved(ctx.scorer_dirs["vlaad_mil"])
+    horizon = horizon_ticks(rollout.control_hz)
+    driven: dict[str, list[dict[str, Any]]] = {kind: [] for kind in ladders}
+    episodes: dict[str, list[dict[str, Any]]] = {}
+    for step in range(max((len(v) for v in ladders.values()), default=0)):
+        todo = {
+            kind: float(ladder[step])
+            for kind, ladder in ladders.items()
+            if step < len(ladder)
+            and not (driven[kind] and driven[kind][-1]["rate"] <= config.shield_budget)
+        }
+        if not todo:
+            break
+        factories = {
+            kind: _shield_factory(base, kind, threshold, mil_dir, config)
+            for kind, threshold in todo.items()
+        }
+        out = evaluate(factories, routes, [0], rollout, executor=executor, progress=progress)
+        for kind, threshold in todo.items():
+            driven[kind].append(_driven_row(threshold, out[kind], twins, horizon))
+            episodes[f"{kind}@{threshold:.6g}"] = out[kind]
+    return driven, episodes
+
+
 def calibrate_shields(
     recipe: Recipe,
     ctx: StageContext,
@@ -136,9 +240,14 @@ def calibrate_shields(
     executor: Any,
     progress: bool,
     config: DiagnosisConfig | None = None,
+    sources: Sequence[str] = ("token", "oracle"),
 ) -> dict[str, Any]:
     """Thresholds of the token and oracle shields from the pretrained policy's training-config
-    episodes (see the module docstring); the episodes go to ``eval/calibration_records.json``."""
+    episodes (see the module docstring); the episodes go to ``eval/calibration_records.json``.
+
+    ``sources``: the risk sources whose shield rows will run; the ``"driven"`` rule drives only
+    their ladders (the others keep the ladder's start, with ``driven`` None).
+    """
     config = config or DiagnosisConfig()
     base = recipe.agent_factory(_resolved(ctx.policy_dirs["baseline"]), None)
     factory = TraceAgentFactory(
@@ -149,17 +258,39 @@ def calibrate_shields(
         {"calibration": factory}, routes, [0], rollout, executor=executor, progress=progress
     )["calibration"]
     atomic_write_json(ctx.root / "eval" / "calibration_records.json", records)
-    found = calibrate_thresholds(
-        records,
-        ["token", "oracle"],
-        horizon_ticks(rollout.control_hz),
-        rule=config.shield_rule,
-        budget=config.shield_budget,
-        min_hold_ticks=config.shield_min_hold_ticks,
-    )
+
+    def thresholds(driven: Mapping[str, Any] | None = None) -> dict[str, dict[str, Any]]:
+        return calibrate_thresholds(
+            records,
+            ["token", "oracle"],
+            horizon_ticks(rollout.control_hz),
+            rule=config.shield_rule,
+            budget=config.shield_budget,
+            min_hold_ticks=config.shield_min_hold_ticks,
+            driven=driven,
+        )
+
+    found = thresholds()
+    if config.shield_rule == "driven":
+        ladders = {kind: found[kind]["ladder"] for kind in ("token", "oracle") if kind in sources}
+        driven, episodes = drive_ladder(
+            recipe,
+            ctx,
+            rollout,
+            routes,
+            records,
+            ladders,
+            executor=executor,
+            progress=progress,
+            config=config,
+        )
+        atomic_write_json(ctx.root / "eval" / "calibration_driven_records.json", episodes)
+        found = thresholds(driven)
     criterion = {
         "youden": "max Youden J of 'collision within horizon_s' over calibration ticks",
         "budget": "lowest threshold whose replayed shield overrides <= budget of calibration ticks",
+        "driven": "first threshold of a ladder from the budget rule's whose driven shield "
+        "overrides <= budget of the driven calibration ticks",
     }[config.shield_rule]
     out: dict[str, Any] = {
         "routes": [r.name for r in routes],
@@ -173,7 +304,8 @@ def calibrate_shields(
         out[name] = {
             **result,
             "used": FALLBACK_THRESHOLD if threshold is None else threshold,
-            "fallback": threshold is None,
+            # the driven rule's last candidate when none fits is used, but marked
+            "fallback": threshold is None or not result.get("within_budget", True),
         }
     return out
 
@@ -199,12 +331,7 @@ def _factories(
     base = recipe.agent_factory(_resolved(ctx.policy_dirs["baseline"]), None)
     for row, kind in SHIELD_ROWS:
         if row in rows:
-            factories[row] = ShieldAgentFactory(
-                base,
-                kind,
-                config.shield(calibration[kind]["used"]),
-                scorer_dir=mil_dir if kind == "token" else None,
-            )
+            factories[row] = _shield_factory(base, kind, calibration[kind]["used"], mil_dir, config)
     return factories
 
 
@@ -335,7 +462,13 @@ def diagnosis_stage(
     calibration: dict[str, Any] = {}
     if any(r in rows for r, _ in SHIELD_ROWS):
         calibration = calibrate_shields(
-            recipe, ctx, ev.rollout, executor=executor, progress=progress, config=config
+            recipe,
+            ctx,
+            ev.rollout,
+            executor=executor,
+            progress=progress,
+            config=config,
+            sources=[kind for row, kind in SHIELD_ROWS if row in rows],
         )
         info["shield_calibration"] = calibration
     factories = _factories(

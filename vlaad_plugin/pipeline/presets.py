@@ -64,9 +64,11 @@ class PipelinePreset(StrictConfig):
             ``baseline_oracle_shield``); none by default (``vlaad demo --rows all`` adds them).
         shield_rule: how the shield rows' thresholds are chosen on the training configurations:
             ``"budget"`` (the lowest threshold whose replayed shield overrides at most
-            ``shield_budget`` of the calibration ticks) or ``"youden"``
+            ``shield_budget`` of the calibration ticks), ``"youden"``, or ``"driven"`` (the
+            budget rule's threshold, raised along a ladder until the shield *driven* on the
+            calibration routes overrides at most ``shield_budget``)
             (`vlaad_plugin.pipeline.diagnosis.DiagnosisConfig`).
-        shield_budget: the budget rule's intervention budget, a fraction of ticks.
+        shield_budget: the budget / driven rules' intervention budget, a fraction of ticks.
         notes: free-form notes.
     """
 
