@@ -42,17 +42,22 @@ def _risk_of(rec) -> list[float]:
     return [round(float(v), 4) for v in out]
 
 
+def _with_oracle(path):
+    """A copy of the manifest ``path`` whose clips record `_risk_of` as their oracle risk."""
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    for rec in lines:
+        rec["meta"] = {**(rec.get("meta") or {}), "oracle_risk": _risk_of(rec)}
+    out = path.parent / "with_oracle.jsonl"
+    out.write_text("".join(json.dumps(r) + "\n" for r in lines))
+    return out
+
+
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("oracle")
     path = write_synthetic_manifest(root, 4, 3, length=LENGTH, size=SIZE, seed=1)
     plain = load_manifest(path)
-    lines = [json.loads(line) for line in path.read_text().splitlines()]
-    for rec in lines:
-        rec["meta"] = {**(rec.get("meta") or {}), "oracle_risk": _risk_of(rec)}
-    with_oracle = root / "with_oracle.jsonl"
-    with_oracle.write_text("".join(json.dumps(r) + "\n" for r in lines))
-    man = load_manifest(with_oracle)
+    man = load_manifest(_with_oracle(path))
     scorer = VLAADScorer(ScorerConfig.tiny(text_encoder="minilm"))
     train = np.array([i for i, r in enumerate(man.records) if r.split == "train"])
     return man, plain, scorer, train
@@ -177,3 +182,23 @@ def test_oracle_reference_traces_are_the_recorded_risk(data):
         assert tr.collision_tick == ep.collision_frame and tr.hz == ep.fps
     none = stitch_episodes(plain.records)
     assert oracle_traces(_Episodes(none), range(len(none))) is None
+
+
+# ----------------------------------------------------------------------------- redraw
+def test_redraw_draws_chosen_heads_beside_the_oracle(tmp_path):
+    from vlaad_plugin.cli import main as vlaad
+    from vlaad_plugin.training import streaming_eval as SE
+
+    path = write_synthetic_manifest(tmp_path / "ds", 10, 10, length=LENGTH, size=SIZE, seed=0)
+    man = load_manifest(_with_oracle(path))
+    run = tmp_path / "run"
+    args = ["--preset", "tiny", "--backbone-steps", "2", "--backbone-batch", "2", "--epochs",
+            "2", "--seeds", "1", "--variants", "full,anticipation", "--quiet", "--threads", "1",
+            "--backbone-objective", "oracle", "--no-plots"]  # fmt: skip
+    assert vlaad(["train", "--manifest", str(man.path), "--out", str(run), *args]) == 0
+    summary = json.loads((run / "metrics.json").read_text())["streaming"]
+    assert ORACLE_ROW in summary["variants"]  # the reference row of a recorded collection
+    png = tmp_path / "traces.png"
+    assert SE.main([str(run), str(man.path), str(png), "--variants", "anticipation"]) == 0
+    assert png.stat().st_size > 0
+    assert SE.main([str(run), str(man.path), str(png), "--variants", "no_mil"]) == 2

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +52,7 @@ __all__ = [
     "streaming_evaluation",
     "streaming_table",
     "plot_streaming_traces",
+    "redraw_traces",
     "run_streaming",
     "write_streaming",
 ]
@@ -382,3 +384,71 @@ def write_streaming(
             {names[v]: thr for v, thr in thresholds.items()},
         )
     return path
+
+
+def redraw_traces(
+    run_dir: str | os.PathLike,
+    manifest: str | os.PathLike,
+    variants: Sequence[str],
+    out: str | os.PathLike,
+    *,
+    seed: int = 0,
+    n: int = 4,
+    cache_dir: str | os.PathLike | None = None,
+    config: StreamingConfig | None = None,
+) -> Path | None:
+    """`plot_streaming_traces` of chosen heads of a finished `vlaad train` run (seed ``seed``),
+    plus the oracle reference when the manifest records it: a figure with a few lines instead
+    of every variant. The episodes' window embeddings come from the run's cache when present."""
+    from vlaad_plugin.scorer import VLAADScorer  # the scorer class loads transformers
+    from vlaad_plugin.training.cache import load_manifest
+    from vlaad_plugin.training.heads import ROW_NAMES, load_heads
+
+    run_dir = Path(run_dir)
+    heads = {r.variant: r for r in load_heads(run_dir) if r.seed == seed}
+    missing = [v for v in variants if v not in heads]
+    if missing:
+        raise ValueError(f"{run_dir}: no seed-{seed} heads of {missing}; it has {sorted(heads)}")
+    man = load_manifest(manifest)
+    cache = Path(cache_dir) if cache_dir is not None else man.root / ".vlaad-cache"
+    scorer = VLAADScorer.from_pretrained(run_dir)
+    results = [heads[v] for v in variants]
+    summary, traces = run_streaming(scorer, results, man, cache, config or StreamingConfig())
+    thresholds = {v: b["per_seed"][0]["threshold"] for v, b in summary["variants"].items()}
+    names = {v: ROW_NAMES.get(v, v).strip("*") for v in traces}
+    return plot_streaming_traces(
+        out,
+        {names[v]: t for v, t in traces.items()},
+        {names[v]: thresholds[v] for v in traces},
+        n=n,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m vlaad_plugin.training.streaming_eval RUN MANIFEST OUT.png --variants a,b``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        prog="python -m vlaad_plugin.training.streaming_eval",
+        description="Redraw a run's streaming risk traces for chosen heads (redraw_traces).",
+    )
+    parser.add_argument("run", type=Path, help="a finished `vlaad train` run directory")
+    parser.add_argument("manifest", type=Path, help="its manifest (threshold + report episodes)")
+    parser.add_argument("out", type=Path, help="the PNG to write")
+    parser.add_argument("--variants", required=True, help="comma-separated heads, e.g. full")
+    parser.add_argument("--seed", type=int, default=0, help="head seed (default 0)")
+    parser.add_argument("--episodes", type=int, default=4, help="collision episodes drawn")
+    parser.add_argument("--cache-dir", type=Path, default=None)
+    args = parser.parse_args(argv)
+    try:
+        path = redraw_traces(args.run, args.manifest, args.variants.split(","), args.out,
+                             seed=args.seed, n=args.episodes, cache_dir=args.cache_dir)  # fmt: skip
+    except (ValueError, FileNotFoundError) as err:
+        print(f"streaming_eval: error: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}" if path else "no collision episode to draw")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
