@@ -222,6 +222,7 @@ def backbone_curve(
                                 stream)  # fmt: skip
         doc["streaming"] = doc["streaming"] or _streaming_record(stream, summary)
         doc["steps"].append({"steps": target, **point, "seconds": time.perf_counter() - t0})
+        _write(out_dir, doc)  # after every point: a stopped curve keeps what it measured
     budget = max(int(s) for s in steps) if steps else bcfg.steps
     for fraction in sorted(set(float(f) for f in fractions)):
         t0 = time.perf_counter()
@@ -235,9 +236,15 @@ def backbone_curve(
         doc["fractions"].append({"fraction": fraction, "train_clips": int(part["train"].size),
                                  "steps": budget, **point,
                                  "seconds": time.perf_counter() - t0})  # fmt: skip
+        _write(out_dir, doc)
+    _write(out_dir, doc)
+    return doc
+
+
+def _write(out_dir: Path, doc: dict[str, Any]) -> None:
+    """``curve.json`` and ``curve.png`` of the points measured so far (atomic)."""
     atomic_write_json(out_dir / "curve.json", doc, indent=2)
     _plot(out_dir / "curve.png", doc)
-    return doc
 
 
 _SERIES = (
