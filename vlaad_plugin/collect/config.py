@@ -315,26 +315,6 @@ PRESETS: dict[str, CollectConfig] = {
         control_hz=4,
         simulation_hz=8,
     ),
-    # medium with ~2x the collision events (933 clips, 109 events; 240 s on 2 idle cores) and
-    # the oracle risk recorded per frame (the "oracle" backbone objective's target).
-    "large": CollectConfig(
-        name="large",
-        failure_episodes=7,
-        val_failure_episodes=3,
-        normal_episodes=2,
-        val_normal_episodes=1,
-        test_variants=(3,),
-        test_failure_episodes=4,
-        test_normal_episodes=1,
-        failing_normal_clips=2,
-        failure_max_s=25.0,
-        normal_episode_s=25.0,
-        normal_stride_frames=20,
-        normal_clips_per_episode=4,
-        control_hz=4,
-        simulation_hz=8,
-        record_oracle=True,
-    ),
     # paper scale: thousands of collision clips, tens of thousands of normal clips.
     "full": CollectConfig(
         name="full",
@@ -350,6 +330,15 @@ PRESETS: dict[str, CollectConfig] = {
         simulation_hz=int(DEFAULT_RATES.control_hz),
     ),
 }
+# medium with ~2x the collision events (933 clips, 109 events; 240 s on 2 idle cores) and the
+# oracle risk recorded per frame (the "oracle" backbone objective's target).
+PRESETS["large"] = PRESETS["medium"].replace(
+    name="large",
+    failure_episodes=7,
+    val_failure_episodes=3,
+    test_failure_episodes=4,
+    record_oracle=True,
+)
 
 
 def preset(name: str) -> CollectConfig:
