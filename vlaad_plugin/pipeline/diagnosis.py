@@ -84,6 +84,7 @@ from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_i
 __all__ = [
     "CALIBRATION_SEED_BASE",
     "FALLBACK_THRESHOLD",
+    "SHIELD_CRITERIA",
     "DiagnosisConfig",
     "calibration_routes",
     "calibrate_shields",
@@ -98,6 +99,13 @@ CALIBRATION_SEED_BASE = 9_500_000
 """Route seeds of the calibration episodes (disjoint from evaluation routes and policy data)."""
 FALLBACK_THRESHOLD = 0.5
 """The shield threshold when the calibration cannot choose one (see the module docstring)."""
+SHIELD_CRITERIA = {
+    "youden": "max Youden J of 'collision within horizon_s' over calibration ticks",
+    "budget": "lowest threshold whose replayed shield overrides <= budget of calibration ticks",
+    "driven": "first threshold of a ladder from the budget rule's whose driven shield "
+    "overrides <= budget of the driven calibration ticks",
+}
+"""Each shield rule's criterion, as recorded in results.json."""
 
 
 @dataclass(frozen=True)
@@ -286,17 +294,11 @@ def calibrate_shields(
         )
         atomic_write_json(ctx.root / "eval" / "calibration_driven_records.json", episodes)
         found = thresholds(driven)
-    criterion = {
-        "youden": "max Youden J of 'collision within horizon_s' over calibration ticks",
-        "budget": "lowest threshold whose replayed shield overrides <= budget of calibration ticks",
-        "driven": "first threshold of a ladder from the budget rule's whose driven shield "
-        "overrides <= budget of the driven calibration ticks",
-    }[config.shield_rule]
     out: dict[str, Any] = {
         "routes": [r.name for r in routes],
         "collisions": sum(r["outcome"] == "collision" for r in records),
         "horizon_s": DEFAULT_HORIZON_S,
-        "criterion": criterion,
+        "criterion": SHIELD_CRITERIA[config.shield_rule],
         "config": config.to_dict(),
     }
     for name, result in found.items():

@@ -71,12 +71,6 @@ default, trained 150 steps on caption alignment; heads: the paper's 50 epochs; 3
 SHIPPED_HEADS = (MAIN_VARIANT, "full", "no_mil")
 """Seed-0 heads shipped beside the main scorer: the token default and the paper's two rows."""
 SEED = 0
-DETERMINISM = (
-    "Training is deterministic for a fixed seed on CPU: two runs of this command (and an "
-    "earlier two-step `vlaad train` run of the same recipe) gave bitwise equal values in every "
-    "backbone and head tensor and the same tables; only the order of the metadata in the "
-    "safetensors headers differs."
-)
 COPIED = ("table.md", "streaming.md", "metrics.json")
 
 
