@@ -7,7 +7,8 @@ Per run: the command (``run.json``'s argv), the backbone config and its training
 versions, the test split's size, and the streaming figures of every variant (mean and std over
 head seeds, the threshold chosen on validation) plus the clip-level AUC; the collection's
 config (``collect_config.json`` beside the manifest) is recorded once per manifest. Printed: one
-row per run and variant, window AUC / AP, episode AUC, false alarms per minute.
+row per run and variant, window AUC / AP, episode AUC, false alarms per minute; for a run on a
+multi-camera collection also one row per camera (mean / std over the head seeds).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -34,6 +36,22 @@ def _git_head() -> str | None:
     return out.stdout.strip()
 
 
+def _per_camera(per_seed: list[dict]) -> dict[str, dict]:
+    """Per camera: its events and episodes, and each figure's mean / std over the head seeds."""
+    out = {}
+    for camera, first in per_seed[0]["per_camera"].items():
+        figures = {}
+        for k in ("window_auc", "window_ap", "episode_auc", "false_alarms_per_min"):
+            values = [s["per_camera"][camera][k] for s in per_seed]
+            figures[k] = {"mean": statistics.fmean(values), "std": statistics.pstdev(values)}
+        out[camera] = {
+            "n_collision_events": first["n_collision_events"],
+            "n_collision_free": first["n_collision_free"],
+            **figures,
+        }
+    return out
+
+
 def summarize(run: Path) -> dict:
     """One run's record (see the module docstring)."""
     meta = json.loads((run / "run.json").read_text())
@@ -47,6 +65,8 @@ def summarize(run: Path) -> dict:
             "seeds": [s["seed"] for s in bucket["per_seed"]],
             "clip_auc": clip_auc.get(name),
         }
+        if "per_camera" in bucket["per_seed"][0]:  # a multi-camera collection
+            variants[name]["per_camera"] = _per_camera(bucket["per_seed"])
     return {
         "run": str(run),
         "argv": meta["argv"][1:],
@@ -82,6 +102,17 @@ def table(doc: dict) -> str:
                 f"{_num(m.get('window_auc'))} | {_num(m.get('window_ap'))} | "
                 f"{_num(m.get('episode_auc'))} | {_num(m.get('false_alarms_per_min'), 2)} |"
             )
+    cameras = [
+        f"| {name} | {variant} | {camera} | {c['n_collision_events']} | "
+        f"{_num(c['window_auc'])} | {_num(c['window_ap'])} | {_num(c['episode_auc'])} | "
+        f"{_num(c['false_alarms_per_min'], 2)} |"
+        for name, rec in doc["runs"].items()
+        for variant, v in rec["variants"].items()
+        for camera, c in v.get("per_camera", {}).items()
+    ]
+    if cameras:
+        lines += ["", "| run | variant | camera | events | window AUC | window AP | episode AUC "
+                  "| FA / min |", "|---|---|---|---:|---:|---:|---:|---:|", *cameras]  # fmt: skip
     return "\n".join(lines)
 
 

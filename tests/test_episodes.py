@@ -73,6 +73,21 @@ def test_stitching_merges_overlapping_and_touching_clips():
     assert by_id["train-highway-v0-s2@60"].collision_frame is None
 
 
+def test_a_mixed_camera_collection_gives_one_episode_per_camera_with_its_render():
+    sim = _rec("train-merge-v0-s3-c0", 0, "collision", 12, "train-merge-v0-s3-c0")
+    stock = _rec("train-merge-v0-s3-stock-c0", 0, "collision", 12, "train-merge-v0-s3-stock-c0")
+    sim.meta["camera"] = {"family": "sim", "frame_size": 128}
+    stock.meta["camera"] = {"family": "stock", "env_id": "merge-v0", "screen_height": 150,
+                            "screen_width": 600, "scaling": 5.5}  # fmt: skip
+    eps = {e.episode_id: e for e in E.stitch_episodes([sim, stock])}
+    assert eps["train-merge-v0-s3@0"].camera == "sim"
+    assert eps["train-merge-v0-s3-stock@0"].camera == "stock 150x600"
+    assert {e.camera for e in E.stitch_episodes(_records())} == {"sim"}  # no camera recorded
+    trace = E.episode_trace(eps["train-merge-v0-s3-stock@0"], np.zeros(L))
+    assert trace.meta == {"split": "train", "camera": "stock 150x600"}
+    assert (trace.collision_tick, trace.scenario, trace.source) == (12, "highway", "degraded")
+
+
 def test_stitching_refuses_clips_that_disagree_on_the_collision():
     recs = _records()[:2]
     recs[1] = _rec(recs[1].clip_id, 5, "collision", 12, recs[1].parent_id)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -165,6 +167,23 @@ def test_threshold_selection_and_report_groups():
     assert report["per_scenario"]["highway"]["n_collision_events"] == 1
     with pytest.raises(ValueError, match="rule"):
         S.select_threshold(traces, 2.0, "best")
+
+
+def test_report_breaks_down_per_camera_only_when_the_traces_hold_several():
+    traces = _traces()
+    thr = S.select_threshold(traces, 2.0)
+    assert "per_camera" not in S.streaming_report(traces, thr, 2.0)
+    filmed = [
+        dataclasses.replace(t, meta={"camera": "sim" if i % 2 else "stock 150x600"})
+        for i, t in enumerate(traces)
+    ]
+    report = S.streaming_report(filmed, thr, 2.0)
+    assert set(report["per_camera"]) == {"sim", "stock 150x600"}
+    for camera, m in report["per_camera"].items():
+        alone = [t for t in filmed if t.meta["camera"] == camera]
+        assert m == pytest.approx(S.streaming_metrics(alone, thr, 2.0), nan_ok=True)
+        assert (m["n_collision_events"], m["n_collision_free"]) == (1, 1)
+    assert report["per_camera"]["sim"] != pytest.approx(report["per_camera"]["stock 150x600"])
 
 
 def test_trace_validation():

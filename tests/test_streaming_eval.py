@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -107,6 +108,22 @@ def test_streaming_evaluation_reports_test_with_val_thresholds(setup):
     assert len(traces["full"]) == 3
     table = SE.streaming_table(summary, {"full": "VLAAD-MIL"})
     assert "2 collision events" in table and "| VLAAD-MIL | 2 |" in table
+    assert "per_camera" not in full["per_seed"][0] and "Per camera" not in table  # one camera
+
+
+def test_a_multi_camera_test_split_gets_a_per_camera_table(setup):
+    scorer, emb, results = setup
+    eps = [dataclasses.replace(e, camera="stock 600x600") if e.episode_id == "t-col2" else e
+           for e in emb.episodes]  # fmt: skip
+    filmed = dataclasses.replace(emb, episodes=eps)
+    summary, _ = SE.streaming_evaluation(scorer, results, filmed, SE.StreamingConfig(), 2.0)
+    per_camera = summary["variants"]["full"]["per_seed"][0]["per_camera"]
+    assert {k: v["n_collision_events"] for k, v in per_camera.items()} == {
+        "sim": 1,
+        "stock 600x600": 1,
+    }
+    table = SE.streaming_table(summary)
+    assert "Per camera" in table and "| full | stock 600x600 | 1 | 0 |" in table
 
 
 def test_without_a_test_split_it_says_so(setup):

@@ -39,6 +39,8 @@ __all__ = [
     "stitch_episodes",
     "load_episode_frames",
     "episode_oracle",
+    "episode_camera",
+    "episode_trace",
     "causal_window_index",
     "embed_episodes",
     "episode_traces",
@@ -63,6 +65,8 @@ class Episode:
         collision_frame: the collision's frame index in the stretch (it may lie past the end),
             None for a collision-free episode.
         parts: ``(record, offset)`` pairs: each clip and where its first frame sits in the stretch.
+        camera: the render that filmed it (`episode_camera`): ``"sim"``, or ``"stock HxW"`` for
+            highway-env's stock viewer at that screen size (a ``--camera stock|mixed`` collection).
     """
 
     episode_id: str
@@ -74,6 +78,22 @@ class Episode:
     length: int
     collision_frame: int | None
     parts: tuple
+    camera: str = "sim"
+
+
+def episode_camera(rec) -> str:
+    """The render of a clip, from the manifest's ``meta["camera"]``: ``"stock HxW"`` or ``"sim"``."""
+    cam = (rec.meta or {}).get("camera") or {}
+    if cam.get("family") == "stock":
+        return f"stock {cam.get('screen_height')}x{cam.get('screen_width')}"
+    return "sim"
+
+
+def episode_trace(ep: Episode, risk) -> RiskTrace:
+    """``risk`` (one value per frame of ``ep``) as a `RiskTrace` carrying the episode's scenario,
+    agent, split and camera (the groups of `streaming.streaming_report`)."""
+    meta = {"split": ep.split, "camera": ep.camera}
+    return RiskTrace(ep.episode_id, risk, ep.fps, ep.collision_frame, ep.scenario, ep.agent, meta)
 
 
 def _episode_key(rec) -> tuple[str, int]:
@@ -136,6 +156,7 @@ def stitch_episodes(records: Sequence) -> list[Episode]:
                     length=last - first,
                     collision_frame=None if collision is None else collision - first,
                     parts=tuple((r, s - first) for s, r in stretch),
+                    camera=episode_camera(rec0),
                 )
             )
     return out
@@ -284,17 +305,7 @@ def episode_traces(head, emb: EpisodeEmbeddings, select: Sequence[int] | None = 
         for i in idx:
             ep = emb.episodes[i]
             logits = head.head(emb.of(i))[1].double().numpy()  # (length,)
-            traces.append(
-                RiskTrace(
-                    ep.episode_id,
-                    M.sigmoid(logits),
-                    ep.fps,
-                    ep.collision_frame,
-                    ep.scenario,
-                    ep.agent,
-                    {"split": ep.split},
-                )
-            )
+            traces.append(episode_trace(ep, M.sigmoid(logits)))
     return traces
 
 

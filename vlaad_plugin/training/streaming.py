@@ -319,10 +319,14 @@ def streaming_report(
     tolerance_s: float = 1.0,
     recall: float = 0.8,
 ) -> dict[str, dict]:
-    """`streaming_metrics` overall, per scenario and per source (agent)."""
+    """`streaming_metrics` overall, per scenario and per source (agent); also per camera
+    (``meta["camera"]``) when the traces come from more than one."""
     kwargs = dict(threshold=threshold, horizon_s=horizon_s, tolerance_s=tolerance_s, recall=recall)
-    return {
+    report = {
         "overall": streaming_metrics(traces, **kwargs),
         "per_scenario": _grouped(traces, lambda t: t.scenario or "?", **kwargs),
         "per_source": _grouped(traces, lambda t: t.source or "?", **kwargs),
     }
+    if len({t.meta.get("camera", "sim") for t in traces}) > 1:
+        report["per_camera"] = _grouped(traces, lambda t: t.meta.get("camera", "sim"), **kwargs)
+    return report

@@ -30,6 +30,7 @@ from vlaad_plugin.training.episodes import (
     EpisodeEmbeddings,
     embed_episodes,
     episode_oracle,
+    episode_trace,
     episode_traces,
     stitch_episodes,
 )
@@ -159,10 +160,7 @@ def oracle_traces(emb: EpisodeEmbeddings, select: Sequence[int]) -> list[RiskTra
         risk = episode_oracle(ep)
         if risk is None:
             return None
-        meta = {"split": ep.split}
-        traces.append(
-            RiskTrace(ep.episode_id, risk, ep.fps, ep.collision_frame, ep.scenario, ep.agent, meta)
-        )
+        traces.append(episode_trace(ep, risk))
     return traces
 
 
@@ -271,6 +269,7 @@ def streaming_table(summary: dict[str, Any], row_names: dict[str, str] | None = 
         )
     lines += _breakdown(summary, row_names, "per_scenario", "scenario")
     lines += _breakdown(summary, row_names, "per_source", "driving agent")
+    lines += _breakdown(summary, row_names, "per_camera", "camera")
     if summary["note"]:
         lines += ["", f"Note: {summary['note']}."]
     return "\n".join(lines) + "\n"
@@ -281,7 +280,10 @@ def _one(value: float, digits: int = 3) -> str:
 
 
 def _breakdown(summary: dict, row_names: dict, key: str, what: str) -> list[str]:
-    """Rows per scenario (or per driving agent) of the first seed of every variant."""
+    """Rows per scenario (driving agent, camera) of the first seed of every variant; none when
+    the report has no such groups (``per_camera``: only a multi-camera collection has it)."""
+    if not any(key in bucket["per_seed"][0] for bucket in summary["variants"].values()):
+        return []
     lines = [
         "",
         f"Per {what} (first seed; n/a: one class only in that group):",
@@ -291,7 +293,7 @@ def _breakdown(summary: dict, row_names: dict, key: str, what: str) -> list[str]
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for variant, bucket in summary["variants"].items():
-        for group, m in bucket["per_seed"][0][key].items():
+        for group, m in bucket["per_seed"][0].get(key, {}).items():
             lines.append(
                 f"| {row_names.get(variant, variant)} | {group} | {m['n_collision_events']} | "
                 f"{m['n_collision_free']} | {_one(m['window_auc'])} | {_one(m['window_ap'])} | "
