@@ -11,8 +11,9 @@ Runs `RiskToken` causally (one 4 Hz frame per step) for each scorer over the sam
   and with the stock highway-env camera of the matching env (`vlaad_plugin.sim.stock_camera`:
   the same episodes, only the camera differs);
 - stock `highway-fast-v0`, `merge-v0`, `roundabout-v0`, `intersection-v0` with their own
-  `render_mode="rgb_array"` frames at the defaults (random meta-actions on even seeds, IDLE on
-  odd); ``--squashed`` adds them resized to the scorer's training size.
+  `render_mode="rgb_array"` frames at the defaults (random meta-actions on even seeds; on odd
+  seeds highway-env's own IDM/MOBIL drives the ego); ``--squashed`` adds them resized to the
+  scorer's training size.
 
 Per render: risk mean and range, the share of ticks above the scorer's threshold, the pre-impact
 tick AUC and AP (the ``--horizon-s`` seconds before a crash vs every tick of crash-free
@@ -27,7 +28,6 @@ training manifest first (in memory only; one family per source and frame size).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 import warnings
@@ -86,14 +86,22 @@ def _load_scorer(path: str, cache_dir: str | None):
 
 def _stock_episode(env_id: str, seed: int, max_frames: int):
     """(frames (L, H, W, 3), crash frame or None) of one stock episode: uniformly random
-    meta-actions on even seeds (they crash), IDLE on odd seeds (as the sim's degraded expert /
-    expert)."""
+    meta-actions on even seeds (they crash), and on odd seeds the ego handed to highway-env's own
+    `IDMVehicle` (IDM + MOBIL along its route; the IDLE actions sent are ignored), which mostly
+    drives crash-free: the failing / careful pair of the sim's degraded expert and expert.
+    (IDLE alone keeps its speed into the car ahead: 15 of 16 highway-fast episodes crashed.)"""
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the envs)
+    from highway_env.vehicle.behavior import IDMVehicle
 
     env = gym.make(env_id, render_mode="rgb_array")
     env.unwrapped.configure({"policy_frequency": 4, "simulation_frequency": 12})
     env.reset(seed=seed)
+    if seed % 2:
+        u = env.unwrapped
+        idm = IDMVehicle.create_from(u.vehicle)  # same pose, speed, lane and route
+        u.road.vehicles[u.road.vehicles.index(u.vehicle)] = idm
+        u.controlled_vehicles[0] = idm  # u.vehicle: the viewer follows it, `crashed` reads it
     rng = np.random.default_rng(seed)
     frames, crash = [env.render()], None
     for t in range(max_frames - 1):
@@ -253,6 +261,7 @@ def main(argv: list[str] | None = None) -> dict:
                         ".vlaad-cache beside their training manifest)")  # fmt: skip
     parser.add_argument("--out", default=None, help="write the results as JSON here")
     args = parser.parse_args(argv)
+    from vlaad_plugin._io import atomic_write_json
     from vlaad_plugin._version import __version__
 
     t0 = time.perf_counter()
@@ -290,7 +299,7 @@ def main(argv: list[str] | None = None) -> dict:
         _print(f"{name}: {path} (trained on {scorer.frame_stats.describe()})", renders)
     result["seconds"] = time.perf_counter() - t0
     if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+        atomic_write_json(args.out, result, indent=2)
     return result
 
 
