@@ -16,12 +16,12 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
 import subprocess
 import sys
 from pathlib import Path
 
 from vlaad_plugin._io import atomic_write_json
+from vlaad_plugin.training.metrics import mean_std
 
 FIGURES = ("window_auc", "window_ap", "episode_auc", "mtta_s", "tta_at_recall_s",
            "peak_within_tol", "false_alarms_per_min", "threshold")  # fmt: skip
@@ -37,13 +37,14 @@ def _git_head() -> str | None:
 
 
 def _per_camera(per_seed: list[dict]) -> dict[str, dict]:
-    """Per camera: its events and episodes, and each figure's mean / std over the head seeds."""
+    """Per camera: its events and episodes, and each figure's mean / std over the head seeds
+    (`metrics.mean_std`, as the overall figures of `vlaad train`)."""
     out = {}
     for camera, first in per_seed[0]["per_camera"].items():
         figures = {}
         for k in ("window_auc", "window_ap", "episode_auc", "false_alarms_per_min"):
-            values = [s["per_camera"][camera][k] for s in per_seed]
-            figures[k] = {"mean": statistics.fmean(values), "std": statistics.pstdev(values)}
+            mean, std = mean_std([s["per_camera"][camera][k] for s in per_seed])
+            figures[k] = {"mean": mean, "std": std}
         out[camera] = {
             "n_collision_events": first["n_collision_events"],
             "n_collision_free": first["n_collision_free"],

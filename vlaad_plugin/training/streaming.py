@@ -327,6 +327,6 @@ def streaming_report(
         "per_scenario": _grouped(traces, lambda t: t.scenario or "?", **kwargs),
         "per_source": _grouped(traces, lambda t: t.source or "?", **kwargs),
     }
-    if len({t.meta.get("camera", "sim") for t in traces}) > 1:
-        report["per_camera"] = _grouped(traces, lambda t: t.meta.get("camera", "sim"), **kwargs)
+    if len({t.meta.get("camera") for t in traces}) > 1:
+        report["per_camera"] = _grouped(traces, lambda t: t.meta.get("camera") or "?", **kwargs)
     return report
