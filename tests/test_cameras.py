@@ -10,13 +10,15 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from test_collect import TINY
 
 from vlaad_plugin import RiskToken, ScorerConfig, VLAADScorer
 from vlaad_plugin.collect import CollectConfig, collect_shard, make_shards
 from vlaad_plugin.data import load_clip, read_manifest
 from vlaad_plugin.frames import ForeignFramesWarning, FrameStats, colour_scores
-from vlaad_plugin.preprocess import FramePreprocessor
+from vlaad_plugin.preprocess import FramePreprocessor, fold, fold_rows, letterbox
 from vlaad_plugin.sim import (
     STOCK_ENV_IDS,
     StockCamera,
@@ -25,6 +27,8 @@ from vlaad_plugin.sim import (
     render_frame,
     stock_camera,
 )
+from vlaad_plugin.training.cache import backbone_hash
+from vlaad_plugin.training.trainer import build_scorer
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -183,6 +187,75 @@ def test_non_square_frames_are_letterboxed_keeping_the_ego():
     assert x[0, 24:40].max() > 0.9 and 16 <= int(x[0, 24:40].argmax() % 64) <= 22
     tall = pre(torch.from_numpy(np.ascontiguousarray(frame.transpose(1, 0, 2)))[None])[0]
     assert torch.all(tall[:, :, :24] == band) and torch.all(tall[:, :, 40:] == band)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    height=st.integers(1, 12),
+    width=st.integers(1, 60),
+    rows=st.integers(1, 5),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_fold_keeps_every_pixel_in_order(height, width, rows, seed):
+    x = torch.from_numpy(np.random.default_rng(seed).normal(size=(2, 3, height, width)))
+    y = fold(x, rows)
+    piece = -(-width // rows)
+    assert y.shape == (2, 3, rows * height, piece)
+    unfolded = torch.cat(torch.split(y, height, dim=-2), dim=-1)  # (2, 3, H, rows·piece)
+    assert torch.equal(unfolded[..., :width], x)  # lossless, left to right
+    assert torch.all(unfolded[..., width:] == 0)  # only the padding is new: black
+
+
+def test_fold_rows_folds_only_strips():
+    assert fold_rows(150, 600) == 2  # the stock highway / merge viewer: into a 300x300 square
+    assert fold_rows(64, 128) == fold_rows(128, 128) == fold_rows(600, 150) == 1
+    assert fold_rows(10, 90) == 3
+
+
+@settings(max_examples=10, deadline=None)
+@given(side=st.integers(8, 80), seed=st.integers(0, 2**31 - 1))
+def test_square_frames_are_the_same_under_both_rules(side, seed):
+    frames = torch.from_numpy(
+        np.random.default_rng(seed).integers(0, 256, (2, side, side, 3), dtype=np.uint8)
+    )
+    mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+    boxed = FramePreprocessor(32, mean, std, "letterbox")(frames)
+    assert torch.equal(FramePreprocessor(32, mean, std, "fold")(frames), boxed)
+
+
+def test_folded_stock_strip_fills_the_whole_input_keeping_the_ego():
+    pre = FramePreprocessor(64, (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), "fold")
+    frame = np.full((150, 600, 3), 100, np.uint8)
+    frame[60:90, 165:195] = 255  # the "ego" at 30 % of the width: the left half, the top row
+    x = pre(torch.from_numpy(frame)[None])[0]  # (3, 64, 64)
+    band = float(pre.shift[0, 0, 0])  # a black pixel, normalised
+    assert not torch.any(x == band)  # no black band: the strip covers the input
+    top, bottom = x[0, :32], x[0, 32:]
+    assert top.max() > 0.9 and bottom.max() < 0.0  # the ego is in the top row only
+    assert 35 <= int(top.max(0).values.argmax()) <= 42  # 165-195 px of 300, at 64 px
+    # The rule is exactly fold-then-letterbox of the float frame.
+    raw = torch.from_numpy(frame)[None].permute(0, 3, 1, 2).float()
+    assert torch.equal(x[None], letterbox(fold(raw, 2), 64) * pre.scale + pre.shift)
+    tall = pre(torch.from_numpy(np.ascontiguousarray(frame.transpose(1, 0, 2)))[None])[0]
+    assert torch.all(tall[:, :, :24] == band) and torch.all(tall[:, :, 40:] == band)  # letterbox
+
+
+def test_the_rule_is_part_of_the_checkpoint_and_the_cache_key(tmp_path):
+    with pytest.raises(ValueError, match=r"ScorerConfig.wide_frames.*'crop'"):
+        ScorerConfig.tiny(wide_frames="crop")
+    with pytest.raises(ValueError, match="wide_frames must be one of"):
+        FramePreprocessor(64, (0.5,) * 3, (0.5,) * 3, "crop")
+    boxed = VLAADScorer(ScorerConfig.tiny(), seed=0)
+    folded = VLAADScorer(ScorerConfig.tiny(wide_frames="fold"), seed=0)
+    assert backbone_hash(boxed) != backbone_hash(folded)  # same weights, other inputs
+    folded.save_pretrained(tmp_path / "s")
+    loaded = VLAADScorer.from_pretrained(tmp_path / "s")
+    assert loaded.config.wide_frames == loaded.preprocess.wide_frames == "fold"
+    strip = np.random.default_rng(0).integers(0, 256, (1, 8, 16, 64, 3), dtype=np.uint8)
+    assert torch.equal(loaded.score_clips(strip), folded.score_clips(strip))
+    assert not torch.equal(boxed.score_clips(strip), folded.score_clips(strip))
+    with pytest.raises(ValueError, match="trained on 'fold' frames, the config asks for"):
+        build_scorer(tmp_path / "s", ScorerConfig.tiny(), seed=0)  # a scorer keeps its rule
 
 
 # ----------------------------------------------------------------------------- frame stats

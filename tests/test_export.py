@@ -113,6 +113,17 @@ def test_ort_matches_torch_on_road_clips(scorer, ort_scorer):
     assert np.abs(ort_scorer.predict_proba(clips) - scorer.predict_proba(clips)).max() <= PARITY
 
 
+def test_folded_wide_frames_export_matches_torch(tmp_path):
+    folded = VLAADScorer(ScorerConfig.tiny(wide_frames="fold"), seed=0).eval()
+    folded.export_onnx(tmp_path / "fold.onnx", frame_size="16x64")  # a 4:1 strip, folded 2 rows
+    ort = OnnxScorer(tmp_path / "fold.onnx", intra_op_num_threads=1)
+    clips = np.random.default_rng(3).integers(0, 256, (3, 8, 16, 64, 3), np.uint8)
+    assert np.abs(ort.predict_proba(clips) - folded.predict_proba(clips)).max() <= PARITY
+    assert (
+        json.loads(read_metadata(tmp_path / "fold.onnx")["vlaad.config"])["wide_frames"] == "fold"
+    )
+
+
 def test_onnx_token_matches_torch_token_on_streams(scorer, onnx_path):
     frames = road_clips(3, seed=2).transpose(1, 0, 2, 3, 4)  # (ticks=8, streams=3, H, W, 3)
     frames = np.concatenate([frames, frames[::-1]])  # 16 ticks

@@ -250,3 +250,19 @@ def test_backbone_objective_choices_match_the_trainer():
     add_train_arguments(parser)
     action = next(a for a in parser._actions if a.dest == "backbone_objective")
     assert tuple(action.choices) == BACKBONE_OBJECTIVES
+
+
+def test_wide_frames_rule_reaches_the_saved_scorer(dataset, xclip_dir, tmp_path):
+    from vlaad_plugin.scorer import VLAADScorer
+
+    args = ["--epochs", "2", "--seeds", "1", "--variants", "full", "--quiet", "--no-plots"]
+    out = tmp_path / "run"
+    rc = main(
+        ["train", "--manifest", str(dataset), "--out", str(out), "--backbone", str(xclip_dir)]
+        + ["--wide-frames", "fold", *args]
+    )
+    assert rc == 0
+    assert VLAADScorer.from_pretrained(out).config.wide_frames == "fold"
+    # A trained scorer as the backbone keeps its rule; asking for another one is refused.
+    again = ["train", "--manifest", str(dataset), "--out", str(tmp_path / "again")]
+    assert main([*again, "--backbone", str(out), "--wide-frames", "letterbox", *args]) == 2

@@ -25,6 +25,7 @@ CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
 TEXT_ENCODERS = ("xclip", "minilm")
+WIDE_FRAME_RULES = ("letterbox", "fold")  # how a non-square frame becomes a square input
 MINILM_DIM = 384
 
 
@@ -77,6 +78,10 @@ class ScorerConfig(StrictConfig):
         use_adapter: False is the "w/o adapter" ablation (detector on the frozen embedding).
         mil_gamma: LSE pooling temperature γ for bags of snippets (paper: 10).
         snippet_stride: frames between the starts of consecutive snippets of a bag.
+        wide_frames: how a non-square frame becomes the square model input (`vlaad_plugin.
+            preprocess`): "letterbox" (resized, padded black) or "fold" (a wide strip cut into
+            pieces stacked top to bottom, then letterboxed: a 150x600 stock highway-env frame
+            fills the whole input instead of a quarter). Square frames are resized either way.
     """
 
     xclip: dict[str, Any] = field(default_factory=lambda: _small_xclip(64, 64, 2, 2, 64))
@@ -87,6 +92,7 @@ class ScorerConfig(StrictConfig):
     use_adapter: bool = True
     mil_gamma: float = 10.0
     snippet_stride: int = 4
+    wide_frames: str = "letterbox"
 
     def __post_init__(self) -> None:
         if not isinstance(self.xclip, dict):
@@ -115,6 +121,7 @@ class ScorerConfig(StrictConfig):
             )
         check_int(self, "adapter_hidden", minimum=1)
         check_choice(self, "text_encoder", TEXT_ENCODERS)
+        check_choice(self, "wide_frames", WIDE_FRAME_RULES)
         check_bool(self, "use_adapter")
         # Type kept (int stays int): the config is stored in checkpoints as it was given.
         check_number(self, "mil_gamma", minimum=0.0, inclusive=False)

@@ -9,10 +9,10 @@ token's arriving frames against them on the first frames after a reset and then 
 (or a `ValueError`, or nothing: ``on_foreign``).
 
 What counts as foreign (thresholds measured on the quick demo's VLAAD-MIL scorer, README
-"Cameras"): another frame size or aspect ratio (the preprocessing letterboxes a non-square frame,
-so a 150x600 highway-env frame fills a quarter of the model's input); a per-frame channel mean or
-std more than `colour_z` = 6 training standard deviations (floored at 2 grey levels) from the training
-frames' (held-out seeds reach 2.5 / 4.0; uniform noise 11 / 7.7; a smooth photo-like frame 34);
+"Cameras"): another frame size or aspect ratio (a non-square frame is letterboxed or folded into
+the square model input, `ScorerConfig.wide_frames`, so its cars are drawn at another scale than
+in training); a per-frame channel mean or std more than `colour_z` = 6 training standard
+deviations (floored at 2 grey levels) from the training frames' (held-out seeds reach 2.5 / 4.0; uniform noise 11 / 7.7; a smooth photo-like frame 34);
 a window embedding whose normalised distance to the training mean exceeds `embedding_ratio` =
 1.3 times the largest training window's (held-out seeds: 0.99x; noise 1.7x; photo-like 2.5x).
 Not caught: a stock highway-env render resized to the training size by the user — same palette,
@@ -432,8 +432,8 @@ class FrameCheck:
             findings.append("size")
         if abs(aspect / trained - 1.0) > cfg.aspect_tolerance:
             findings.append(
-                f"aspect {aspect:.2f} vs {trained:.2f} (the frames are letterboxed: padded "
-                "to a square)"
+                f"aspect {aspect:.2f} vs {trained:.2f} (non-square frames are letterboxed or "
+                "folded into the square input)"
             )
         means, stds = frame_moments(frames)  # (M, 3)
         z_mean = np.abs(means - s.channel_mean) / np.maximum(s.frame_mean_std, SD_FLOOR)

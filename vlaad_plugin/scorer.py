@@ -84,7 +84,7 @@ class VLAADScorer(nn.Module):
             if seed is not None:
                 torch.manual_seed(seed)
             self.preprocess = FramePreprocessor(
-                config.image_size, config.image_mean, config.image_std
+                config.image_size, config.image_mean, config.image_std, config.wide_frames
             )
             self.video_encoder = video_encoder or VideoEncoder(XCLIPConfig(**config.xclip))
             if config.use_adapter:  # f_p: e_v (P) -> adapted embedding in caption space (D)

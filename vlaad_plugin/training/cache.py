@@ -143,7 +143,14 @@ def backbone_hash(scorer) -> str:
     cfg = scorer.config
     h = hashlib.sha256(
         json.dumps(
-            [cfg.xclip, cfg.image_size, list(cfg.image_mean), list(cfg.image_std)], sort_keys=True
+            [
+                cfg.xclip,
+                cfg.image_size,
+                list(cfg.image_mean),
+                list(cfg.image_std),
+                cfg.wide_frames,
+            ],
+            sort_keys=True,
         ).encode()
     )
     for name, tensor in sorted(scorer.video_encoder.state_dict().items()):

@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 
 from vlaad_plugin import pretrained
-from vlaad_plugin.config import ScorerConfig
+from vlaad_plugin.config import WIDE_FRAME_RULES, ScorerConfig
 
 __all__ = [
     "add_train_arguments",
@@ -115,6 +115,15 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         help="architecture of the default backbone (tiny: tests / smoke runs)",
     )
     parser.add_argument(
+        "--wide-frames",
+        choices=WIDE_FRAME_RULES,
+        default=None,
+        help="how a non-square frame becomes the square model input: letterbox (resized, padded "
+        "black) or fold (a wide strip cut in pieces stacked top to bottom, then letterboxed: a "
+        "150x600 stock highway-env frame fills the whole input); default letterbox; a VLAAD "
+        "scorer given as --backbone keeps its own rule",
+    )
+    parser.add_argument(
         "--cache-dir",
         type=Path,
         default=None,
@@ -189,7 +198,11 @@ def run_train(args: argparse.Namespace) -> int:
 
     _setup_threads(args.threads)
     try:
-        preset = ScorerConfig.tiny(text_encoder="minilm") if args.preset == "tiny" else None
+        rule = {} if args.wide_frames is None else {"wide_frames": args.wide_frames}
+        if args.preset == "tiny":
+            preset = ScorerConfig.tiny(text_encoder="minilm", **rule)
+        else:
+            preset = ScorerConfig.embedded(**rule) if rule else None
         run_dir = train_scorer(
             args.manifest,
             args.out,

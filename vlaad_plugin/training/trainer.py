@@ -167,10 +167,20 @@ def build_scorer(backbone: str | os.PathLike | None, config, seed: int):
         )
     raw = json.loads((path / "config.json").read_text())
     if raw.get("model_type") == "xclip":
-        overrides = {} if config is None else {"text_encoder": config.text_encoder}
+        overrides = (
+            {}
+            if config is None
+            else {"text_encoder": config.text_encoder, "wide_frames": config.wide_frames}
+        )
         return VLAADScorer.from_xclip(path, seed=seed, **overrides), path, False
     if raw.get("format") == "vlaad-scorer":
         scorer = VLAADScorer.from_pretrained(path)
+        if config is not None and config.wide_frames != scorer.config.wide_frames:
+            raise ValueError(
+                f"--backbone {path}: its frozen backbone was trained on {scorer.config.wide_frames!r}"
+                f" frames, the config asks for {config.wide_frames!r} (--wide-frames); a scorer "
+                "backbone keeps its own rule"
+            )
         src = scorer.provenance.get("backbone")
         return scorer, Path(src) if src else None, False
     raise ValueError(
