@@ -12,7 +12,8 @@ What counts as foreign (thresholds measured on the quick demo's VLAAD-MIL scorer
 "Cameras"): another frame size or aspect ratio (a non-square frame is letterboxed or folded into
 the square model input, `ScorerConfig.wide_frames`, so its cars are drawn at another scale than
 in training); a per-frame channel mean or std more than `colour_z` = 6 training standard
-deviations (floored at 2 grey levels) from the training frames' (held-out seeds reach 2.5 / 4.0; uniform noise 11 / 7.7; a smooth photo-like frame 34);
+deviations (floored at 2 grey levels) from the training frames' (held-out seeds reach 2.5 / 4.0;
+uniform noise 11 / 7.7; a smooth photo-like frame 34);
 a window embedding whose normalised distance to the training mean exceeds `embedding_ratio` =
 1.3 times the largest training window's (held-out seeds: 0.99x; noise 1.7x; photo-like 2.5x).
 Not caught: a stock highway-env render resized to the training size by the user — same palette,
