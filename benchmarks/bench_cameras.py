@@ -6,23 +6,35 @@
 
 Runs `RiskToken` causally (one 4 Hz frame per step) for each scorer over the same episodes:
 
-- ``vlaad_plugin.sim`` held-out seeds (degraded expert on even seeds, expert on odd, as
-  `vlaad collect` drives) of all five scenarios, filmed twice: with the project's own render,
-  and with the stock highway-env camera of the matching env (`vlaad_plugin.sim.stock_camera`:
-  the same episodes, only the camera differs);
+- ``vlaad_plugin.sim`` held-out seeds of all five scenarios, filmed twice: with the project's
+  own render, and with the stock highway-env camera of the matching env
+  (`vlaad_plugin.sim.stock_camera`: the same episodes, only the camera differs);
 - stock `highway-fast-v0`, `merge-v0`, `roundabout-v0`, `intersection-v0` with their own
-  `render_mode="rgb_array"` frames at the defaults (random meta-actions on even seeds; on odd
-  seeds highway-env's own IDM/MOBIL drives the ego); ``--squashed`` adds them resized to the
+  `render_mode="rgb_array"` frames at the defaults; ``--squashed`` adds them resized to the
   scorer's training size.
 
+Who drives (``--drivers``):
+
+- ``matched`` (the default): one driver for every episode of a world, so a crash and a
+  crash-free episode differ only in how the episode went, never in who drove. The sim: the
+  degraded expert on every seed. The stock envs: highway-env's own IDM/MOBIL driving the ego,
+  with lapses (`LAPSE`): after a 3 s grace period, onsets at 0.3 Hz, each 2-6 s long, during
+  which it keeps its lane, ignores the traffic and accelerates at 3 m/s^2. Over 16 probe seeds
+  (2000-2015, not the benchmark's) it crashed in 10 highway-fast, 7 merge, 4 roundabout and
+  13 intersection episodes; the figures were chosen on crash rates only, before any scorer ran.
+- ``split``: the earlier design, a failing driver on even seeds and a careful one on odd seeds
+  (the sim: degraded expert / expert, as `vlaad collect` drives; the stock envs: uniformly
+  random meta-actions / IDM). Crashes then come almost only from the failing driver, so a
+  scorer that tells the drivers apart scores well without seeing danger.
+
 Per render: risk mean and range, the share of ticks above the scorer's threshold, the pre-impact
-tick AUC and AP (the ``--horizon-s`` seconds before a crash vs every tick of crash-free
-episodes) with the episodes, crashes and ticks they rest on, whether the foreign-frame check
-warned, and how far the frames sit from its thresholds (largest colour z-score against the
-nearest family, largest window embedding score over the training maximum;
-`vlaad_plugin.frames`). Only the policy clock is changed in the stock envs (4 Hz, as the
-scorer's frames). A scorer without recorded frame statistics gets them measured from its
-training manifest first (in memory only; one family per source and frame size).
+tick AUC (with a 95 % bootstrap interval over episodes) and AP (the ``--horizon-s`` seconds
+before a crash vs every tick of crash-free episodes) with the episodes, crashes and ticks they
+rest on, whether the foreign-frame check warned, and how far the frames sit from its thresholds
+(largest colour z-score against the nearest family, largest window embedding score over the
+training maximum; `vlaad_plugin.frames`). Only the policy clock is changed in the stock envs
+(4 Hz, as the scorer's frames). A scorer without recorded frame statistics gets them measured
+from its training manifest first (in memory only; one family per source and frame size).
 """
 
 from __future__ import annotations
@@ -41,6 +53,9 @@ STOCK = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 SIM = ("highway", "highway-blocked", "merge", "roundabout", "intersection")
 SIM_SEED = 9_000_000  # far from every collection seed (held out)
 OWN, OWN_STOCK = "vlaad_plugin.sim, own render", "vlaad_plugin.sim, stock camera"
+DRIVERS = ("matched", "split")
+LAPSE = {"grace_s": 3.0, "rate_hz": 0.3, "duration_s": (2.0, 6.0), "acceleration": 3.0}
+"""The lapses of the stock envs' matched driver (``--drivers matched``)."""
 
 
 def _family_stats(manifest: str, cache, max_clips: int = 16):
@@ -84,28 +99,58 @@ def _load_scorer(path: str, cache_dir: str | None):
     return scorer
 
 
-def _stock_episode(env_id: str, seed: int, max_frames: int):
-    """(frames (L, H, W, 3), crash frame or None) of one stock episode: uniformly random
-    meta-actions on even seeds (they crash), and on odd seeds the ego handed to highway-env's own
-    `IDMVehicle` (IDM + MOBIL along its route; the IDLE actions sent are ignored), which mostly
-    drives crash-free: the failing / careful pair of the sim's degraded expert and expert.
-    (IDLE alone keeps its speed into the car ahead: 15 of 16 highway-fast episodes crashed.)"""
+def _lapsing_idm():
+    """highway-env's `IDMVehicle` with a ``lapsing`` switch: while it is on, the car keeps its
+    lane, ignores the traffic and accelerates at ``LAPSE["acceleration"]`` (the stock-env
+    counterpart of the degraded expert's distraction)."""
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.kinematics import Vehicle
+
+    class LapsingIDM(IDMVehicle):
+        lapsing = False
+
+        def act(self, action=None):
+            if not self.lapsing or self.crashed:
+                return super().act(action)
+            self.follow_road()
+            steer = self.steering_control(self.lane_index)
+            steer = float(np.clip(steer, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+            Vehicle.act(self, {"steering": steer, "acceleration": LAPSE["acceleration"]})
+
+    return LapsingIDM
+
+
+def _stock_episode(env_id: str, seed: int, max_frames: int, drivers: str):
+    """(frames (L, H, W, 3), crash frame or None) of one stock episode. The ego is handed to
+    highway-env's own `IDMVehicle` (IDM + MOBIL along its route, same pose, speed, lane; the IDLE
+    actions sent are then ignored): with lapses on every seed (``matched``), or without lapses on
+    odd seeds and uniformly random meta-actions, no IDM, on even seeds (``split``). (IDLE alone
+    keeps its speed into the car ahead: 15 of 16 highway-fast episodes crashed.)"""
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the envs)
-    from highway_env.vehicle.behavior import IDMVehicle
 
     env = gym.make(env_id, render_mode="rgb_array")
     env.unwrapped.configure({"policy_frequency": 4, "simulation_frequency": 12})
     env.reset(seed=seed)
-    if seed % 2:
+    randomly = drivers == "split" and seed % 2 == 0
+    lapses = drivers == "matched"
+    if not randomly:
         u = env.unwrapped
-        idm = IDMVehicle.create_from(u.vehicle)  # same pose, speed, lane and route
+        idm = _lapsing_idm().create_from(u.vehicle)
         u.road.vehicles[u.road.vehicles.index(u.vehicle)] = idm
         u.controlled_vehicles[0] = idm  # u.vehicle: the viewer follows it, `crashed` reads it
     rng = np.random.default_rng(seed)
+    lapse_rng = np.random.default_rng([seed, 7])
+    dt, lapse_left = 1 / 4, 0
     frames, crash = [env.render()], None
     for t in range(max_frames - 1):
-        action = int(rng.integers(env.action_space.n)) if seed % 2 == 0 else 1  # 1: IDLE
+        if lapses:
+            ready = lapse_left == 0 and t * dt >= LAPSE["grace_s"]
+            if ready and lapse_rng.random() < LAPSE["rate_hz"] * dt:
+                lapse_left = int(lapse_rng.uniform(*LAPSE["duration_s"]) / dt)
+            idm.lapsing = lapse_left > 0
+            lapse_left = max(0, lapse_left - 1)
+        action = int(rng.integers(env.action_space.n)) if randomly else 1  # 1: IDLE
         _, _, terminated, truncated, info = env.step(action)
         frames.append(env.render())
         if info.get("crashed"):
@@ -117,8 +162,10 @@ def _stock_episode(env_id: str, seed: int, max_frames: int):
     return np.stack(frames), crash
 
 
-def _sim_episode(scenario: str, seed: int, max_frames: int, size: int):
-    """(own-render frames, stock-camera frames, crash frame or None) of one held-out episode."""
+def _sim_episode(scenario: str, seed: int, max_frames: int, size: int, drivers: str):
+    """(own-render frames, stock-camera frames, crash frame or None) of one held-out episode:
+    the degraded expert drives every seed (``matched``), or the even ones with the expert on odd
+    seeds (``split``)."""
     from vlaad_plugin.policies.expert import DegradedExpert, PrivilegedExpert
     from vlaad_plugin.sim import make_env, render_camera, render_frame, stock_camera
 
@@ -126,7 +173,8 @@ def _sim_episode(scenario: str, seed: int, max_frames: int, size: int):
                    frame_hz=4, simulation_hz=8)  # fmt: skip
     env.reset(seed=seed)
     camera = stock_camera(scenario)
-    agent = DegradedExpert(seed=seed) if seed % 2 == 0 else PrivilegedExpert()
+    careful = drivers == "split" and seed % 2 == 1
+    agent = PrivilegedExpert() if careful else DegradedExpert(seed=seed)
     agent.reset()
     own, stock, crash = [render_frame(env)], [render_camera(env, camera)], None
     for t in range(max_frames - 1):
@@ -184,6 +232,26 @@ def _margins(scorer, frames: np.ndarray) -> tuple[float, float]:
     return float(colour_scores(s, frames).max()), ratio
 
 
+def _pooled(pos: list, neg: list) -> tuple[np.ndarray, np.ndarray]:
+    """(labels, scores) of pre-impact ticks (1) and crash-free episodes' ticks (0)."""
+    n_pos, n_neg = sum(map(len, pos)), sum(map(len, neg))
+    return np.concatenate([np.ones(n_pos), np.zeros(n_neg)]), np.concatenate(pos + neg)
+
+
+def _auc_ci(pos: list, neg: list, resamples: int = 1000, seed: int = 0) -> list[float]:
+    """95 % percentile bootstrap interval of the pre-impact AUC over episodes: crash and
+    crash-free episodes resampled separately, each with all its ticks (seeded)."""
+    from vlaad_plugin.training.metrics import roc_auc
+
+    rng = np.random.default_rng(seed)
+    aucs = []
+    for _ in range(resamples):
+        p = [pos[i] for i in rng.integers(0, len(pos), len(pos))]
+        n = [neg[i] for i in rng.integers(0, len(neg), len(neg))]
+        aucs.append(roc_auc(*_pooled(p, n)))
+    return [float(q) for q in np.quantile(aucs, [0.025, 0.975])]
+
+
 def _summary(episodes, threshold: float, horizon: int) -> dict:
     from vlaad_plugin.training.metrics import roc_auc
     from vlaad_plugin.training.streaming import average_precision
@@ -191,12 +259,11 @@ def _summary(episodes, threshold: float, horizon: int) -> dict:
     risk = np.concatenate([e["risk"] for e in episodes])
     pos = [e["risk"][max(0, e["crash"] - horizon) : e["crash"]] for e in episodes if e["crash"]]
     neg = [e["risk"] for e in episodes if e["crash"] is None]
-    auc = ap = None
+    auc = ap = ci = None
     n_pos, n_neg = sum(map(len, pos)), sum(map(len, neg))
     if pos and neg:
-        scores = np.concatenate(pos + neg)
-        labels = np.concatenate([np.ones(n_pos), np.zeros(n_neg)])
-        auc, ap = roc_auc(labels, scores), average_precision(labels, scores)
+        labels, scores = _pooled(pos, neg)
+        auc, ap, ci = roc_auc(labels, scores), average_precision(labels, scores), _auc_ci(pos, neg)
     warned = [e["warning"] for e in episodes if e["warning"]]
     return {
         "episodes": len(episodes),
@@ -210,6 +277,7 @@ def _summary(episodes, threshold: float, horizon: int) -> dict:
         "risk_max": float(risk.max()),
         "above_threshold": float((risk > threshold).mean()),
         "pre_impact_auc": auc,
+        "pre_impact_auc_ci95": ci,
         "pre_impact_ap": ap,
         "colour_z_max": max(e["margins"][0] for e in episodes),
         "embedding_ratio_max": max(e["margins"][1] for e in episodes),
@@ -224,12 +292,13 @@ def _episodes(args, size: int) -> list[tuple[tuple[str, ...], np.ndarray, int | 
     # the project's render first: intersection-v0 overwrites IDM class attributes process-wide
     for scenario in SIM:
         for ep in range(args.episodes):
-            own, stock, crash = _sim_episode(scenario, SIM_SEED + ep, args.max_frames, size)
+            own, stock, crash = _sim_episode(scenario, SIM_SEED + ep, args.max_frames, size,
+                                             args.drivers)  # fmt: skip
             eps.append(((OWN,), own, crash))
             eps.append(((OWN_STOCK, f"{OWN_STOCK} ({scenario})"), stock, crash))
     for env_id in STOCK:
-        for ep in range(args.episodes):
-            frames, crash = _stock_episode(env_id, 1000 + ep, args.max_frames)
+        for ep in range(args.stock_episodes or args.episodes):
+            frames, crash = _stock_episode(env_id, 1000 + ep, args.max_frames, args.drivers)
             eps.append(((f"{env_id} stock default",), frames, crash))
             if args.squashed:
                 eps.append(((f"{env_id} squashed",), _squash(frames, size), crash))
@@ -238,12 +307,14 @@ def _episodes(args, size: int) -> list[tuple[tuple[str, ...], np.ndarray, int | 
 
 def _print(name: str, renders: dict) -> None:
     print(f"\n{name}\n{'render':52} {'eps':>3} {'crash':>5} {'mean':>5} {'>thr':>5} "
-          f"{'AUC':>5} {'AP':>5} {'z':>5} {'emb':>5}  warned")  # fmt: skip
+          f"{'AUC':>5} {'95% CI':>11} {'AP':>5} {'z':>5} {'emb':>5}  warned")  # fmt: skip
     for render, r in renders.items():
         auc = "  n/a" if r["pre_impact_auc"] is None else f"{r['pre_impact_auc']:.2f}"
         ap = "  n/a" if r["pre_impact_ap"] is None else f"{r['pre_impact_ap']:.2f}"
+        ci = r["pre_impact_auc_ci95"]
+        ci = "        n/a" if ci is None else f"[{ci[0]:.2f}, {ci[1]:.2f}]"
         print(f"{render:52} {r['episodes']:3d} {r['crashes']:5d} {r['risk_mean']:5.2f} "
-              f"{r['above_threshold']:5.0%} {auc:>5} {ap:>5} {r['colour_z_max']:5.1f} "
+              f"{r['above_threshold']:5.0%} {auc:>5} {ci:>11} {ap:>5} {r['colour_z_max']:5.1f} "
               f"{r['embedding_ratio_max']:5.2f}  {r['warned_episodes']}/{r['episodes']}")  # fmt: skip
 
 
@@ -251,7 +322,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scorer", nargs="+", default=["sim=/tmp/q_arch/scorers/vlaad_mil"],
                         help="NAME=DIR (or DIR) per scorer; all run on the same episodes")  # fmt: skip
-    parser.add_argument("--episodes", type=int, default=8, help="per env / scenario")
+    parser.add_argument("--episodes", type=int, default=8, help="per sim scenario")
+    parser.add_argument("--stock-episodes", type=int, default=None,
+                        help="per stock env (default: --episodes)")  # fmt: skip
+    parser.add_argument("--drivers", choices=DRIVERS, default="matched",
+                        help="one driver for every episode, or failing / careful by seed parity")  # fmt: skip
     parser.add_argument("--max-frames", type=int, default=40, help="frames per episode (4 Hz)")
     parser.add_argument("--horizon-s", type=float, default=2.0, help="pre-impact window")
     parser.add_argument("--frame-size", type=int, default=128, help="own render's side [px]")
@@ -276,8 +351,10 @@ def main(argv: list[str] | None = None) -> dict:
         "command": "benchmarks/bench_cameras.py " + " ".join(argv or []),
         "horizon_s": args.horizon_s,
         "own_render_size": size,
+        "drivers": args.drivers,
+        "lapse": LAPSE if args.drivers == "matched" else None,
         "seeds": {
-            "stock": [1000, 1000 + args.episodes - 1],
+            "stock": [1000, 1000 + (args.stock_episodes or args.episodes) - 1],
             "sim": [SIM_SEED, SIM_SEED + args.episodes - 1],
         },
         "versions": {"vlaad_plugin": __version__, "numpy": np.__version__},

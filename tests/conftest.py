@@ -2,6 +2,7 @@
 
 import os
 
+import numpy as np
 import pytest
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
@@ -21,3 +22,20 @@ def _sb3_logs_in_a_temporary_folder(tmp_path_factory):
         os.environ.pop("SB3_LOGDIR", None)
     else:
         os.environ["SB3_LOGDIR"] = old
+
+
+@pytest.fixture(scope="session")
+def stock_highway_frames():
+    """12 frames `(12, 150, 600, 3)` of a plain ``gym.make("highway-fast-v0",
+    render_mode="rgb_array")`` agent (seed 5, IDLE): highway-env's stock viewer, as users have it."""
+    gym = pytest.importorskip("gymnasium")
+    import highway_env  # noqa: F401  (registers the envs)
+
+    env = gym.make("highway-fast-v0", render_mode="rgb_array")
+    env.reset(seed=5)
+    frames = [env.render()]
+    for _ in range(11):
+        env.step(1)
+        frames.append(env.render())
+    env.close()
+    return np.stack(frames)

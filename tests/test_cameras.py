@@ -336,18 +336,8 @@ def test_supported_renders_of_a_mixed_scorer_pass(mixed_scorer, scenario):
     assert colour_scores(mixed_scorer.frame_stats, stock).max() < 6
 
 
-def test_stock_envs_own_frames_pass_a_mixed_scorer(mixed_scorer):
-    import gymnasium as gym
-    import highway_env  # noqa: F401  (registers the envs)
-
-    env = gym.make("highway-fast-v0", render_mode="rgb_array")
-    env.reset(seed=5)
-    frames = [env.render()]
-    for _ in range(11):
-        env.step(1)
-        frames.append(env.render())
-    env.close()
-    assert _warnings(RiskToken(mixed_scorer, frame_stride=1), frames) == []
+def test_stock_envs_own_frames_pass_a_mixed_scorer(mixed_scorer, stock_highway_frames):
+    assert _warnings(RiskToken(mixed_scorer, frame_stride=1), stock_highway_frames) == []
 
 
 @pytest.mark.parametrize("kind", ["noise", "photo-like", "unsupported-size"])

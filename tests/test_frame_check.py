@@ -74,19 +74,9 @@ def test_held_out_seeds_of_the_sim_render_pass(scorer, scenario, seed):
     assert token.frame_check.checks >= 9  # the first window, then sparsely
 
 
-def test_stock_highway_env_render_warns_once_naming_the_size(scorer):
-    import gymnasium as gym
-    import highway_env  # noqa: F401  (registers the envs)
-
-    env = gym.make("highway-fast-v0", render_mode="rgb_array")
-    env.reset(seed=0)
-    frames = [env.render()]
-    for _ in range(4):
-        env.step(1)
-        frames.append(env.render())
-    env.close()
-    assert frames[0].shape == (150, 600, 3)
-    caught = _stream(RiskToken(scorer, frame_stride=1), frames, ticks=40)
+def test_stock_highway_env_render_warns_once_naming_the_size(scorer, stock_highway_frames):
+    assert stock_highway_frames.shape[1:] == (150, 600, 3)
+    caught = _stream(RiskToken(scorer, frame_stride=1), stock_highway_frames, ticks=40)
     assert len(caught) == 1
     message = str(caught[0].message)
     assert message.startswith(f"frames are 150×600, trained on {SIZE}×{SIZE} {SOURCE}")

@@ -1,5 +1,6 @@
-"""The scorer that ships with the package (`vlaad_plugin.pretrained`): names, resolution, loading
-by name offline, `vlaad evaluate --run highway-embedded` and `vlaad demo --scorers shipped`."""
+"""The scorers that ship with the package (`vlaad_plugin.pretrained`): names, resolution, loading
+by name offline, `vlaad evaluate --run highway-embedded`, `vlaad demo --scorers shipped`, and the
+second one, `highway-cameras`, on highway-env's stock frames; the build's recipes and checks."""
 
 from __future__ import annotations
 
@@ -27,6 +28,8 @@ from vlaad_plugin.training.synthetic import write_synthetic_manifest
 torch.set_num_threads(1)
 
 NAME = "highway-embedded"
+CAMERAS = "highway-cameras"
+SHIPPED = (NAME, CAMERAS)
 
 
 @pytest.fixture(scope="module")
@@ -48,13 +51,24 @@ def sim_frames():
     return np.stack(frames)
 
 
-def test_names_and_resolve_a_name():
-    assert NAME in pretrained.names() and pretrained.DEFAULT == NAME
-    path = pretrained.resolve(NAME)
-    assert path.is_dir() and path.name == NAME
-    for name in ("config.json", "model.safetensors", "CARD.md", "metrics.json", "streaming.md"):
-        assert (path / name).is_file(), name
-    assert pretrained.shipped_name(NAME) == NAME
+def _foreign(token, frames, ticks: int = 40) -> list[str]:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        for t in range(ticks):
+            token.step(frames[t % len(frames)])
+    return [str(w.message) for w in caught if issubclass(w.category, ForeignFramesWarning)]
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_names_and_resolve_a_name(name):
+    assert set(SHIPPED) <= set(pretrained.names()) and pretrained.DEFAULT == NAME
+    path = pretrained.resolve(name)
+    assert path.is_dir() and path.name == name
+    for file in ("config.json", "model.safetensors", "CARD.md", "metrics.json", "streaming.md"):
+        assert (path / file).is_file(), file
+    for variant in build.RECIPES[name].shipped_heads:
+        assert (path / "heads" / f"{variant}_seed0.safetensors").is_file(), variant
+    assert pretrained.shipped_name(name) == name
 
 
 def test_resolve_a_directory_and_bad_input(tmp_path, monkeypatch):
@@ -82,18 +96,53 @@ def test_shipped_config_records_frame_stats_and_what_it_is():
     assert document["provenance"]["variant"] == "no_adapter"
 
 
-def test_scorer_loads_by_name_offline_and_records_it(sim_frames, monkeypatch):
+def test_the_camera_scorer_records_one_family_per_camera_and_how_it_was_made():
+    document = json.loads((pretrained.resolve(CAMERAS) / "config.json").read_text())
+    stats = document[FRAME_STATS_KEY]
+    assert stats["version"] == 2
+    sizes = [(f["frame_height"], f["frame_width"]) for f in stats["families"]]
+    assert sizes == [(128, 128), (150, 600), (600, 600)]
+    info = pretrained.shipped_info(CAMERAS)
+    assert info["name"] == CAMERAS and info["command"] == build.RECIPES[CAMERAS].command
+    assert "--name highway-cameras" in info["command"]
+    assert info["train_args"] == list(build.RECIPES[CAMERAS].train_args)
+    assert document["provenance"]["variant"] == "anticipation_mil"
+    assert document["config"].get("wide_frames", "letterbox") == "letterbox"
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_scorer_loads_by_name_offline_and_records_it(name, sim_frames, monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    scorer = VLAADScorer.from_pretrained(NAME)
-    assert scorer.provenance["loaded_as"] == NAME
-    assert scorer.provenance["shipped"] == pretrained.shipped_info(NAME)
+    scorer = VLAADScorer.from_pretrained(name)
+    assert scorer.provenance["loaded_as"] == name
+    assert scorer.provenance["shipped"] == pretrained.shipped_info(name)
     assert scorer.frame_stats is not None  # the token's foreign-frame check is active
     p = scorer.predict_proba(sim_frames[None, :8])
     assert p.shape == (1,) and np.isfinite(p).all() and 0 <= p[0] <= 1
 
 
-def test_token_loads_by_name_and_gives_a_finite_risk_without_warning(sim_frames):
-    token = RiskToken.from_pretrained(NAME, frame_stride=5)
+def test_stock_highway_frames_pass_the_camera_scorer_and_warn_on_the_sim_only_one(
+    stock_highway_frames,
+):
+    """A plain `gym.make("highway-fast-v0", render_mode="rgb_array")` agent's frames: the scorer
+    trained on both cameras takes them silently (and gives a finite risk); the sim-only default
+    says they are foreign."""
+    token = RiskToken.from_pretrained(CAMERAS, frame_stride=1)
+    assert _foreign(token, stock_highway_frames) == []
+    assert token.frame_check.checks >= 9 and np.isfinite(float(token.step(stock_highway_frames[0])))
+    caught = _foreign(RiskToken.from_pretrained(NAME, frame_stride=1), stock_highway_frames)
+    assert len(caught) == 1 and caught[0].startswith("frames are 150×600, trained on 128×128")
+
+
+def test_noise_still_warns_on_the_camera_scorer():
+    noise = np.random.default_rng(0).integers(0, 256, (4, 150, 600, 3), dtype=np.uint8)
+    caught = _foreign(RiskToken.from_pretrained(CAMERAS, frame_stride=1), noise, ticks=8)
+    assert len(caught) == 1 and "colours differ" in caught[0]
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_token_loads_by_name_and_gives_a_finite_risk_without_warning(name, sim_frames):
+    token = RiskToken.from_pretrained(name, frame_stride=5)
     assert token.frame_check is not None
     with warnings.catch_warnings():
         warnings.simplefilter("error", ForeignFramesWarning)
@@ -107,15 +156,22 @@ def test_missing_directory_message_names_the_shipped_scorers(tmp_path):
         VLAADScorer.from_pretrained(tmp_path)
 
 
-def test_card_quotes_the_shipped_streaming_metrics():
-    root = pretrained.resolve(NAME)
+@pytest.mark.parametrize("name", SHIPPED)
+def test_card_quotes_the_shipped_streaming_metrics(name):
+    root, recipe = pretrained.resolve(name), build.RECIPES[name]
     card = (root / "CARD.md").read_text()
     stream = json.loads((root / "metrics.json").read_text())["streaming"]
-    means = stream["variants"]["no_adapter"]["mean_std"]
+    means = stream["variants"][recipe.main_variant]["mean_std"]
     assert f"{means['window_auc']['mean']:.3f}" in card
     assert f"{means['window_ap']['mean']:.3f}" in card
-    for needed in ("--preset medium", "pretrained.build", "Known limits", "not supported"):
+    collect_command = f"vlaad collect {' '.join(recipe.collect_args)}"
+    for needed in (collect_command, recipe.command, "Known limits", "not supported"):
         assert needed in card, needed
+    cameras = stream["variants"][recipe.main_variant]["per_seed"][0].get("per_camera") or {}
+    for camera, m in cameras.items():  # the per-camera table of a multi-camera scorer
+        row = f"| {camera} | {m['n_collision_events']} | {m['n_collision_free']} | "
+        assert f"{row}{m['window_auc']:.3f} |" in card, camera
+    assert (name == CAMERAS) == bool(cameras)
 
 
 def test_evaluate_a_shipped_name_writes_a_copy(tmp_path, capsys):
@@ -183,18 +239,74 @@ def test_build_refuses_another_collection_or_variant_or_a_foreign_out_dir(tmp_pa
     argv = ["--out", str(tmp_path / "o"), "--work", str(tmp_path),
             "--manifest", str(tmp_path / "manifest.jsonl")]  # fmt: skip
     assert build.main(argv) == 2
-    assert "preset 'quick' seed 0; highway-embedded is trained on" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "preset 'quick' seed 0 (fields [" in err
+    assert "highway-embedded is trained on `vlaad collect --preset medium --seed 0`" in err
     run = tmp_path / "run"
     scorer = VLAADScorer(ScorerConfig.tiny(), seed=0)
     scorer.provenance = {"variant": "full"}
     scorer.save_pretrained(run)
     with pytest.raises(ValueError, match="main variant 'full', expected 'no_adapter'"):
-        build.package(run, tmp_path / "o", build.COMMAND)
+        build.package(run, tmp_path / "o")
+    with pytest.raises(ValueError, match="main variant 'full', expected 'anticipation_mil'"):
+        build.package(run, tmp_path / "o", build.RECIPES[CAMERAS])
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "keep.txt").write_text("x")
     with pytest.raises(ValueError, match="is not a shipped scorer; not replacing it"):
-        build.package(pretrained.resolve(NAME), tmp_path / "busy", build.COMMAND)
+        build.package(pretrained.resolve(NAME), tmp_path / "busy")
     assert (tmp_path / "busy" / "keep.txt").is_file()
+
+
+def test_recipes_collect_what_their_commands_say():
+    embedded, cameras = (build.RECIPES[n].collect_config() for n in SHIPPED)
+    assert (embedded.name, embedded.seed, embedded.camera) == ("medium", 0, "sim")
+    assert (cameras.name, cameras.seed, cameras.camera) == ("large", 0, "mixed")
+    assert cameras.camera_scaling_range == (0.8, 1.25) and cameras.camera_centering_jitter == 0.05
+    assert cameras.record_oracle  # the oracle objective's target
+    assert embedded.differing_fields(embedded.to_dict()) == []
+    assert cameras.differing_fields(embedded.to_dict()) == sorted(
+        ["name", "camera", "camera_scaling_range", "camera_centering_jitter", "record_oracle",
+         "failure_episodes", "val_failure_episodes", "test_failure_episodes"]
+    )  # fmt: skip
+
+
+def _finished_run(tmp_path: Path, recipe, train_args, argv0=("vlaad", "train")) -> Path:
+    """A run directory whose run.json says how it was trained, on a collection (only its
+    collect_config.json) made by the recipe's `vlaad collect` command."""
+    data = tmp_path / "data"
+    data.mkdir(exist_ok=True)
+    (data / "collect_config.json").write_text(json.dumps(recipe.collect_config().to_dict()))
+    run = tmp_path / "run"
+    run.mkdir(exist_ok=True)
+    argv = [*argv0, "--manifest", str(data / "manifest.jsonl"), "--out", str(run), *train_args]
+    (run / "run.json").write_text(json.dumps({"argv": argv, "manifest": str(data / "m.jsonl")}))
+    return run
+
+
+def test_a_finished_run_is_packaged_only_if_the_recipe_made_it(tmp_path, capsys):
+    recipe = build.RECIPES[CAMERAS]
+    run = _finished_run(tmp_path, recipe, recipe.train_args)
+    build.check_run(run, recipe)  # the recipe's flags (in any order) on its collection: accepted
+    reordered = ("--quiet", *(a for a in recipe.train_args if a != "--quiet"))
+    build.check_run(_finished_run(tmp_path, recipe, reordered), recipe)
+    other = [a if a != "1500" else "600" for a in recipe.train_args]
+    with pytest.raises(ValueError, match=r"other `vlaad train` flags \(\['backbone_steps'\]"):
+        build.check_run(_finished_run(tmp_path, recipe, other), recipe)
+    with pytest.raises(ValueError, match=r"\['--frobnicate'\] differ"):  # an unknown flag
+        build.check_run(
+            _finished_run(tmp_path, recipe, [*recipe.train_args, "--frobnicate"]), recipe
+        )
+    with pytest.raises(ValueError, match="not a `vlaad train` command line"):
+        build.check_run(_finished_run(tmp_path, recipe, recipe.train_args, ("-c",)), recipe)
+    run = _finished_run(tmp_path, recipe, recipe.train_args)
+    (tmp_path / "data" / "collect_config.json").write_text(
+        json.dumps(build.RECIPES[NAME].collect_config().to_dict())
+    )
+    argv = ["--name", CAMERAS, "--run", str(run), "--out", str(tmp_path / "o"),
+            "--work", str(tmp_path)]  # fmt: skip
+    assert build.main(argv) == 2
+    assert "highway-cameras is trained on `vlaad collect --preset large" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 def test_train_heads_on_the_shipped_backbone(tmp_path):

@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 
-from vlaad_plugin.collect.config import PRESETS, preset
+from vlaad_plugin.collect.config import PRESETS, CollectConfig, preset
 from vlaad_plugin.collect.runner import collect
 from vlaad_plugin.executors import add_executor_arguments, executor_from_args
 from vlaad_plugin.sim.cameras import CAMERAS
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["add_arguments", "config_from_args", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,7 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_executor_arguments(parser)  # --executor process|ray, --ray-address, --max-retries
 
 
-def run(args: argparse.Namespace) -> int:
+def config_from_args(args: argparse.Namespace) -> CollectConfig:
+    """The `CollectConfig` that parsed `vlaad collect` flags ask for: the preset, then
+    ``--seed`` / ``--frame-size`` / ... / ``--camera`` / ``--record-oracle``, then each ``--set``."""
     config = preset(args.preset)
     changes = {}
     for name in ("seed", "frame_size", "captions", "failing_agent", "camera", "record_oracle"):
@@ -85,6 +87,11 @@ def run(args: argparse.Namespace) -> int:
             changes[key] = raw  # a bare string
     if changes:
         config = type(config).from_dict({**config.to_dict(), **changes})
+    return config
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
     executor = executor_from_args(args)  # None: the local process pool of --workers
     try:
         summary = collect(

@@ -103,13 +103,8 @@ def _prepare_folder(out: Path, config: CollectConfig, resume: bool) -> None:
     cfg_path = out / "collect_config.json"
     manifest_path = out / "manifest.jsonl"
     if resume and cfg_path.exists():
-        previous = json.loads(cfg_path.read_text())
-        if previous != config.to_dict():
-            changed = sorted(
-                k
-                for k in set(previous) | set(config.to_dict())
-                if previous.get(k) != config.to_dict().get(k)
-            )
+        changed = config.differing_fields(json.loads(cfg_path.read_text()))
+        if changed:
             raise ValueError(
                 f"--resume: {cfg_path} was written by a different config (fields {changed} differ); "
                 "resume with the same preset/options or collect into a new folder"

@@ -1,4 +1,6 @@
-"""Scorers that ship with the package, loadable offline by name.
+"""Scorers that ship with the package, loadable offline by name: ``highway-embedded`` (the
+default; the project's own render) and ``highway-cameras`` (that render and highway-env's stock
+viewer).
 
 Each shipped scorer is a directory of package data under ``vlaad_plugin/pretrained/<name>/``:
 the scorer itself (``config.json`` + ``model.safetensors``, as `VLAADScorer.save_pretrained`

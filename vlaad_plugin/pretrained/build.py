@@ -1,19 +1,22 @@
 """Rebuild a shipped scorer: collect (or reuse) its data, train it, package it with its card.
 
 ```
-python -m vlaad_plugin.pretrained.build --out vlaad_plugin/pretrained/highway-embedded \\
-    --work /tmp/hwe [--manifest /tmp/f/medium/manifest.jsonl]
+python -m vlaad_plugin.pretrained.build [--name highway-embedded] \\
+    --out vlaad_plugin/pretrained/highway-embedded --work /tmp/hwe [--manifest M] [--run R]
 ```
 
-1. Data: ``vlaad collect --preset medium --seed 0`` into ``WORK/data`` (resumable), unless
-   ``--manifest`` names a collection made by that same command (checked on its
-   ``collect_config.json``).
-2. Training: ``vlaad train`` with `TRAIN_ARGS` (the recipe) into ``WORK/run``, its embedding
-   cache in ``WORK/cache``.
+Each shipped scorer has a `Recipe` (`RECIPES`, by name):
+
+1. Data: ``vlaad collect`` with the recipe's `Recipe.collect_args` into ``WORK/data``
+   (resumable), unless ``--manifest`` names a collection made by that same command (its
+   ``collect_config.json`` is checked field by field).
+2. Training: ``vlaad train`` with `Recipe.train_args` into ``WORK/run``, its embedding cache in
+   ``WORK/cache``; or ``--run`` names a finished run, checked to have been trained with those
+   flags on such a collection.
 3. Packaging (`package`): the run's main scorer (``config.json`` with ``provenance["shipped"]`` +
-   ``model.safetensors``), the seed-0 heads of `SHIPPED_HEADS` (``heads/``: the demo's VLAAD and
-   VLAAD-MIL rows are exported from them), ``table.md``, ``streaming.md``, ``metrics.json`` and
-   ``CARD.md`` written from them (`write_card`).
+   ``model.safetensors``), the seed-0 heads of `Recipe.shipped_heads` (``heads/``: the demo's VLAAD
+   and VLAAD-MIL rows are exported from them), ``table.md``, ``streaming.md``, ``metrics.json``
+   and ``CARD.md`` written from them (`write_card`).
 
 This sits above training and collection (it drives both); nothing in the package imports it.
 """
@@ -24,109 +27,269 @@ import argparse
 import json
 import shutil
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from vlaad_plugin import pretrained
 from vlaad_plugin._io import atomic_write_text
 from vlaad_plugin._version import __version__
+from vlaad_plugin.collect import cli as collect_cli
 from vlaad_plugin.collect import collect
-from vlaad_plugin.collect import preset as collect_preset
+from vlaad_plugin.collect.config import CollectConfig
 from vlaad_plugin.data.manifest import read_manifest
 from vlaad_plugin.pipeline.stages import split_counts
 from vlaad_plugin.scorer import VLAADScorer
 from vlaad_plugin.training import cli as train_cli
 from vlaad_plugin.training.streaming_eval import ORACLE_ROW
 
-__all__ = [
-    "COLLECT_PRESET",
-    "COLLECT_SEED",
-    "NAME",
-    "SHIPPED_HEADS",
-    "TRAIN_ARGS",
-    "VERSION",
-    "main",
-    "package",
-    "write_card",
-]
+__all__ = ["RECIPES", "Recipe", "check_run", "main", "package", "write_card"]
 
-NAME = pretrained.DEFAULT
-VERSION = 1
-"""Bumped whenever the shipped weights change."""
-COLLECT_PRESET = "medium"
-COLLECT_SEED = 0
-DETERMINISM = (
-    "Training is deterministic for a fixed seed on CPU: two runs of this command (and an "
-    "earlier two-step `vlaad train` run of the same recipe) gave bitwise equal values in every "
-    "backbone and head tensor and the same tables; only the order of the metadata in the "
-    "safetensors headers differs."
-)
-MAIN_VARIANT = "no_adapter"
-TRAIN_ARGS = (
-    "--variants", "no_text,no_adapter,no_mil,full,anticipation,anticipation_mil",
-    "--seeds", "3", "--seed", "0", "--main", MAIN_VARIANT, "--threads", "1", "--quiet",
-)  # fmt: skip
-"""The recipe: `vlaad train` flags besides --manifest/--out/--cache-dir (backbone: the embedded
-default, trained 150 steps on caption alignment; heads: the paper's 50 epochs; 3 head seeds)."""
-SHIPPED_HEADS = (MAIN_VARIANT, "full", "no_mil")
-"""Seed-0 heads shipped beside the main scorer: the token default and the paper's two rows."""
 SEED = 0
+"""The head seed that ships (of the recipe's 3)."""
 COPIED = ("table.md", "streaming.md", "metrics.json")
+VARIANTS = ("--variants", "no_text,no_adapter,no_mil,full,anticipation,anticipation_mil")
+_RUN_FLAGS = ("manifest", "out", "cache_dir", "quiet")
+"""`vlaad train` flags that say where, not how: ignored when a ``--run`` is checked."""
 
 
-COMMAND = (
-    f"python -m vlaad_plugin.pretrained.build --out vlaad_plugin/pretrained/{NAME} --work WORK"
+@dataclass(frozen=True)
+class Recipe:
+    """How one shipped scorer is made, and what its card says about it.
+
+    Attributes:
+        name: the shipped name (its folder under ``vlaad_plugin/pretrained/``).
+        version: bumped whenever the shipped weights change.
+        collect_args: the `vlaad collect` flags of its data (besides ``--out``/``--workers``).
+        train_args: the `vlaad train` flags (besides ``--manifest``/``--out``/``--cache-dir``).
+        main_variant: the head that is the scorer (``--main`` in `train_args`).
+        shipped_heads: seed-0 heads shipped in ``heads/`` (the main one first).
+        about: the card's opening, after "The VLAAD scorer that ships with vlaad-plugin X:".
+        frames: the card's sentence on the frames it was trained on.
+        why: the card's paragraph on why `main_variant` is the token default.
+        frames_limit: the card's "Known limits" line on cameras.
+        determinism: what was checked about re-running the recipe.
+    """
+
+    name: str
+    version: int
+    collect_args: tuple[str, ...]
+    train_args: tuple[str, ...]
+    main_variant: str
+    shipped_heads: tuple[str, ...]
+    about: str
+    frames: str
+    why: str
+    frames_limit: str
+    determinism: str
+
+    @property
+    def command(self) -> str:
+        """The command that reproduces the shipped scorer."""
+        name = "" if self.name == pretrained.DEFAULT else f" --name {self.name}"
+        return (
+            f"python -m vlaad_plugin.pretrained.build{name} --out vlaad_plugin/pretrained/"
+            f"{self.name} --work WORK"
+        )
+
+    def collect_config(self) -> CollectConfig:
+        """The `CollectConfig` of `collect_args`, as `vlaad collect` builds it."""
+        parser = argparse.ArgumentParser(prog="vlaad collect")
+        collect_cli.add_arguments(parser)
+        return collect_cli.config_from_args(parser.parse_args([*self.collect_args, "--out", "."]))
+
+
+_TRAIN_HEADLINE = (
+    "The token is read causally, frame by frame, so the streaming metrics on the test split "
+    "decide (mean of 3 head seeds; the clip-level AUC below ranks VLAAD w/o MIL first, but "
+    "clips are not what the policy sees):"
 )
-"""The command that reproduces the shipped scorer (``--manifest M`` reuses a collection made by
-``vlaad collect --preset medium --seed 0``; the result is the same)."""
+_SIM_ONLY = (
+    "Frames: only the project's own 128 px top-down render (`vlaad_plugin.sim`). Stock "
+    "highway-env renders, dash cams or other cameras are **not supported**; the token's "
+    "foreign-frame check (`frame_stats` in config.json) warns on them (README 'Cameras')."
+)
+HIGHWAY_EMBEDDED = Recipe(
+    name=pretrained.DEFAULT,
+    version=1,
+    collect_args=("--preset", "medium", "--seed", "0"),
+    train_args=(
+        *VARIANTS,
+        "--seeds",
+        "3",
+        "--seed",
+        "0",
+        "--main",
+        "no_adapter",
+        "--threads",
+        "1",
+        "--quiet",
+    ),  # fmt: skip
+    main_variant="no_adapter",
+    shipped_heads=("no_adapter", "full", "no_mil"),
+    about=(
+        "the offline embedded X-CLIP backbone (128 px, 8 frames, trained from scratch on caption "
+        "alignment, then frozen) with the `no_adapter` head (VLAAD-MIL w/o adapter: a linear "
+        "detector on the frozen video embedding, trained with BCE on LSE-pooled snippet bags), "
+        "the variant with the best streaming window AUC and AP on the test split (table below). "
+        "`heads/` also holds the paper's VLAAD (`no_mil`) and VLAAD-MIL (`full`) heads on the "
+        "same backbone."
+    ),
+    frames="Frames: the project's own 128 px top-down sim render (`vlaad_plugin.sim`) at 4 Hz.",
+    why=_TRAIN_HEADLINE,
+    frames_limit=_SIM_ONLY,
+    determinism=(
+        "Training is deterministic for a fixed seed on CPU: two runs of this command (and an "
+        "earlier two-step `vlaad train` run of the same recipe) gave bitwise equal values in "
+        "every backbone and head tensor and the same tables; only the order of the metadata in "
+        "the safetensors headers differs."
+    ),
+)
+HIGHWAY_CAMERAS = Recipe(
+    name="highway-cameras",
+    version=1,
+    collect_args=(
+        "--preset",
+        "large",
+        "--seed",
+        "0",
+        "--camera",
+        "mixed",
+        "--set",
+        "camera_scaling_range=[0.8,1.25]",
+        "--set",
+        "camera_centering_jitter=0.05",
+    ),  # fmt: skip
+    train_args=(
+        *VARIANTS,
+        "--seeds",
+        "3",
+        "--seed",
+        "0",
+        "--threads",
+        "1",
+        "--backbone-steps",
+        "1500",
+        "--backbone-objective",
+        "oracle",
+        "--main",
+        "anticipation_mil",
+        "--quiet",
+    ),  # fmt: skip
+    main_variant="anticipation_mil",
+    shipped_heads=("anticipation_mil", "full", "no_mil"),
+    about=(
+        "the offline embedded X-CLIP backbone (128 px, 8 frames; frames of other shapes are "
+        "letterboxed), trained from scratch for 1500 steps on the oracle objective (the "
+        "simulator's privileged risk at each causal window's last frame as a soft target, "
+        "beside caption alignment; the scorer itself sees frames only), then frozen, with the "
+        "`anticipation_mil` head (each causal window labelled by whether a collision follows "
+        "within H, as LSE-pooled bags). It is trained on two cameras filming the same episodes: "
+        "the project's own render and highway-env's stock viewer. `heads/` also holds the "
+        "paper's VLAAD (`no_mil`) and VLAAD-MIL (`full`) heads on the same backbone."
+    ),
+    frames=(
+        "Frames: every episode is filmed twice at 4 Hz, by the project's own 128 px top-down "
+        "render (`vlaad_plugin.sim`) and by highway-env's stock viewer with the matching env's "
+        "defaults (150 × 600 for highway and merge, 600 × 600 for roundabout and intersection), "
+        "its scaling drawn log-uniformly from 0.8-1.25 × the stock value and its centring moved "
+        "by up to ±0.05 per episode."
+    ),
+    why=(
+        "`anticipation_mil` is the head of the oracle-objective recipe this scorer repeats "
+        "(README 'Does the scorer warn?' and 'Cameras', `--main anticipation_mil`), fixed before "
+        "this run; it was not picked on this run's test split, where another head may rank "
+        "higher (mean of 3 head seeds, streaming metrics):"
+    ),
+    frames_limit=(
+        "Frames: the project's 128 px render and highway-env's stock viewer (150 × 600 and "
+        "600 × 600, at 0.8-1.25 × the stock scaling). Other cameras are **not supported**; the "
+        "token's foreign-frame check (`frame_stats` in config.json: one family per camera) "
+        "warns on them (README 'Cameras')."
+    ),
+    determinism=(
+        "Training is deterministic for a fixed seed on CPU: a second run of this recipe's "
+        "training (another embedding cache, later code) gave bitwise equal values in every "
+        "backbone and head tensor and the same tables."
+    ),
+)
+RECIPES = {r.name: r for r in (HIGHWAY_EMBEDDED, HIGHWAY_CAMERAS)}
+"""The shipped scorers' recipes, by name."""
 
 
-def _check_collection(manifest: Path) -> None:
-    """Refuse a manifest not made by ``vlaad collect --preset medium --seed 0``."""
-    path = manifest.parent / "collect_config.json"
+def _check_collection(manifest: Path, recipe: Recipe) -> None:
+    """Refuse a manifest not made by the recipe's `vlaad collect` command."""
+    path = Path(manifest).parent / "collect_config.json"
     if not path.is_file():
         raise ValueError(f"{manifest}: no collect_config.json beside it; not a `vlaad collect`")
-    cfg = json.loads(path.read_text())
-    if cfg.get("name") != COLLECT_PRESET or cfg.get("seed") != COLLECT_SEED:
+    recorded = json.loads(path.read_text())
+    changed = recipe.collect_config().differing_fields(recorded)
+    if changed:
         raise ValueError(
-            f"{path}: collected with preset {cfg.get('name')!r} seed {cfg.get('seed')!r}; "
-            f"{NAME} is trained on preset {COLLECT_PRESET!r} seed {COLLECT_SEED}"
+            f"{path}: collected with preset {recorded.get('name')!r} seed "
+            f"{recorded.get('seed')!r} (fields {changed} differ); {recipe.name} is trained on "
+            f"`vlaad collect {' '.join(recipe.collect_args)}`"
         )
 
 
-def _data(work: Path, manifest: Path | None, workers: int) -> Path:
+def _data(recipe: Recipe, work: Path, manifest: Path | None, workers: int) -> Path:
     if manifest is not None:
-        _check_collection(manifest)
+        _check_collection(manifest, recipe)
         return manifest
-    cfg = collect_preset(COLLECT_PRESET).replace(seed=COLLECT_SEED)
-    collect(cfg, work / "data", resume=True, workers=workers, progress=False)
+    collect(recipe.collect_config(), work / "data", resume=True, workers=workers, progress=False)
     return work / "data" / "manifest.jsonl"
 
 
-def _train(manifest: Path, work: Path) -> Path:
-    run_dir = work / "run"
+def _train_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vlaad train")
     train_cli.add_train_arguments(parser)
+    return parser
+
+
+def _train(recipe: Recipe, manifest: Path, work: Path) -> Path:
+    run_dir = work / "run"
     argv = ["--manifest", str(manifest), "--out", str(run_dir), "--cache-dir", str(work / "cache")]
-    args = parser.parse_args([*argv, *TRAIN_ARGS])
-    if train_cli.run_train(args) != 0:
+    if train_cli.run_train(_train_parser().parse_args([*argv, *recipe.train_args])) != 0:
         raise SystemExit(2)
     return run_dir
 
 
-def package(run_dir: Path, out: Path, command: str) -> Path:
+def check_run(run_dir: Path, recipe: Recipe) -> None:
+    """Refuse a finished run not trained with the recipe's flags on the recipe's collection."""
+    path = Path(run_dir) / "run.json"
+    if not path.is_file():
+        raise ValueError(f"--run {run_dir}: no run.json; not a `vlaad train` run directory")
+    run = json.loads(path.read_text())
+    if "train" not in run["argv"]:
+        raise ValueError(f"--run {run_dir}: run.json's argv {run['argv']} is not a `vlaad train` "
+                         "command line; cannot tell how it was trained")  # fmt: skip
+    argv = run["argv"][run["argv"].index("train") + 1 :]
+    parser = _train_parser()
+    made, unknown = parser.parse_known_args(argv)
+    wanted = parser.parse_args(["--manifest", run["manifest"], "--out", "-", *recipe.train_args])
+    changed = [k for k, v in vars(made).items() if k not in _RUN_FLAGS and v != vars(wanted)[k]]
+    changed = sorted(changed) + unknown
+    if changed:
+        raise ValueError(
+            f"--run {run_dir}: trained with other `vlaad train` flags ({changed} differ from "
+            f"{recipe.name}'s {' '.join(recipe.train_args)})"
+        )
+    _check_collection(Path(run["manifest"]), recipe)
+
+
+def package(run_dir: Path, out: Path, recipe: Recipe = HIGHWAY_EMBEDDED) -> Path:
     """Write the shipped scorer directory ``out`` from the `vlaad train` run ``run_dir``."""
     run_dir, out = Path(run_dir), Path(out)
     scorer = VLAADScorer.from_pretrained(run_dir)
-    if scorer.provenance.get("variant") != MAIN_VARIANT:
+    if scorer.provenance.get("variant") != recipe.main_variant:
         raise ValueError(f"{run_dir}: main variant {scorer.provenance.get('variant')!r}, "
-                         f"expected {MAIN_VARIANT!r}")  # fmt: skip
+                         f"expected {recipe.main_variant!r}")  # fmt: skip
     scorer.provenance[pretrained.SHIPPED_KEY] = {
-        "name": NAME,
-        "version": VERSION,
+        "name": recipe.name,
+        "version": recipe.version,
         "vlaad_plugin_version": __version__,
-        "command": command,
-        "train_args": list(TRAIN_ARGS),
+        "command": recipe.command,
+        "train_args": list(recipe.train_args),
     }
     if out.exists():
         if any(out.iterdir()) and not (out / "CARD.md").is_file():
@@ -134,12 +297,12 @@ def package(run_dir: Path, out: Path, command: str) -> Path:
         shutil.rmtree(out)
     scorer.save_pretrained(out)
     (out / "heads").mkdir()
-    for variant in SHIPPED_HEADS:
+    for variant in recipe.shipped_heads:
         name = f"{variant}_seed{SEED}.safetensors"
         shutil.copyfile(run_dir / "heads" / name, out / "heads" / name)
     for name in COPIED:
         shutil.copyfile(run_dir / name, out / name)
-    write_card(out, run_dir, command)
+    write_card(out, run_dir, recipe)
     return out
 
 
@@ -195,26 +358,27 @@ def _means(stream: dict[str, Any], variant: str) -> dict[str, float]:
     return {k: v["mean"] for k, v in stream["variants"][variant]["mean_std"].items()}
 
 
-def _choice(stream: dict[str, Any]) -> list[str]:
-    """Why the main variant is the token default: its streaming means beside the others'."""
+def _choice(stream: dict[str, Any], main: str) -> list[str]:
+    """The main variant's streaming means beside the other heads'."""
     lines = [
         "| head | window AUC | window AP | false alarms / min |",
         "|---|---|---|---|",
     ]
     for variant in stream["variants"]:
         m = _means(stream, variant)
-        mark = "**" if variant == MAIN_VARIANT else ""
+        mark = "**" if variant == main else ""
+        name = "*oracle risk (privileged reference)*" if variant == ORACLE_ROW else variant
         lines.append(
-            f"| {mark}{variant}{mark} | {_num(m['window_auc'])} | {_num(m['window_ap'])} | "
+            f"| {mark}{name}{mark} | {_num(m['window_auc'])} | {_num(m['window_ap'])} | "
             f"{_num(m['false_alarms_per_min'], 1)} |"
         )
     return lines
 
 
-def _thresholds(metrics: dict[str, Any], stream: dict[str, Any]) -> str:
+def _thresholds(metrics: dict[str, Any], stream: dict[str, Any], main: str) -> str:
     """The shipped head's two thresholds: clip-level (config.json) and streaming (val windows)."""
-    clip = metrics["variants"][MAIN_VARIANT]["per_seed"][SEED]["threshold"]
-    window = stream["variants"][MAIN_VARIANT]["per_seed"][SEED]["threshold"]
+    clip = metrics["variants"][main]["per_seed"][SEED]["threshold"]
+    window = stream["variants"][main]["per_seed"][SEED]["threshold"]
     rule = stream["config"]["rule"]
     return (
         f"Thresholds of the shipped head: {clip:.3f} in config.json (`scorer.threshold`, Youden's "
@@ -223,104 +387,138 @@ def _thresholds(metrics: dict[str, Any], stream: dict[str, Any]) -> str:
     )
 
 
-def _seed_line(stream: dict[str, Any]) -> str:
-    """The shipped head's own streaming figures (one seed, not the mean) and how firm the choice
-    is against the runner-up."""
-    one = stream["variants"][MAIN_VARIANT]["per_seed"][SEED]["overall"]
+def _seed_line(stream: dict[str, Any], main: str) -> str:
+    """The shipped head's own streaming figures (one seed, not the mean) and where it stands
+    against the best other head."""
+    one = stream["variants"][main]["per_seed"][SEED]["overall"]
     means = {v: _means(stream, v)["window_auc"] for v in stream["variants"] if v != ORACLE_ROW}
-    runner = max((v for v in means if v != MAIN_VARIANT), key=means.get)
-    std = stream["variants"][MAIN_VARIANT]["mean_std"]["window_auc"]["std"]
+    runner = max((v for v in means if v != main), key=means.get)
+    std = stream["variants"][main]["mean_std"]["window_auc"]["std"]
+    gap = abs(means[main] - means[runner]) / std if std else float("inf")
+    standing = (
+        f"The margin over the runner-up ({runner}, window AUC {_num(means[runner])}) is about "
+        f"{gap:.1f} seed standard deviations: a weak preference, decided mostly by AP and false "
+        "alarms."
+        if means[main] >= means[runner]
+        else f"{runner} ranks higher by window AUC ({_num(means[runner])} against "
+        f"{_num(means[main])}, {gap:.1f} seed standard deviations)."
+    )
     return (
         f"The shipped head is seed {SEED}: window AUC {_num(one['window_auc'])}, AP "
         f"{_num(one['window_ap'])}, false alarms {_num(one['false_alarms_per_min'], 2)} / min, "
-        f"episode AUC {_num(one['episode_auc'])}. The margin over the runner-up ({runner}, window "
-        f"AUC {_num(means[runner])}) is about {abs(means[MAIN_VARIANT] - means[runner]) / std:.1f} "
-        "seed standard deviations: a weak preference, decided mostly by AP and false alarms."
+        f"episode AUC {_num(one['episode_auc'])}. {standing}"
     )
 
 
-def _limits(stream: dict[str, Any], variant: str, confound: dict[str, Any]) -> list[str]:
-    m = _means(stream, variant)
+def _per_camera(stream: dict[str, Any], main: str) -> list[str]:
+    """The shipped head's streaming figures per camera (seed 0); empty for one camera."""
+    cameras = stream["variants"][main]["per_seed"][SEED].get("per_camera") or {}
+    if not cameras:
+        return []
+    lines = [
+        f"Per camera, shipped head `{main}` (seed {SEED}):",
+        "",
+        "| camera | events | collision-free episodes | window AUC | window AP | "
+        "false alarms / min |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, m in cameras.items():
+        lines.append(
+            f"| {name} | {m['n_collision_events']} | {m['n_collision_free']} | "
+            f"{_num(m['window_auc'])} | {_num(m['window_ap'])} | "
+            f"{_num(m['false_alarms_per_min'], 1)} |"
+        )
+    return [*lines, ""]
+
+
+def _limits(stream: dict[str, Any], recipe: Recipe, confound: dict[str, Any]) -> list[str]:
+    m = _means(stream, recipe.main_variant)
     events = stream["report_collision_events"]
     agent = ", ".join(f"{k} {v['agent_auc']:.2f}" for k, v in confound.items())
+    episode = (
+        "below chance: by its peak before the impact, the token does not yet tell an episode "
+        "that ends in a collision from a safe one"
+        if m["episode_auc"] < 0.5
+        else "little above chance: by its peak before the impact, the token barely tells an "
+        "episode that ends in a collision from a safe one"
+        if m["episode_auc"] < 0.6
+        else "above chance"
+    )
+    mtta = (
+        f"- mTTA {_num(m['mtta_s'], 2)} s would pass the >= 2.0 s target, but at a low threshold "
+        "that fires often (false alarms above): read it with AP."
+        if m["mtta_s"] is not None and m["mtta_s"] >= 2.0
+        else f"- mTTA {_num(m['mtta_s'], 2)} s misses the >= 2.0 s target."
+    )
     return [
         f"- Issue 14's targets are **not met**: window AUC {_num(m['window_auc'])} (target >= "
         f"0.90), AP {_num(m['window_ap'])} (>= 0.85), false alarms "
         f"{_num(m['false_alarms_per_min'], 1)} / min (<= 0.2), peak within ±1 s "
         f"{_num(m['peak_within_tol'], 2)} (>= 0.80). It is a working default, not a converged one.",
         f"- Episode AUC (each episode ranked by its highest risk before the impact) is "
-        f"{_num(m['episode_auc'])}, below chance: by its peak before the impact, the token does not "
-        "yet tell an episode that ends in a collision from a safe one.",
+        f"{_num(m['episode_auc'])}, {episode}.",
         f"- The test split holds {events} collision events: every figure above rests on them, "
         "and thresholds chosen on the (also small) validation split are unstable.",
-        f"- mTTA {_num(m['mtta_s'], 2)} s would pass the >= 2.0 s target, but at a low threshold "
-        "that fires often (false alarms above): read it with AP.",
+        mtta,
         "- Driving style predicts the label (collision clips come mostly from the failing agent, "
         f"normal clips mostly from the expert): the agent alone gives a clip AUC of {agent}.",
-        "- Frames: only the project's own 128 px top-down render (`vlaad_plugin.sim`). Stock "
-        "highway-env renders, dash cams or other cameras are **not supported**; the token's "
-        "foreign-frame check (`frame_stats` in config.json) warns on them (README 'Cameras').",
+        f"- {recipe.frames_limit}",
     ]
 
 
-def write_card(out: Path, run_dir: Path, command: str) -> Path:
+def write_card(out: Path, run_dir: Path, recipe: Recipe = HIGHWAY_EMBEDDED) -> Path:
     """``out/CARD.md``: data, training command, streaming metrics, limits (from the run)."""
     metrics = json.loads((Path(run_dir) / "metrics.json").read_text())
     run = json.loads((Path(run_dir) / "run.json").read_text())
     stream = metrics["streaming"]
     manifest = Path(run["manifest"])
+    main = recipe.main_variant
     lines = [
-        f"# {NAME} (version {VERSION})",
+        f"# {recipe.name} (version {recipe.version})",
         "",
-        f"The VLAAD scorer that ships with vlaad-plugin {__version__}: the offline embedded "
-        "X-CLIP backbone (128 px, 8 frames, trained from scratch on caption alignment, then "
-        f"frozen) with the `{MAIN_VARIANT}` head (VLAAD-MIL w/o adapter: a linear detector on the "
-        "frozen video embedding, trained with BCE on LSE-pooled snippet bags), the variant "
-        "with the best streaming window AUC and AP on the test split (table below). `heads/` also holds the paper's VLAAD (`no_mil`) and VLAAD-MIL "
-        "(`full`) heads on the same backbone.",
+        f"The VLAAD scorer that ships with vlaad-plugin {__version__}: {recipe.about}",
         "",
         "```python",
         "from vlaad_plugin import RiskToken, VLAADScorer",
         "",
-        f'scorer = VLAADScorer.from_pretrained("{NAME}")',
-        f'token = RiskToken.from_pretrained("{NAME}", frame_stride=5)',
+        f'scorer = VLAADScorer.from_pretrained("{recipe.name}")',
+        f'token = RiskToken.from_pretrained("{recipe.name}", frame_stride=5)',
         "```",
         "",
         "## Data",
         "",
-        f"highway-Collide, `vlaad collect --preset {COLLECT_PRESET} --seed {COLLECT_SEED} "
-        "--workers 2`; splits by scenario configuration and seed, never by clip. Frames: the "
-        "project's own 128 px top-down sim render (`vlaad_plugin.sim`) at 4 Hz.",
+        f"highway-Collide, `vlaad collect {' '.join(recipe.collect_args)} --workers 2`; splits by "
+        f"scenario configuration and seed, never by clip. {recipe.frames}",
         "",
         *_split_table(manifest),
         "",
         _dataset_tables(manifest),
         "## Training",
         "",
-        f"`{command}`, which runs `vlaad train --manifest M --out RUN --cache-dir CACHE "
-        f"{' '.join(TRAIN_ARGS)}` ({run['timings_s']['total']:.0f} s on the build machine; "
+        f"`{recipe.command}`, which runs `vlaad train --manifest M --out RUN --cache-dir CACHE "
+        f"{' '.join(recipe.train_args)}` ({run['timings_s']['total']:.0f} s on the build machine; "
         f"backbone {run['backbone'].get('steps')} steps). `--manifest M` reuses a collection "
-        f"made by the same `vlaad collect` command instead of collecting. {DETERMINISM}",
+        "made by the same `vlaad collect` command instead of collecting. "
+        f"{recipe.determinism}",
         "",
-        _thresholds(metrics, stream),
+        _thresholds(metrics, stream, main),
         "",
         "## Why this head is the token default",
         "",
-        "The token is read causally, frame by frame, so the streaming metrics on the test split "
-        "decide (mean of 3 head seeds; the clip-level AUC below ranks VLAAD w/o MIL first, but "
-        "clips are not what the policy sees):",
+        recipe.why,
         "",
-        *_choice(stream),
+        *_choice(stream, main),
         "",
-        _seed_line(stream),
+        _seed_line(stream, main),
         "",
         "## Streaming metrics (the token as a policy reads it)",
         "",
-        (Path(run_dir) / "streaming.md").read_text().split("\n\nPer scenario")[0].strip(),
+        (Path(run_dir) / "streaming.md").read_text().split("\n\nPer ")[0].strip(),
         "",
-        f"Per scenario, shipped head `{MAIN_VARIANT}` (seed 0):",
+        *_per_camera(stream, main),
+        f"Per scenario, shipped head `{main}` (seed {SEED}):",
         "",
-        *_per_scenario(stream, MAIN_VARIANT),
+        *_per_scenario(stream, main),
         "",
         "## Clip-level table (test split)",
         "",
@@ -328,7 +526,7 @@ def write_card(out: Path, run_dir: Path, command: str) -> Path:
         "",
         "## Known limits",
         "",
-        *_limits(stream, MAIN_VARIANT, metrics.get("agent_confound") or {}),
+        *_limits(stream, recipe, metrics.get("agent_confound") or {}),
         "",
     ]
     path = Path(out) / "CARD.md"
@@ -339,19 +537,27 @@ def write_card(out: Path, run_dir: Path, command: str) -> Path:
 def main(argv: list[str] | None = None) -> int:
     """The command line (module docstring)."""
     parser = argparse.ArgumentParser(prog="python -m vlaad_plugin.pretrained.build")
+    parser.add_argument("--name", choices=sorted(RECIPES), default=pretrained.DEFAULT,
+                        help=f"the shipped scorer to build (default: {pretrained.DEFAULT})")  # fmt: skip
     parser.add_argument("--out", required=True, type=Path, help="the shipped scorer directory")
     parser.add_argument("--work", required=True, type=Path, help="data, run and cache folder")
     parser.add_argument("--manifest", type=Path, default=None,
-                        help=f"reuse a `vlaad collect --preset {COLLECT_PRESET}` collection")  # fmt: skip
+                        help="reuse a collection made by the recipe's `vlaad collect` command")  # fmt: skip
     parser.add_argument("--run", type=Path, default=None,
-                        help="package this finished `vlaad train` run (made with TRAIN_ARGS) "
-                        "instead of training")  # fmt: skip
+                        help="package this finished `vlaad train` run (checked: the recipe's "
+                        "flags on the recipe's collection) instead of training")  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, help="collection workers")
     args = parser.parse_args(argv)
+    recipe = RECIPES[args.name]
     try:
-        manifest = _data(args.work, args.manifest, args.workers) if args.run is None else None
-        run_dir = args.run or _train(manifest, args.work)
-        out = package(run_dir, args.out, COMMAND)
+        if args.run is None:
+            run_dir = _train(
+                recipe, _data(recipe, args.work, args.manifest, args.workers), args.work
+            )
+        else:
+            check_run(args.run, recipe)
+            run_dir = args.run
+        out = package(run_dir, args.out, recipe)
     except (ValueError, FileNotFoundError) as err:
         print(f"build: error: {err}", file=sys.stderr)
         return 2
