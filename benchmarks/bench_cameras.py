@@ -1,8 +1,8 @@
 """Pre-impact streaming AUC/AP of trained scorers per camera: the project's render and stock ones.
 
     OMP_NUM_THREADS=1 ./run python benchmarks/bench_cameras.py \
-        --scorer sim=/tmp/q_arch/scorers/vlaad_mil mixed=/tmp/K/mixed_scorer/scorer \
-        --episodes 8 --max-frames 60 --out cameras.json
+        --scorer highway-cameras highway-embedded mine=runs/my-scorer \
+        --episodes 16 --stock-episodes 32 --max-frames 80 --out cameras.json
 
 Runs `RiskToken` causally (one 4 Hz frame per step) for each scorer over the same episodes:
 
@@ -48,6 +48,8 @@ from pathlib import Path
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import numpy as np  # noqa: E402
+
+from vlaad_plugin import pretrained  # noqa: E402
 
 STOCK = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 SIM = ("highway", "highway-blocked", "merge", "roundabout", "intersection")
@@ -320,8 +322,9 @@ def _print(name: str, renders: dict) -> None:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--scorer", nargs="+", default=["sim=/tmp/q_arch/scorers/vlaad_mil"],
-                        help="NAME=DIR (or DIR) per scorer; all run on the same episodes")  # fmt: skip
+    parser.add_argument("--scorer", nargs="+", default=list(pretrained.names()),
+                        help="NAME=DIR (or DIR, or a shipped name) per scorer; all run on the same "
+                        "episodes (default: the shipped scorers)")  # fmt: skip
     parser.add_argument("--episodes", type=int, default=8, help="per sim scenario")
     parser.add_argument("--stock-episodes", type=int, default=None,
                         help="per stock env (default: --episodes)")  # fmt: skip
