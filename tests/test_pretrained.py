@@ -134,6 +134,23 @@ def test_stock_highway_frames_pass_the_camera_scorer_and_warn_on_the_sim_only_on
     assert len(caught) == 1 and caught[0].startswith("frames are 150×600, trained on 128×128")
 
 
+def test_the_camera_scorer_exports_for_the_stock_viewer_and_matches_torch(
+    stock_highway_frames, tmp_path
+):
+    """The deployment path of a stock-camera user: an ONNX graph for 150 × 600 frames (a graph
+    takes one frame size) gives the torch token's risk and keeps the check silent."""
+    pytest.importorskip("onnxruntime")
+    path = tmp_path / "cameras.onnx"
+    VLAADScorer.from_pretrained(CAMERAS).export_onnx(path, frame_size="150x600")
+    onnx_token = RiskToken.from_onnx(path, frame_stride=1)
+    torch_token = RiskToken.from_pretrained(CAMERAS, frame_stride=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ForeignFramesWarning)
+        for frame in stock_highway_frames:
+            a, b = float(onnx_token.step(frame)), float(torch_token.step(frame))
+            assert abs(a - b) < 1e-4
+
+
 def test_noise_still_warns_on_the_camera_scorer():
     noise = np.random.default_rng(0).integers(0, 256, (4, 150, 600, 3), dtype=np.uint8)
     caught = _foreign(RiskToken.from_pretrained(CAMERAS, frame_stride=1), noise, ticks=8)
