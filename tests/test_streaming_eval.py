@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
 
@@ -13,6 +14,7 @@ from vlaad_plugin.config import ScorerConfig
 from vlaad_plugin.data.manifest import ClipRecord
 from vlaad_plugin.scorer import VLAADScorer
 from vlaad_plugin.training import balance as B
+from vlaad_plugin.training import cli
 from vlaad_plugin.training import streaming_eval as SE
 from vlaad_plugin.training.cache import load_manifest
 from vlaad_plugin.training.episodes import Episode, EpisodeEmbeddings
@@ -132,6 +134,24 @@ def test_without_a_test_split_it_says_so(setup):
     summary, _ = SE.streaming_evaluation(scorer, results[:1], emb, cfg, 2.0)
     assert summary["report_split"] == "val" and "optimistic" in summary["note"]
     assert "Note:" in SE.streaming_table(summary)
+
+
+def test_reporting_on_the_threshold_split_says_it_is_optimistic(setup):
+    scorer, emb, results = setup
+    cfg = SE.StreamingConfig(report_split="val")
+    summary, _ = SE.streaming_evaluation(scorer, results[:1], emb, cfg, 2.0)
+    assert summary["report_split"] == "val" and summary["report_episodes"] == 2
+    assert "both on 'val'" in summary["note"] and "optimistic" in summary["note"]
+
+
+@pytest.mark.parametrize(
+    ("split", "reported"), [("val", "val"), ("test", "test"), ("held-out", "test"), ("all", "test")]
+)
+def test_evaluate_reports_streaming_on_the_split_it_was_asked_for(split, reported):
+    parser = argparse.ArgumentParser()
+    cli.add_evaluate_arguments(parser)
+    args = parser.parse_args(["--run", "r", "--manifest", "m", "--split", split])
+    assert cli.streaming_report_split(args.split) == reported
 
 
 def test_plot_marks_the_warning(setup, tmp_path):

@@ -33,6 +33,7 @@ __all__ = [
     "add_evaluate_arguments",
     "run_evaluate",
     "evaluation_dir",
+    "streaming_report_split",
 ]
 
 
@@ -140,6 +141,12 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def streaming_report_split(split: str) -> str:
+    """The episodes `vlaad evaluate --split SPLIT` reports its streaming metrics on: that split,
+    or the test episodes for ``held-out`` and ``all``."""
+    return {"held-out": "test", "all": "test"}.get(split, split)
+
+
 def _add_streaming_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--horizon",
@@ -162,12 +169,13 @@ def _add_streaming_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _streaming_config(args: argparse.Namespace):
+def _streaming_config(args: argparse.Namespace, report_split: str = "test"):
     from vlaad_plugin.training.streaming_eval import StreamingConfig  # torch: as in run_train
 
     if args.no_streaming:
         return None
-    return StreamingConfig(horizon_s=args.horizon, rule=args.threshold_rule)
+    return StreamingConfig(horizon_s=args.horizon, rule=args.threshold_rule,
+                           report_split=report_split)  # fmt: skip
 
 
 def _setup_threads(n: int | None) -> None:
@@ -283,7 +291,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
             skip_bad=args.skip_bad,
             plots=not args.no_plots,
             progress=not args.quiet,
-            streaming=_streaming_config(args),
+            streaming=_streaming_config(args, streaming_report_split(args.split)),
         )
     except (ValueError, FileNotFoundError) as err:
         print(f"vlaad evaluate: error: {err}", file=sys.stderr)

@@ -196,6 +196,11 @@ def streaming_evaluation(
             f"no {config.report_split!r} episodes: thresholds and metrics both on "
             f"{config.threshold_split!r} (optimistic)"
         )
+    elif config.report_split == config.threshold_split:
+        note = (
+            f"thresholds and metrics both on {config.threshold_split!r}: the threshold-dependent "
+            "figures are optimistic (window / episode AUC and AP do not use the threshold)"
+        )
     summary: dict[str, Any] = {
         "config": config.to_dict(),
         "horizon_s": horizon_s,
