@@ -22,7 +22,7 @@ from vlaad_plugin.pipeline import stages as S
 from vlaad_plugin.pipeline.presets import PRESETS
 from vlaad_plugin.pipeline.run import scorers_stage_for
 from vlaad_plugin.pipeline.rundir import RunDir
-from vlaad_plugin.pretrained import build
+from vlaad_plugin.pretrained import build, recipes
 from vlaad_plugin.training.synthetic import write_synthetic_manifest
 
 torch.set_num_threads(1)
@@ -66,7 +66,7 @@ def test_names_and_resolve_a_name(name):
     assert path.is_dir() and path.name == name
     for file in ("config.json", "model.safetensors", "CARD.md", "metrics.json", "streaming.md"):
         assert (path / file).is_file(), file
-    for variant in build.RECIPES[name].shipped_heads:
+    for variant in recipes.RECIPES[name].shipped_heads:
         assert (path / "heads" / f"{variant}_seed0.safetensors").is_file(), variant
     assert pretrained.shipped_name(name) == name
 
@@ -103,9 +103,9 @@ def test_the_camera_scorer_records_one_family_per_camera_and_how_it_was_made():
     sizes = [(f["frame_height"], f["frame_width"]) for f in stats["families"]]
     assert sizes == [(128, 128), (150, 600), (600, 600)]
     info = pretrained.shipped_info(CAMERAS)
-    assert info["name"] == CAMERAS and info["command"] == build.RECIPES[CAMERAS].command
+    assert info["name"] == CAMERAS and info["command"] == recipes.RECIPES[CAMERAS].command
     assert "--name highway-cameras" in info["command"]
-    assert info["train_args"] == list(build.RECIPES[CAMERAS].train_args)
+    assert info["train_args"] == list(recipes.RECIPES[CAMERAS].train_args)
     assert document["provenance"]["variant"] == "anticipation_mil"
     assert document["config"].get("wide_frames", "letterbox") == "letterbox"
 
@@ -175,7 +175,7 @@ def test_missing_directory_message_names_the_shipped_scorers(tmp_path):
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_card_quotes_the_shipped_streaming_metrics(name):
-    root, recipe = pretrained.resolve(name), build.RECIPES[name]
+    root, recipe = pretrained.resolve(name), recipes.RECIPES[name]
     card = (root / "CARD.md").read_text()
     stream = json.loads((root / "metrics.json").read_text())["streaming"]
     means = stream["variants"][recipe.main_variant]["mean_std"]
@@ -266,7 +266,7 @@ def test_build_refuses_another_collection_or_variant_or_a_foreign_out_dir(tmp_pa
     with pytest.raises(ValueError, match="main variant 'full', expected 'no_adapter'"):
         build.package(run, tmp_path / "o")
     with pytest.raises(ValueError, match="main variant 'full', expected 'anticipation_mil'"):
-        build.package(run, tmp_path / "o", build.RECIPES[CAMERAS])
+        build.package(run, tmp_path / "o", recipes.RECIPES[CAMERAS])
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "keep.txt").write_text("x")
     with pytest.raises(ValueError, match="is not a shipped scorer; not replacing it"):
@@ -275,7 +275,7 @@ def test_build_refuses_another_collection_or_variant_or_a_foreign_out_dir(tmp_pa
 
 
 def test_recipes_collect_what_their_commands_say():
-    embedded, cameras = (build.RECIPES[n].collect_config() for n in SHIPPED)
+    embedded, cameras = (recipes.RECIPES[n].collect_config() for n in SHIPPED)
     assert (embedded.name, embedded.seed, embedded.camera) == ("medium", 0, "sim")
     assert (cameras.name, cameras.seed, cameras.camera) == ("large", 0, "mixed")
     assert cameras.camera_scaling_range == (0.8, 1.25) and cameras.camera_centering_jitter == 0.05
@@ -301,7 +301,7 @@ def _finished_run(tmp_path: Path, recipe, train_args, argv0=("vlaad", "train")) 
 
 
 def test_a_finished_run_is_packaged_only_if_the_recipe_made_it(tmp_path, capsys):
-    recipe = build.RECIPES[CAMERAS]
+    recipe = recipes.RECIPES[CAMERAS]
     run = _finished_run(tmp_path, recipe, recipe.train_args)
     build.check_run(run, recipe)  # the recipe's flags (in any order) on its collection: accepted
     reordered = ("--quiet", *(a for a in recipe.train_args if a != "--quiet"))
@@ -317,7 +317,7 @@ def test_a_finished_run_is_packaged_only_if_the_recipe_made_it(tmp_path, capsys)
         build.check_run(_finished_run(tmp_path, recipe, recipe.train_args, ("-c",)), recipe)
     run = _finished_run(tmp_path, recipe, recipe.train_args)
     (tmp_path / "data" / "collect_config.json").write_text(
-        json.dumps(build.RECIPES[NAME].collect_config().to_dict())
+        json.dumps(recipes.RECIPES[NAME].collect_config().to_dict())
     )
     argv = ["--name", CAMERAS, "--run", str(run), "--out", str(tmp_path / "o"),
             "--work", str(tmp_path)]  # fmt: skip

@@ -1,0 +1,181 @@
+"""How each shipped scorer is made: its `vlaad collect` and `vlaad train` flags, the heads that
+ship, and what its card says. `vlaad_plugin.pretrained.build` runs a recipe; nothing else in the
+package imports this (it sits above collection, like the build).
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+
+from vlaad_plugin import pretrained
+from vlaad_plugin.collect import cli as collect_cli
+from vlaad_plugin.collect.config import CollectConfig
+
+__all__ = ["HIGHWAY_CAMERAS", "HIGHWAY_EMBEDDED", "RECIPES", "Recipe"]
+
+VARIANTS = ("--variants", "no_text,no_adapter,no_mil,full,anticipation,anticipation_mil")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How one shipped scorer is made, and what its card says about it.
+
+    Attributes:
+        name: the shipped name (its folder under ``vlaad_plugin/pretrained/``).
+        version: bumped whenever the shipped weights change.
+        collect_args: the `vlaad collect` flags of its data (besides ``--out``/``--workers``).
+        train_args: the `vlaad train` flags (besides ``--manifest``/``--out``/``--cache-dir``).
+        main_variant: the head that is the scorer (``--main`` in `train_args`).
+        shipped_heads: seed-0 heads shipped in ``heads/`` (the main one first).
+        about: the card's opening, after "The VLAAD scorer that ships with vlaad-plugin X:".
+        frames: the card's sentence on the frames it was trained on.
+        why: the card's paragraph on why `main_variant` is the token default.
+        frames_limit: the card's "Known limits" line on cameras.
+        determinism: what was checked about re-running the recipe.
+    """
+
+    name: str
+    version: int
+    collect_args: tuple[str, ...]
+    train_args: tuple[str, ...]
+    main_variant: str
+    shipped_heads: tuple[str, ...]
+    about: str
+    frames: str
+    why: str
+    frames_limit: str
+    determinism: str
+
+    @property
+    def command(self) -> str:
+        """The command that reproduces the shipped scorer."""
+        name = "" if self.name == pretrained.DEFAULT else f" --name {self.name}"
+        return (
+            f"python -m vlaad_plugin.pretrained.build{name} --out vlaad_plugin/pretrained/"
+            f"{self.name} --work WORK"
+        )
+
+    def collect_config(self) -> CollectConfig:
+        """The `CollectConfig` of `collect_args`, as `vlaad collect` builds it."""
+        parser = argparse.ArgumentParser(prog="vlaad collect")
+        collect_cli.add_arguments(parser)
+        return collect_cli.config_from_args(parser.parse_args([*self.collect_args, "--out", "."]))
+
+
+_TRAIN_HEADLINE = (
+    "The token is read causally, frame by frame, so the streaming metrics on the test split "
+    "decide (mean of 3 head seeds; the clip-level AUC below ranks VLAAD w/o MIL first, but "
+    "clips are not what the policy sees):"
+)
+_SIM_ONLY = (
+    "Frames: only the project's own 128 px top-down render (`vlaad_plugin.sim`). Stock "
+    "highway-env renders, dash cams or other cameras are **not supported**; the token's "
+    "foreign-frame check (`frame_stats` in config.json) warns on them (README 'Cameras')."
+)
+HIGHWAY_EMBEDDED = Recipe(
+    name=pretrained.DEFAULT,
+    version=1,
+    collect_args=("--preset", "medium", "--seed", "0"),
+    train_args=(
+        *VARIANTS,
+        "--seeds",
+        "3",
+        "--seed",
+        "0",
+        "--main",
+        "no_adapter",
+        "--threads",
+        "1",
+        "--quiet",
+    ),  # fmt: skip
+    main_variant="no_adapter",
+    shipped_heads=("no_adapter", "full", "no_mil"),
+    about=(
+        "the offline embedded X-CLIP backbone (128 px, 8 frames, trained from scratch on caption "
+        "alignment, then frozen) with the `no_adapter` head (VLAAD-MIL w/o adapter: a linear "
+        "detector on the frozen video embedding, trained with BCE on LSE-pooled snippet bags), "
+        "the variant with the best streaming window AUC and AP on the test split (table below). "
+        "`heads/` also holds the paper's VLAAD (`no_mil`) and VLAAD-MIL (`full`) heads on the "
+        "same backbone."
+    ),
+    frames="Frames: the project's own 128 px top-down sim render (`vlaad_plugin.sim`) at 4 Hz.",
+    why=_TRAIN_HEADLINE,
+    frames_limit=_SIM_ONLY,
+    determinism=(
+        "Training is deterministic for a fixed seed on CPU: two runs of this command (and an "
+        "earlier two-step `vlaad train` run of the same recipe) gave bitwise equal values in "
+        "every backbone and head tensor and the same tables; only the order of the metadata in "
+        "the safetensors headers differs."
+    ),
+)
+HIGHWAY_CAMERAS = Recipe(
+    name="highway-cameras",
+    version=1,
+    collect_args=(
+        "--preset",
+        "large",
+        "--seed",
+        "0",
+        "--camera",
+        "mixed",
+        "--set",
+        "camera_scaling_range=[0.8,1.25]",
+        "--set",
+        "camera_centering_jitter=0.05",
+    ),  # fmt: skip
+    train_args=(
+        *VARIANTS,
+        "--seeds",
+        "3",
+        "--seed",
+        "0",
+        "--threads",
+        "1",
+        "--backbone-steps",
+        "1500",
+        "--backbone-objective",
+        "oracle",
+        "--main",
+        "anticipation_mil",
+        "--quiet",
+    ),  # fmt: skip
+    main_variant="anticipation_mil",
+    shipped_heads=("anticipation_mil", "full", "no_mil"),
+    about=(
+        "the offline embedded X-CLIP backbone (128 px, 8 frames; frames of other shapes are "
+        "letterboxed), trained from scratch for 1500 steps on the oracle objective (the "
+        "simulator's privileged risk at each causal window's last frame as a soft target, "
+        "beside caption alignment; the scorer itself sees frames only), then frozen, with the "
+        "`anticipation_mil` head (each causal window labelled by whether a collision follows "
+        "within H, as LSE-pooled bags). It is trained on two cameras filming the same episodes: "
+        "the project's own render and highway-env's stock viewer. `heads/` also holds the "
+        "paper's VLAAD (`no_mil`) and VLAAD-MIL (`full`) heads on the same backbone."
+    ),
+    frames=(
+        "Frames: every episode is filmed twice at 4 Hz, by the project's own 128 px top-down "
+        "render (`vlaad_plugin.sim`) and by highway-env's stock viewer with the matching env's "
+        "defaults (150 × 600 for highway and merge, 600 × 600 for roundabout and intersection), "
+        "its scaling drawn log-uniformly from 0.8-1.25 × the stock value and its centring moved "
+        "by up to ±0.05 per episode."
+    ),
+    why=(
+        "`anticipation_mil` is the head of the oracle-objective recipe this scorer repeats "
+        "(README 'Does the scorer warn?' and 'Cameras', `--main anticipation_mil`), fixed before "
+        "this run; it was not picked on this run's test split, where another head may rank "
+        "higher (mean of 3 head seeds, streaming metrics):"
+    ),
+    frames_limit=(
+        "Frames: the project's 128 px render and highway-env's stock viewer (150 × 600 and "
+        "600 × 600, at 0.8-1.25 × the stock scaling). Other cameras are **not supported**; the "
+        "token's foreign-frame check (`frame_stats` in config.json: one family per camera) "
+        "warns on them (README 'Cameras')."
+    ),
+    determinism=(
+        "Training is deterministic for a fixed seed on CPU: a second run of this recipe's "
+        "training (another embedding cache, later code) gave bitwise equal values in every "
+        "backbone and head tensor and the same tables."
+    ),
+)
+RECIPES = {r.name: r for r in (HIGHWAY_EMBEDDED, HIGHWAY_CAMERAS)}
+"""The shipped scorers' recipes, by name."""
