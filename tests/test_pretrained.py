@@ -218,6 +218,9 @@ def test_demo_scorers_flag_defaults_to_training():
     demo_cli.add_arguments(parser)
     assert parser.parse_args([]).scorers == "train"
     assert parser.parse_args(["--scorers", "shipped"]).scorers == "shipped"
+    assert parser.parse_args(["--scorers", "highway-cameras"]).scorers == "highway-cameras"
+    assert S.shipped_source("shipped") == pretrained.DEFAULT and S.shipped_source("train") is None
+    assert S.shipped_source("highway-cameras") == "highway-cameras"
 
 
 def test_shipped_scorers_stage_writes_both_demo_scorers(tmp_path):
@@ -249,6 +252,24 @@ def test_scorers_from_another_source_are_refused_unless_redone(tmp_path):
         scorers_stage_for(run, "shipped", PRESETS["smoke"], None, 0, False)
     with pytest.raises(ValueError, match="scorers: expected one of"):
         scorers_stage_for(run, "bought", PRESETS["smoke"], None, 0, False)
+
+
+def test_a_run_with_one_shipped_scorer_refuses_another(tmp_path):
+    run = RunDir(tmp_path, PRESETS["smoke"], S.STAGES, None, lambda _: None)
+    run.stage("scorers", lambda: S.shipped_scorers_stage(tmp_path))  # the default's heads
+    for same in ("shipped", pretrained.DEFAULT):
+        assert callable(scorers_stage_for(run, same, PRESETS["smoke"], None, 0, False))
+    with pytest.raises(ValueError, match=f"from --scorers {pretrained.DEFAULT}; .*--redo scorers"):
+        scorers_stage_for(run, "highway-cameras", PRESETS["smoke"], None, 0, False)
+    with pytest.raises(ValueError, match="--redo scorers"):
+        scorers_stage_for(run, "train", PRESETS["smoke"], None, 0, False)
+
+
+def test_the_demo_takes_the_heads_of_a_named_shipped_scorer(tmp_path):
+    info = S.shipped_scorers_stage(tmp_path, "highway-cameras")
+    mil = VLAADScorer.from_pretrained(S.scorer_dirs(tmp_path)["vlaad_mil"])
+    assert mil.provenance["shipped"]["name"] == info["shipped"]["name"] == "highway-cameras"
+    assert (mil.provenance["variant"], mil.provenance["mil"]) == ("full", True)
 
 
 def test_build_refuses_another_collection_or_variant_or_a_foreign_out_dir(tmp_path, capsys):

@@ -11,7 +11,7 @@ from vlaad_plugin.closedloop.shield_metrics import THRESHOLD_RULES
 from vlaad_plugin.executors import add_executor_arguments, executor_from_args
 from vlaad_plugin.pipeline.presets import PRESETS
 from vlaad_plugin.pipeline.run import run_pipeline
-from vlaad_plugin.pipeline.stages import SCORER_SOURCES, STAGES
+from vlaad_plugin.pipeline.stages import STAGES, scorer_sources
 from vlaad_plugin.pipeline.token_demo import run_token
 from vlaad_plugin.recipes.diagnosis import parse_rows
 
@@ -77,9 +77,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scorers",
         default="train",
-        choices=SCORER_SOURCES,
+        choices=scorer_sources(),
         help="train: the preset trains its own VLAAD / VLAAD-MIL scorers (default); shipped: "
-        "use the heads of the scorer that ships with the package (highway-embedded)",
+        "use the VLAAD-MIL / VLAAD heads of the default shipped scorer (highway-embedded); a "
+        "shipped scorer's name: that one's heads",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--seconds", type=float, default=8.0, help="token preset: seconds to drive")

@@ -85,17 +85,21 @@ def _report_inputs(recipe: Recipe, ctx: StageContext, preset, clips, ev: S.Evalu
 
 
 def scorers_stage_for(run: RunDir, scorers: str, preset, clips, seed: int, progress: bool):
-    """The scorers stage's function for ``scorers`` (refuses a run directory whose scorers came
-    from the other source, unless they are redone)."""
-    if scorers not in S.SCORER_SOURCES:
-        raise ValueError(f"scorers: expected one of {list(S.SCORER_SOURCES)}, got {scorers!r}")
-    if run.done("scorers") and run.info("scorers").get("source", "train") != scorers:
-        raise ValueError(
-            f"{run.root} holds scorers from --scorers {run.info('scorers').get('source', 'train')}"
-            f"; use another --out, or --redo scorers to use --scorers {scorers}"
-        )
-    if scorers == "shipped":
-        return lambda: S.shipped_scorers_stage(run.root)
+    """The scorers stage's function for ``scorers`` (``"train"``, ``"shipped"`` or a shipped
+    scorer's name: `S.scorer_sources`); refuses a run directory whose scorers came from another
+    source, unless they are redone."""
+    name = S.shipped_source(scorers)
+    if run.done("scorers"):
+        info = run.info("scorers")
+        had = (info.get("shipped") or {}).get("name") if info.get("source") == "shipped" else None
+        if had != name:
+            was = "train" if had is None else had
+            raise ValueError(
+                f"{run.root} holds scorers from --scorers {was}; use another --out, or --redo "
+                f"scorers to use --scorers {scorers}"
+            )
+    if name is not None:
+        return lambda: S.shipped_scorers_stage(run.root, name)
     return lambda: S.scorers_stage(preset, run.root, clips.manifest, seed=seed, progress=progress)
 
 
@@ -130,8 +134,9 @@ def run_pipeline(
         log: where stage lines go.
         policy: the recipe of the policy stages (`vlaad_plugin.recipes.names()`: ``"tfpp"``,
             ``"sb3"``, ``"lerobot"``).
-        scorers: ``"train"`` (the preset trains its own VLAAD and VLAAD-MIL scorers) or
-            ``"shipped"`` (`S.shipped_scorers_stage`: the heads of the shipped scorer).
+        scorers: ``"train"`` (the preset trains its own VLAAD and VLAAD-MIL scorers),
+            ``"shipped"`` (`S.shipped_scorers_stage`: the heads of the default shipped scorer) or
+            a shipped scorer's name (its heads; `S.scorer_sources`).
     """
     t_start = time.perf_counter()
     # One thread unless asked: the worker processes already use the cores, and on a busy 2-core

@@ -34,7 +34,9 @@ __all__ = [
     "scorer_config",
     "scorer_dirs",
     "scorers_stage",
+    "scorer_sources",
     "shipped_scorers_stage",
+    "shipped_source",
     "split_counts",
 ]
 
@@ -44,7 +46,28 @@ STAGES = ("collect", "scorers", *POLICY_STAGES, "evaluate", "diagnosis", "report
 
 SCORER_SOURCES = ("train", "shipped")
 """Where the demo's scorers come from: trained on the run's data (the default), or the shipped
-`pretrained.DEFAULT` scorer's VLAAD-MIL and VLAAD heads (`shipped_scorers_stage`)."""
+`pretrained.DEFAULT` scorer's VLAAD-MIL and VLAAD heads (`shipped_scorers_stage`). A shipped
+scorer's name (`pretrained.names()`) picks that one instead (`scorer_sources`)."""
+
+
+def scorer_sources() -> tuple[str, ...]:
+    """Every value ``--scorers`` takes: `SCORER_SOURCES`, then the shipped scorers' names."""
+    return (*SCORER_SOURCES, *pretrained.names())
+
+
+def shipped_source(scorers: str) -> str | None:
+    """The shipped scorer a ``--scorers`` value stands for (``"shipped"``: `pretrained.DEFAULT`),
+    or None for ``"train"``.
+
+    Raises:
+        ValueError: not one of `scorer_sources()`.
+    """
+    if scorers not in scorer_sources():
+        raise ValueError(f"scorers: expected one of {list(scorer_sources())}, got {scorers!r}")
+    if scorers == "train":
+        return None
+    return pretrained.DEFAULT if scorers == "shipped" else scorers
+
 
 SHIPPED_ROWS = {"vlaad_mil": "full", "vlaad": "no_mil"}
 """The head of the shipped scorer each demo scorer is exported from (the paper's two rows)."""
