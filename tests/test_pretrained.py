@@ -5,6 +5,7 @@ second one, `highway-cameras`, on highway-env's stock frames; the build's recipe
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import warnings
 from pathlib import Path
@@ -306,6 +307,19 @@ def test_recipes_collect_what_their_commands_say():
         ["name", "camera", "camera_scaling_range", "camera_centering_jitter", "record_oracle",
          "failure_episodes", "val_failure_episodes", "test_failure_episodes"]
     )  # fmt: skip
+
+
+def test_a_recipe_names_its_main_head_once():
+    for name, recipe in recipes.RECIPES.items():
+        config = json.loads((pretrained.resolve(name) / "config.json").read_text())
+        main = recipe.main_variant  # read off --main: the flag is its only home
+        assert main == config["provenance"]["variant"] == recipe.shipped_heads[0]
+    cameras = recipes.RECIPES[CAMERAS]
+    flags = tuple(a for a in cameras.train_args if a not in ("--main", "anticipation_mil"))
+    with pytest.raises(ValueError, match="one --main"):
+        dataclasses.replace(cameras, train_args=flags)
+    with pytest.raises(ValueError, match="must start with the main head"):
+        dataclasses.replace(cameras, shipped_heads=("full", "anticipation_mil"))
 
 
 def _finished_run(tmp_path: Path, recipe, train_args, argv0=("vlaad", "train")) -> Path:

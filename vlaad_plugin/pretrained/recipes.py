@@ -25,8 +25,8 @@ class Recipe:
         name: the shipped name (its folder under ``vlaad_plugin/pretrained/``).
         version: bumped whenever the shipped weights change.
         collect_args: the `vlaad collect` flags of its data (besides ``--out``/``--workers``).
-        train_args: the `vlaad train` flags (besides ``--manifest``/``--out``/``--cache-dir``).
-        main_variant: the head that is the scorer (``--main`` in `train_args`).
+        train_args: the `vlaad train` flags (besides ``--manifest``/``--out``/``--cache-dir``),
+            ``--main`` among them: the head that is the scorer (`main_variant`).
         shipped_heads: seed-0 heads shipped in ``heads/`` (the main one first).
         about: the card's opening, after "The VLAAD scorer that ships with vlaad-plugin X:".
         frames: the card's sentence on the frames it was trained on.
@@ -39,13 +39,26 @@ class Recipe:
     version: int
     collect_args: tuple[str, ...]
     train_args: tuple[str, ...]
-    main_variant: str
     shipped_heads: tuple[str, ...]
     about: str
     frames: str
     why: str
     frames_limit: str
     determinism: str
+
+    def __post_init__(self) -> None:
+        if self.train_args.count("--main") != 1 or self.train_args[-1] == "--main":
+            raise ValueError(f"Recipe {self.name!r}: train_args must name one --main VARIANT")
+        if self.shipped_heads[:1] != (self.main_variant,):
+            raise ValueError(
+                f"Recipe {self.name!r}: shipped_heads must start with the main head "
+                f"{self.main_variant!r}, got {self.shipped_heads}"
+            )
+
+    @property
+    def main_variant(self) -> str:
+        """The head that is the scorer: the value of ``--main`` in `train_args`."""
+        return self.train_args[self.train_args.index("--main") + 1]
 
     @property
     def command(self) -> str:
@@ -89,7 +102,6 @@ HIGHWAY_EMBEDDED = Recipe(
         "1",
         "--quiet",
     ),  # fmt: skip
-    main_variant="no_adapter",
     shipped_heads=("no_adapter", "full", "no_mil"),
     about=(
         "the offline embedded X-CLIP backbone (128 px, 8 frames, trained from scratch on caption "
@@ -140,7 +152,6 @@ HIGHWAY_CAMERAS = Recipe(
         "anticipation_mil",
         "--quiet",
     ),  # fmt: skip
-    main_variant="anticipation_mil",
     shipped_heads=("anticipation_mil", "full", "no_mil"),
     about=(
         "the offline embedded X-CLIP backbone (128 px, 8 frames; frames of other shapes are "
