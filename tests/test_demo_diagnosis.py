@@ -63,11 +63,17 @@ def _check_run(out: Path, policy: str) -> dict:
         assert 0.0 <= summary["intervention_rate"] <= 1.0
         for rec in results["rows"][row]:
             assert rec["shield"]["ticks"] == rec["ticks"]
+        # the watched risk's warning on the row's own episodes: every tick, every episode
+        assert summary["warning"]["ticks"] == sum(r["ticks"] for r in results["rows"][row])
+        assert summary["warning"]["episodes"] == len(results["rows"][row])
+    for source in ("token", "oracle"):
+        assert cal[source]["warning"]["episodes"] == len(cal["routes"])
     placebo = results["rows"]["finetune_placebo"]
     assert all(len(rec["risk"]) == rec["ticks"] for rec in placebo)
     assert (out / "plots" / "rows_ci.png").stat().st_size > 0
     md = (out / "results.md").read_text()
     assert tables.shield_table(results) in md and "pretrained + shield (oracle)" in md
+    assert tables.warning_line(results) in md
     pairs = {(t["a"], t["b"]) for t in results["wilcoxon"]}
     assert {("finetune_oracle", "finetune_no_token"), ("baseline_shield", "baseline")} <= pairs
     return results

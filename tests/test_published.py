@@ -112,3 +112,20 @@ def test_open_loop_line_names_the_split_and_its_collision_events():
         "collision events); VLAAD AUC 0.718 (val split)."
     )
     assert T.readme_tables(results).endswith(line + "\n")
+
+
+def test_warning_line_reads_the_diagnosis_warnings():
+    results = fake_results()
+    assert T.warning_line(results) is None  # a run without shield rows (or from before them)
+    warn = {"auc": 0.3944, "ap": 0.148, "ticks": 3605, "positives": 644, "episodes": 20}
+    results["config"]["diagnosis"] = {
+        "shield_calibration": {"horizon_s": 3.0, "token": {"warning": warn}},
+        "shield": {"baseline_shield": {"warning": {**warn, "auc": 0.5382, "ap": None}}},
+    }
+    line = T.warning_line(results)
+    assert line == (
+        "Closed-loop warning (per-tick AUC of the shield's risk against a collision within 3 s; "
+        "0.5 is chance): VLAAD-MIL token 0.394 on the calibration episodes (644 of 3605 ticks "
+        "positive, AP 0.148), 0.538 on the evaluation episodes (644 of 3605 ticks positive, "
+        "AP n/a)."
+    )

@@ -16,6 +16,7 @@ from vlaad_plugin.closedloop.shield_metrics import (
     intervention_summary,
     replay_rates,
     replay_shield,
+    warning_summary,
     youden_threshold,
 )
 from vlaad_plugin.shield import ShieldConfig
@@ -87,6 +88,51 @@ def test_calibrate_over_episodes():
     assert out["oracle"]["threshold"] == pytest.approx(0.5) and out["oracle"]["episodes"] == 2
     with pytest.raises(ValueError, match="no episode record"):
         calibrate_thresholds(records, ["vlaad"], 2)
+
+
+def test_warning_by_hand_and_beside_the_calibration():
+    records = [
+        _record("a", 0, 4, crash_tick=4, risk=[0.1, 0.2, 0.6, 0.9]),  # ticks 2, 3 positive
+        _record("b", 0, 3, risk=[0.3, 0.6, 0.0]),
+    ]
+    w = warning_summary(records, "risk", horizon_ticks=2)
+    # positives 0.6, 0.9 against negatives 0.1, 0.2, 0.3, 0.6, 0.0: 9.5 of 10 pairs won
+    assert w["auc"] == pytest.approx(0.95) and w["ap"] == pytest.approx((1 + 2 / 3) / 2)
+    assert (w["ticks"], w["positives"], w["episodes"]) == (7, 2, 2)
+    assert calibrate_thresholds(records, ["risk"], 2)["risk"]["warning"] == w
+    calm = warning_summary([records[1]], "risk", 2)  # no positive tick: no AUC, no AP
+    assert calm["auc"] is None and calm["ap"] is None and calm["positives"] == 0
+    with pytest.raises(ValueError, match="no episode record"):
+        warning_summary(records, "oracle", 2)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    episodes=st.lists(
+        st.tuples(
+            st.lists(st.floats(0, 1), min_size=1, max_size=12), st.one_of(st.none(), st.integers())
+        ),
+        min_size=1,
+        max_size=5,
+    ),
+    horizon=st.integers(1, 4),
+)
+def test_warning_auc_is_the_share_of_positive_negative_pairs_won(episodes, horizon):
+    records, scores, labels = [], [], []
+    for i, (risk, crash) in enumerate(episodes):
+        tick = None if crash is None else 1 + crash % len(risk)
+        records.append(_record(f"r{i}", 0, len(risk), crash_tick=tick, risk=risk))
+        scores += risk
+        labels += collision_within(len(risk), collision_steps(records[-1]), horizon).tolist()
+    w = warning_summary(records, "risk", horizon)
+    pos = [s for s, y in zip(scores, labels, strict=True) if y]
+    neg = [s for s, y in zip(scores, labels, strict=True) if not y]
+    assert (w["ticks"], w["positives"]) == (len(scores), len(pos))
+    if not pos or not neg:
+        assert w["auc"] is None
+        return
+    won = sum((p > n) + 0.5 * (p == n) for p in pos for n in neg)
+    assert w["auc"] == pytest.approx(won / (len(pos) * len(neg)))
 
 
 def test_intervention_summary_against_the_baseline_twin():

@@ -50,6 +50,8 @@ from vlaad_plugin.closedloop.metrics import COLLISION_TYPES  # contacts (``stuck
 from vlaad_plugin.rates import DEFAULT_RATES
 from vlaad_plugin.shield import RiskShield, ShieldConfig, default_release
 from vlaad_plugin.sim.oracle import DEFAULT_HORIZON_S
+from vlaad_plugin.training.metrics import roc_auc
+from vlaad_plugin.training.streaming import average_precision
 
 __all__ = [
     "THRESHOLD_RULES",
@@ -67,6 +69,7 @@ __all__ = [
     "replay_shield",
     "replay_summary",
     "shield_episode",
+    "warning_summary",
     "youden_threshold",
 ]
 
@@ -359,22 +362,14 @@ def calibrate_thresholds(
         under ``youden``; the driven rule has the budget rule's keys, its replayed point under
         ``replayed`` (``threshold``, ``rate``), the candidates under ``ladder``, the driven ones
         under ``driven`` (None: not driven) and ``within_budget`` (`driven_threshold`), with
-        ``rate`` the driven rate at ``threshold``; and ``replay`` (`replay_summary` at the
-        threshold, absent without one).
+        ``rate`` the driven rate at ``threshold``; ``replay`` (`replay_summary` at the
+        threshold, absent without one); and ``warning`` (`warning_summary`).
     """
     if rule not in THRESHOLD_RULES:
         raise ValueError(f"rule: expected one of {THRESHOLD_RULES}, got {rule!r}")
     out = {}
     for name in names:
-        scores, labels = [], []
-        for rec in records:
-            trace = _trace(rec, name)
-            if not trace:
-                continue
-            scores.append(np.asarray(trace, np.float64))
-            labels.append(collision_within(len(trace), collision_steps(rec), horizon_ticks))
-        if not scores:
-            raise ValueError(f"no episode record carries a {name!r} risk trace")
+        scores, labels = _scores_labels(records, name, horizon_ticks)
         result = youden_threshold(np.concatenate(scores), np.concatenate(labels))
         result = {**result, "rule": rule}
         if rule in ("budget", "driven"):  # Youden's point is kept beside it, for comparison
@@ -387,8 +382,57 @@ def calibrate_thresholds(
         if result["threshold"] is not None:
             config = ShieldConfig(threshold=result["threshold"], min_hold_ticks=min_hold_ticks)
             result["replay"] = replay_summary(scores, labels, config)
+        result["warning"] = _warning(scores, labels)
         out[name] = result
     return out
+
+
+def _scores_labels(
+    records: Sequence[Mapping[str, Any]], name: str, horizon_ticks: int
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per episode carrying a ``name`` trace: its ``(T_e,)`` risks and ``(T_e,)`` labels."""
+    scores, labels = [], []
+    for rec in records:
+        trace = _trace(rec, name)
+        if not trace:
+            continue
+        scores.append(np.asarray(trace, np.float64))
+        labels.append(collision_within(len(trace), collision_steps(rec), horizon_ticks))
+    if not scores:
+        raise ValueError(f"no episode record carries a {name!r} risk trace")
+    return scores, labels
+
+
+def warning_summary(
+    records: Sequence[Mapping[str, Any]], name: str, horizon_ticks: int
+) -> dict[str, Any]:
+    """How well the ``name`` trace warns of the collisions of the episodes it was recorded on.
+
+    Args:
+        records: episode records with per-tick traces (as `calibrate_thresholds` reads them);
+            the labels are each record's own collisions.
+        name: ``"risk"`` (the rollout's token trace) or a ``token_stats["traces"]`` name.
+        horizon_ticks: the label horizon in ticks.
+
+    Returns:
+        ``{"auc", "ap", "ticks", "positives", "episodes"}``: the ROC AUC and average precision
+        of the per-tick risk against "a collision within the horizon" (None when every tick has
+        the same label).
+    """
+    return _warning(*_scores_labels(records, name, horizon_ticks))
+
+
+def _warning(scores: Sequence[np.ndarray], labels: Sequence[np.ndarray]) -> dict[str, Any]:
+    s, y = np.concatenate(scores), np.concatenate(labels)  # (N,), (N,) over all ticks
+    pos = int(y.sum())
+    separable = 0 < pos < y.size
+    return {
+        "auc": roc_auc(y, s) if separable else None,
+        "ap": average_precision(y, s) if separable else None,
+        "ticks": int(y.size),
+        "positives": pos,
+        "episodes": len(scores),
+    }
 
 
 def _driven(

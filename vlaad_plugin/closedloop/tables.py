@@ -26,6 +26,7 @@ __all__ = [
     "readme_tables",
     "shield_table",
     "ties_line",
+    "warning_line",
     "wilcoxon_table",
 ]
 
@@ -139,6 +140,40 @@ def shield_table(results: Mapping[str, Any]) -> str | None:
     return "\n".join(lines)
 
 
+def warning_line(results: Mapping[str, Any]) -> str | None:
+    """Each shield risk's closed-loop warning, as the diagnosis stage recorded it (None when it
+    did not): the per-tick AUC against "a collision within the horizon" on the calibration
+    episodes and on the shield row's own evaluation episodes
+    (`vlaad_plugin.closedloop.shield_metrics.warning_summary`; the traces are not published)."""
+    diagnosis = (results.get("config") or {}).get("diagnosis") or {}
+    calibration = diagnosis.get("shield_calibration") or {}
+    evaluation = diagnosis.get("shield") or {}
+    parts = []
+    for row in SHIELD_ROWS:
+        kind = DIAGNOSIS_ROWS[row]
+        cal = (calibration.get(kind) or {}).get("warning")
+        ev = (evaluation.get(row) or {}).get("warning")
+        if cal is None and ev is None:
+            continue
+        label = "VLAAD-MIL token" if kind == "token" else kind
+        cells = []
+        for where, w in (("calibration", cal), ("evaluation", ev)):
+            if w is not None:
+                cells.append(
+                    f"{_fmt(w['auc'], 3)} on the {where} episodes ({w['positives']} of "
+                    f"{w['ticks']} ticks positive, AP {_fmt(w['ap'], 3)})"
+                )
+        parts.append(f"{label} " + ", ".join(cells))
+    if not parts:
+        return None
+    horizon = calibration.get("horizon_s")
+    within = f"within {float(horizon):g} s" if horizon is not None else "within the horizon"
+    return (
+        f"Closed-loop warning (per-tick AUC of the shield's risk against a collision {within}; "
+        "0.5 is chance): " + "; ".join(parts) + "."
+    )
+
+
 def ties_line(results: Mapping[str, Any]) -> str:
     """How many routes and episodes every row scored the same DS on (they cannot discriminate)."""
     rows = _rows(results)
@@ -174,12 +209,16 @@ def open_loop_line(results: Mapping[str, Any]) -> str | None:
 
 
 def readme_tables(results: Mapping[str, Any]) -> str:
-    """The method table, the Wilcoxon table, the ties line and the open-loop line (when the run
-    recorded one), as the README shows them."""
+    """The method table, the Wilcoxon table, the shield table and warning line (with shield
+    rows), the ties line and the open-loop line (when the run recorded one), as the README
+    shows them."""
     parts = [method_table(results), wilcoxon_table(results)]
     shields = shield_table(results)
     if shields is not None:
         parts.append(shields)
+    warning = warning_line(results)
+    if warning is not None:
+        parts.append(warning)
     parts.append(ties_line(results))
     line = open_loop_line(results)
     return "\n\n".join(parts if line is None else [*parts, line]) + "\n"

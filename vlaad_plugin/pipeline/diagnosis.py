@@ -36,7 +36,10 @@ are untouched), for the rows `PipelinePreset.rows` (or ``vlaad demo --rows``) na
 3. the rows are evaluated on the evaluation routes and seeds; the placebo replays the
    ``finetune_vlaad_mil`` row's risk traces, deranged over the evaluation episodes;
 4. the shield rows' intervention rate and false interventions (judged on the baseline row's
-   twin episodes) go to the stage info (and results.json's ``config.diagnosis``);
+   twin episodes) go to the stage info (and results.json's ``config.diagnosis``), with each
+   risk's closed-loop warning (`vlaad_plugin.closedloop.shield_metrics.warning_summary`: per-tick
+   AUC / AP against "a collision within the horizon") on the calibration episodes
+   (``shield_calibration``) and on the shield row's own evaluation episodes (``shield``);
 5. one evaluation episode where a shield avoided its baseline twin's collision is replayed
    (rollouts are seeded and deterministic) with frames, for
    `vlaad_plugin.closedloop.figures.plot_shield_episode` (``plots/shield_episode_frames.png``).
@@ -64,6 +67,7 @@ from vlaad_plugin.closedloop.shield_metrics import (
     horizon_ticks,
     intervention_summary,
     shield_episode,
+    warning_summary,
 )
 from vlaad_plugin.pipeline.rundir import RunDir
 from vlaad_plugin.pipeline.stages import Evaluation, read_records, scorer_dirs
@@ -487,6 +491,8 @@ def diagnosis_stage(
         row: {
             "threshold": calibration[kind]["used"],
             **intervention_summary(out[row], records.get("baseline"), horizon),
+            # the watched risk against the row's own collisions (an engaged shield changes them)
+            "warning": warning_summary(out[row], "risk", horizon),
         }
         for row, kind in SHIELD_ROWS
         if row in out
