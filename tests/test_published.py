@@ -129,3 +129,24 @@ def test_warning_line_reads_the_diagnosis_warnings():
         "positive, AP 0.148), 0.538 on the evaluation episodes (644 of 3605 ticks positive, "
         "AP n/a)."
     )
+
+
+def test_onset_line_gives_the_quartiles_of_the_first_contacts():
+    results = fake_results()
+    results["config"]["rollout"] = {"control_hz": 10}
+    base = results["rows"]["baseline"]
+    assert T.onset_line(results, "no_such_row") is None
+    ticks = [10, 20, 30, 40, None, 55] + [None] * (len(base) - 6)
+    for rec, tick in zip(base, ticks, strict=True):
+        rec["infractions"] = [] if tick is None else [{"type": "vehicle", "tick": tick}]
+    first = [rec for rec in base if rec["infractions"]]
+    expected = np.quantile([r["infractions"][0]["tick"] / 10 for r in first], [0.25, 0.5, 0.75])
+    line = T.onset_line(results)
+    assert line == (
+        f"First contacts (baseline row): {len(first)} of {len(base)} episodes, at "
+        + " / ".join(f"{q:.1f}" for q in expected)
+        + " s after the start (quartiles)."
+    )
+    for rec in base:
+        rec["infractions"] = [{"type": "stuck", "tick": 5}]  # not a contact
+    assert T.onset_line(results) is None

@@ -12,9 +12,16 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
+
 from vlaad_plugin.closedloop.metrics import aggregate
-from vlaad_plugin.closedloop.shield_metrics import horizon_ticks, intervention_summary
+from vlaad_plugin.closedloop.shield_metrics import (
+    collision_steps,
+    horizon_ticks,
+    intervention_summary,
+)
 from vlaad_plugin.closedloop.stats import compare_rows, ties
+from vlaad_plugin.rates import DEFAULT_RATES
 
 __all__ = [
     "DIAGNOSIS_ROWS",
@@ -22,6 +29,7 @@ __all__ = [
     "SHIELD_ROWS",
     "SHORT_LABELS",
     "method_table",
+    "onset_line",
     "open_loop_line",
     "readme_tables",
     "shield_table",
@@ -70,6 +78,12 @@ def _fmt(v: float | None, digits: int) -> str:
 
 def _p(p: float) -> str:
     return "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
+def _control_hz(results: Mapping[str, Any]) -> float:
+    """The rollout's control rate (the default rate in results written before it was kept)."""
+    rollout = (results.get("config") or {}).get("rollout") or {}
+    return float(rollout.get("control_hz", DEFAULT_RATES.control_hz))
 
 
 def _rows(results: Mapping[str, Any]) -> Mapping[str, Sequence[Mapping[str, Any]]]:
@@ -121,7 +135,7 @@ def shield_table(results: Mapping[str, Any]) -> str | None:
     if not present:
         return None
     config = results.get("config") or {}
-    control_hz = float((config.get("rollout") or {}).get("control_hz", 20))
+    control_hz = _control_hz(results)
     chosen = ((config.get("diagnosis") or {}).get("shield_calibration")) or {}
     lines = [
         "| shield | threshold | intervention rate | false interventions | episodes overridden "
@@ -174,6 +188,25 @@ def warning_line(results: Mapping[str, Any]) -> str | None:
     )
 
 
+def onset_line(results: Mapping[str, Any], row: str = "baseline") -> str | None:
+    """When ``row``'s episodes first make contact (quartiles of the time from the start, from
+    the records), which bounds what any warning can do: a risk read off a window of past frames
+    has less than that window of driving to go on. None without the row or a contact."""
+    records = _rows(results).get(row)
+    if not records:
+        return None
+    control_hz = _control_hz(results)
+    # the first contact of each episode that made one: step c happened at (c + 1) / control_hz
+    first = [(collision_steps(r)[0] + 1) / control_hz for r in records if collision_steps(r)]
+    if not first:
+        return None
+    q1, q2, q3 = (float(q) for q in np.quantile(first, [0.25, 0.5, 0.75]))
+    return (
+        f"First contacts ({SHORT_LABELS.get(row, row)} row): {len(first)} of {len(records)} "
+        f"episodes, at {q1:.1f} / {q2:.1f} / {q3:.1f} s after the start (quartiles)."
+    )
+
+
 def ties_line(results: Mapping[str, Any]) -> str:
     """How many routes and episodes every row scored the same DS on (they cannot discriminate)."""
     rows = _rows(results)
@@ -210,15 +243,15 @@ def open_loop_line(results: Mapping[str, Any]) -> str | None:
 
 def readme_tables(results: Mapping[str, Any]) -> str:
     """The method table, the Wilcoxon table, the shield table and warning line (with shield
-    rows), the ties line and the open-loop line (when the run recorded one), as the README
-    shows them."""
+    rows), the baseline's first contacts, the ties line and the open-loop line (when the run
+    recorded one), as the README shows them."""
     parts = [method_table(results), wilcoxon_table(results)]
     shields = shield_table(results)
     if shields is not None:
         parts.append(shields)
-    warning = warning_line(results)
-    if warning is not None:
-        parts.append(warning)
+    for line in (warning_line(results), onset_line(results)):
+        if line is not None:
+            parts.append(line)
     parts.append(ties_line(results))
     line = open_loop_line(results)
     return "\n\n".join(parts if line is None else [*parts, line]) + "\n"
