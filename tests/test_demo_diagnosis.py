@@ -220,3 +220,28 @@ def test_shield_rule_flags_reach_the_preset_and_are_validated():
         preset.replace(shield_rule="median")
     with pytest.raises(ValueError, match="shield_budget"):
         preset.replace(shield_budget=1.5)
+
+
+def test_closedloop_warning_benchmark_splits_the_runs_warnings(tfpp_run, tmp_path, capsys):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "closedloop_warning.py"
+    spec = importlib.util.spec_from_file_location("closedloop_warning", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.main([str(tfpp_run), "--out", str(tmp_path / "w.json")]) == 0
+    written = json.loads((tmp_path / "w.json").read_text())["runs"][tfpp_run.name]
+    results = json.loads((tfpp_run / "results.json").read_text())
+    diag = results["config"]["diagnosis"]
+    sources = written["sources"]
+    # the "all ticks" split is what the diagnosis stage recorded
+    assert (
+        sources["token, calibration"]["all ticks"] == diag["shield_calibration"]["token"]["warning"]
+    )
+    assert (
+        sources["oracle, evaluation"]["all ticks"]
+        == diag["shield"]["baseline_oracle_shield"]["warning"]
+    )
+    for splits in sources.values():
+        assert splits["full window"]["ticks"] <= splits["all ticks"]["ticks"]
+    assert "| tfpp | token, evaluation |" in capsys.readouterr().out

@@ -235,3 +235,17 @@ def test_calibrate_budget_rule_records_the_replay_and_keeps_youden_beside_it():
     assert rep["events"] == 1 and rep["event_recall"] == 1.0
     with pytest.raises(ValueError, match="rule"):
         calibrate_thresholds(records, ["risk"], 3, rule="roc")
+
+
+def test_warning_from_a_tick_on_keeps_the_whole_episodes_labels():
+    records = [
+        _record("a", 0, 4, crash_tick=4, risk=[0.9, 0.2, 0.6, 0.9]),  # ticks 2, 3 positive
+        _record("b", 0, 3, risk=[0.3, 0.6, 0.0]),
+    ]
+    w = warning_summary(records, "risk", 2, from_tick=2)  # a: 0.6 +, 0.9 +; b: 0.0 -
+    assert (w["auc"], w["ticks"], w["positives"], w["episodes"]) == (1.0, 3, 2, 2)
+    gone = warning_summary(records, "risk", 2, from_tick=9)
+    assert (gone["auc"], gone["ticks"], gone["episodes"]) == (None, 0, 0)
+    assert warning_summary([], "risk", 2)["ticks"] == 0  # no episode: nothing scored
+    with pytest.raises(ValueError, match="from_tick"):
+        warning_summary(records, "risk", 2, from_tick=-1)

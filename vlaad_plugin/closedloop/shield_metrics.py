@@ -404,26 +404,36 @@ def _scores_labels(
 
 
 def warning_summary(
-    records: Sequence[Mapping[str, Any]], name: str, horizon_ticks: int
+    records: Sequence[Mapping[str, Any]], name: str, horizon_ticks: int, *, from_tick: int = 0
 ) -> dict[str, Any]:
     """How well the ``name`` trace warns of the collisions of the episodes it was recorded on.
 
     Args:
         records: episode records with per-tick traces (as `calibrate_thresholds` reads them);
-            the labels are each record's own collisions.
+            the labels are each record's own collisions. None at all: nothing scored.
         name: ``"risk"`` (the rollout's token trace) or a ``token_stats["traces"]`` name.
         horizon_ticks: the label horizon in ticks.
+        from_tick: score only the ticks from this one on in each episode (e.g. once a token's
+            window holds real frames only); the labels are those of the whole episode.
 
     Returns:
         ``{"auc", "ap", "ticks", "positives", "episodes"}``: the ROC AUC and average precision
-        of the per-tick risk against "a collision within the horizon" (None when every tick has
-        the same label).
+        of the per-tick risk against "a collision within the horizon" (None when every tick
+        scored has the same label); ``episodes`` counts those with a tick scored.
     """
-    return _warning(*_scores_labels(records, name, horizon_ticks))
+    if isinstance(from_tick, bool) or not isinstance(from_tick, int) or from_tick < 0:
+        raise ValueError(f"from_tick: expected an int >= 0, got {from_tick!r}")
+    if not records:  # e.g. a split that kept no episode: nothing scored
+        return _warning([], [])
+    scores, labels = _scores_labels(records, name, horizon_ticks)
+    kept = [(s[from_tick:], y[from_tick:]) for s, y in zip(scores, labels, strict=True)]
+    kept = [(s, y) for s, y in kept if s.size]
+    return _warning([s for s, _ in kept], [y for _, y in kept])
 
 
 def _warning(scores: Sequence[np.ndarray], labels: Sequence[np.ndarray]) -> dict[str, Any]:
-    s, y = np.concatenate(scores), np.concatenate(labels)  # (N,), (N,) over all ticks
+    s = np.concatenate(scores) if scores else np.zeros(0)  # (N,) over all ticks
+    y = np.concatenate(labels) if labels else np.zeros(0, bool)  # (N,)
     pos = int(y.sum())
     separable = 0 < pos < y.size
     return {
