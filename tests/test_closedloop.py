@@ -321,3 +321,41 @@ def test_cached_agent_rebuilds_after_the_checkpoint_is_replaced(tmp_path):
     assert cached_agent(factory, cache) is not first and len(builds) == 2
     assert len(cache) == 1  # the stale agent is dropped
     assert factory != CheckpointAgentFactory(str(ckpt))  # factories of other classes differ
+
+
+def test_warmup_hands_over_from_the_expert_to_the_agent():
+    from vlaad_plugin.closedloop.rollout import (
+        ConstantAgentFactory,
+        ExpertAgentFactory,
+        RolloutConfig,
+        WarmupAgentFactory,
+        evaluate,
+    )
+
+    brake = ConstantAgentFactory((-1.0, 0.0))
+    routes = make_routes(["merge/v3"], 1, duration_s=2.0)
+    out = evaluate(
+        {
+            "expert": ExpertAgentFactory(),
+            "brake": brake,
+            "all_warmup": WarmupAgentFactory(brake, 10**6),  # the expert never hands over
+            "no_warmup": WarmupAgentFactory(brake, 0),
+            "handover": WarmupAgentFactory(brake, 20),  # 1 s of expert, then the brake
+        },
+        routes,
+        [0],
+        RolloutConfig(frame_size=32, record_risk=False),
+        workers=1,
+        progress=False,
+    )
+
+    def same(a, b):
+        keys = set(a) - {"timing_ms"}
+        return {k: a[k] for k in keys} == {k: b[k] for k in keys}
+
+    (expert,), (braked,) = out["expert"], out["brake"]
+    assert same(out["all_warmup"][0], expert)
+    assert same(out["no_warmup"][0], braked)
+    assert braked["progress_m"] < out["handover"][0]["progress_m"] < expert["progress_m"]
+    with pytest.raises(ValueError, match="ticks"):
+        WarmupAgentFactory(brake, -1)

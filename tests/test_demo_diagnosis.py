@@ -245,3 +245,24 @@ def test_closedloop_warning_benchmark_splits_the_runs_warnings(tfpp_run, tmp_pat
     for splits in sources.values():
         assert splits["full window"]["ticks"] <= splits["all ticks"]["ticks"]
     assert "| tfpp | token, evaluation |" in capsys.readouterr().out
+
+
+def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_path):
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "probe_warmup_warning.py"
+    spec = importlib.util.spec_from_file_location("probe_warmup_warning", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    found = bench.probe(tfpp_run, [0.0, 1.0], workers=1, progress=False)
+    cal = json.loads((tfpp_run / "results.json").read_text())["config"]["diagnosis"][
+        "shield_calibration"
+    ]
+    for source in ("token", "oracle"):  # no warm-up: the calibration episodes, exactly
+        assert found["warmups"]["0"]["calibration"][source] == cal[source]["warning"]
+    one = found["warmups"]["1"]
+    assert one["ticks"] == 20
+    assert (
+        one["calibration"]["token"]["ticks"]
+        <= found["warmups"]["0"]["calibration"]["token"]["ticks"]
+    )

@@ -53,6 +53,7 @@ __all__ = [
     "ConstantAgentFactory",
     "ExpertAgentFactory",
     "TimedToken",
+    "WarmupAgentFactory",
 ]
 
 _INFRACTION_KEYS = (
@@ -427,6 +428,48 @@ class ExpertAgentFactory:
 
     def build(self) -> Any:
         return _ExpertAgent()
+
+
+class _WarmupAgent:
+    def __init__(self, agent: Any, ticks: int) -> None:
+        self.agent, self.ticks = agent, ticks
+        self.expert = PrivilegedExpert()
+        self._tick = 0
+
+    def reset(self) -> None:
+        self._tick = 0
+        self.expert.reset()
+        if hasattr(self.agent, "reset"):
+            self.agent.reset()
+
+    def act(self, env, frame) -> Any:
+        act = self.agent.act if hasattr(self.agent, "act") else self.agent
+        own = act(env, frame)  # fed every tick: its history and any token stay current
+        self._tick += 1
+        return self.expert.act(env) if self._tick <= self.ticks else own
+
+
+@dataclass(frozen=True)
+class WarmupAgentFactory:
+    """The privileged expert drives the first ``ticks`` ticks of each episode, then ``agent``
+    does. The agent sees every tick from the start (its action is dropped during the warm-up),
+    so a token or a policy history has frames before the hand-over. ``ticks=0``: the agent alone.
+    """
+
+    agent: Any
+    ticks: int
+
+    def __post_init__(self) -> None:
+        if isinstance(self.ticks, bool) or not isinstance(self.ticks, int) or self.ticks < 0:
+            raise ValueError(f"WarmupAgentFactory.ticks: expected an int >= 0, got {self.ticks!r}")
+
+    @property
+    def policy_dir(self) -> str | None:
+        """The wrapped agent's checkpoint (`cached_agent` rebuilds on change)."""
+        return getattr(self.agent, "policy_dir", None)
+
+    def build(self) -> Any:
+        return _WarmupAgent(self.agent.build(), self.ticks)
 
 
 # ---- tasks and executors ----------------------------------------------------------------------

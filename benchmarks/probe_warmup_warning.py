@@ -1,0 +1,131 @@
+"""Would the token warn if the crashes came later? Its closed-loop warning after an expert warm-up.
+
+    ./run python benchmarks/probe_warmup_warning.py RUN --warmup-s 0 3 [--workers 2] [--out F.json]
+
+RUN is a finished `vlaad demo` run directory (TF++ stack). Its pretrained policy drives the
+calibration routes (training configurations, as the shield calibration) and the evaluation routes
+(seed 0 each), once per warm-up: the privileged expert drives the first ``--warmup-s`` seconds
+(`vlaad_plugin.closedloop.rollout.WarmupAgentFactory`), then the policy takes over, while the
+run's VLAAD-MIL token and the oracle watch every tick (`adapters.shield.TraceAgentFactory`). For
+each warm-up it prints the per-tick warning (`closedloop.shield_metrics.warning_summary`, scored
+from the hand-over on) and the first contacts after it. Nothing is trained and no threshold is
+chosen, so the evaluation routes may be used: this is a diagnosis, not a row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlaad_plugin._io import atomic_write_json
+from vlaad_plugin.adapters.shield import TraceAgentFactory
+from vlaad_plugin.closedloop.rollout import RolloutConfig, WarmupAgentFactory, evaluate
+from vlaad_plugin.closedloop.routes import Route
+from vlaad_plugin.closedloop.shield_metrics import collision_steps, horizon_ticks, warning_summary
+from vlaad_plugin.pipeline.diagnosis import calibration_routes
+from vlaad_plugin.pipeline.presets import PRESETS
+from vlaad_plugin.recipes import tfpp
+
+
+def first_contacts(records: Sequence[dict], after: int, control_hz: float) -> dict[str, Any]:
+    """Episodes with a contact after the hand-over, and the quartiles of its time after it."""
+    late = [collision_steps(r) for r in records]
+    late = [(steps[0] + 1 - after) / control_hz for steps in late if steps and steps[0] >= after]
+    early = sum(1 for r in records if (s := collision_steps(r)) and s[0] < after)
+    q = [float(v) for v in np.quantile(late, [0.25, 0.5, 0.75])] if late else None
+    return {"episodes": len(records), "during_warmup": early, "after": len(late), "quartiles_s": q}
+
+
+def probe(
+    run: Path, warmups: Sequence[float], workers: int, progress: bool = True
+) -> dict[str, Any]:
+    results = json.loads((run / "results.json").read_text())
+    if results.get("policy") != "tfpp":
+        raise SystemExit(f"{run}: a TF++ run is expected, got policy {results.get('policy')!r}")
+    rollout = RolloutConfig.from_dict(results["config"]["rollout"])
+    stored = results["config"]["preset"]  # the run's preset, CLI overrides included
+    preset = PRESETS[stored["name"]].replace(
+        n_routes=stored["n_routes"], route_seconds=stored["route_seconds"]
+    )
+    route_sets = {
+        "calibration": calibration_routes(results["config"]["train_configs"], preset),
+        "evaluation": [Route.from_dict(r) for r in results["routes"]],
+    }
+    base = tfpp.RECIPE.agent_factory(str((run / "policies" / "pretrained").resolve()), None)
+    mil_dir = str((run / "scorers" / "vlaad_mil").resolve())
+    horizon = horizon_ticks(rollout.control_hz)
+    out: dict[str, Any] = {
+        "command": results["config"]["command"],
+        "versions": results["versions"],
+        "seeds": [0],
+        "warmups": {},
+    }
+    for seconds in warmups:
+        ticks = int(round(seconds * rollout.control_hz))
+        factory = TraceAgentFactory(
+            WarmupAgentFactory(base, ticks), mil_dir, True, rollout.frame_stride
+        )
+        entry: dict[str, Any] = {"ticks": ticks}
+        for name, routes in route_sets.items():
+            t0 = time.perf_counter()
+            records = evaluate(
+                {"w": factory}, routes, out["seeds"], rollout, workers=workers, progress=progress
+            )["w"]
+            entry[name] = {
+                "seconds": round(time.perf_counter() - t0, 1),
+                "contacts": first_contacts(records, ticks, rollout.control_hz),
+                **{
+                    src: warning_summary(records, src, horizon, from_tick=ticks)
+                    for src in ("token", "oracle")
+                },
+            }
+        out["warmups"][f"{seconds:g}"] = entry
+    return out
+
+
+def _fmt(w: dict[str, Any]) -> str:
+    return "n/a" if w["auc"] is None else f"{w['auc']:.3f} ({w['positives']} / {w['ticks']})"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("run", type=Path, help="a finished vlaad demo run directory (TF++)")
+    parser.add_argument("--warmup-s", type=float, nargs="+", default=[0.0, 3.0])
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(argv)
+    if any(s < 0 for s in args.warmup_s):
+        parser.error("--warmup-s: seconds must be >= 0")
+    found = probe(args.run, args.warmup_s, args.workers)
+    print("| warm-up | routes | token AUC (+ / ticks) | oracle AUC | contacts after hand-over "
+          "(quartiles, s) | contacts during warm-up |")  # fmt: skip
+    print("|---:|---|---:|---:|---:|---:|")
+    for seconds, entry in found["warmups"].items():
+        for name in ("calibration", "evaluation"):
+            e = entry[name]
+            c = e["contacts"]
+            q = (
+                "n/a"
+                if c["quartiles_s"] is None
+                else " / ".join(f"{v:.1f}" for v in c["quartiles_s"])
+            )
+            print(
+                f"| {seconds} s | {name} | {_fmt(e['token'])} | {_fmt(e['oracle'])} | "
+                f"{c['after']} of {c['episodes']} ({q}) | {c['during_warmup']} |"
+            )
+    if args.out is not None:
+        command = " ".join(["python benchmarks/probe_warmup_warning.py", *argv])
+        atomic_write_json(args.out, {"format": "vlaad-warmup-warning", "probe": command, **found})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
