@@ -3,6 +3,7 @@ shield rows are trained / calibrated / evaluated, and the paper's four rows stay
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import shutil
 from pathlib import Path
@@ -222,13 +223,17 @@ def test_shield_rule_flags_reach_the_preset_and_are_validated():
         preset.replace(shield_budget=1.5)
 
 
-def test_closedloop_warning_benchmark_splits_the_runs_warnings(tfpp_run, tmp_path, capsys):
-    import importlib.util
+def _benchmark(name: str):
+    """A script of benchmarks/ (not a package), imported from its path."""
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "closedloop_warning.py"
-    spec = importlib.util.spec_from_file_location("closedloop_warning", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+
+def test_closedloop_warning_benchmark_splits_the_runs_warnings(tfpp_run, tmp_path, capsys):
+    bench = _benchmark("closedloop_warning")
     assert bench.main([str(tfpp_run), "--out", str(tmp_path / "w.json")]) == 0
     written = json.loads((tmp_path / "w.json").read_text())["runs"][tfpp_run.name]
     results = json.loads((tfpp_run / "results.json").read_text())
@@ -248,12 +253,7 @@ def test_closedloop_warning_benchmark_splits_the_runs_warnings(tfpp_run, tmp_pat
 
 
 def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_path):
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "probe_warmup_warning.py"
-    spec = importlib.util.spec_from_file_location("probe_warmup_warning", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = _benchmark("probe_warmup_warning")
     found = bench.probe(tfpp_run, [0.0, 1.0], workers=1, progress=False)
     cal = json.loads((tfpp_run / "results.json").read_text())["config"]["diagnosis"][
         "shield_calibration"
