@@ -359,3 +359,5 @@ def test_warmup_hands_over_from_the_expert_to_the_agent():
     assert braked["progress_m"] < out["handover"][0]["progress_m"] < expert["progress_m"]
     with pytest.raises(ValueError, match="ticks"):
         WarmupAgentFactory(brake, -1)
+    with pytest.raises(TypeError, match="ticks"):
+        WarmupAgentFactory(brake, 2.0)

@@ -249,3 +249,5 @@ def test_warning_from_a_tick_on_keeps_the_whole_episodes_labels():
     assert warning_summary([], "risk", 2)["ticks"] == 0  # no episode: nothing scored
     with pytest.raises(ValueError, match="from_tick"):
         warning_summary(records, "risk", 2, from_tick=-1)
+    with pytest.raises(TypeError, match="from_tick"):
+        warning_summary(records, "risk", 2, from_tick=1.5)

@@ -460,8 +460,10 @@ class WarmupAgentFactory:
     ticks: int
 
     def __post_init__(self) -> None:
-        if isinstance(self.ticks, bool) or not isinstance(self.ticks, int) or self.ticks < 0:
-            raise ValueError(f"WarmupAgentFactory.ticks: expected an int >= 0, got {self.ticks!r}")
+        if isinstance(self.ticks, bool) or not isinstance(self.ticks, int):
+            raise TypeError(f"WarmupAgentFactory.ticks: expected an int, got {self.ticks!r}")
+        if self.ticks < 0:
+            raise ValueError(f"WarmupAgentFactory.ticks: expected an int >= 0, got {self.ticks}")
 
     @property
     def policy_dir(self) -> str | None:

@@ -421,8 +421,10 @@ def warning_summary(
         of the per-tick risk against "a collision within the horizon" (None when every tick
         scored has the same label); ``episodes`` counts those with a tick scored.
     """
-    if isinstance(from_tick, bool) or not isinstance(from_tick, int) or from_tick < 0:
-        raise ValueError(f"from_tick: expected an int >= 0, got {from_tick!r}")
+    if isinstance(from_tick, bool) or not isinstance(from_tick, int):
+        raise TypeError(f"from_tick: expected an int, got {type(from_tick).__name__}")
+    if from_tick < 0:
+        raise ValueError(f"from_tick: expected an int >= 0, got {from_tick}")
     if not records:  # e.g. a split that kept no episode: nothing scored
         return _warning([], [])
     scores, labels = _scores_labels(records, name, horizon_ticks)
