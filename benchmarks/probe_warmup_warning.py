@@ -28,7 +28,7 @@ from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.adapters.shield import TraceAgentFactory
 from vlaad_plugin.closedloop.rollout import RolloutConfig, WarmupAgentFactory, evaluate
 from vlaad_plugin.closedloop.routes import Route
-from vlaad_plugin.closedloop.shield_metrics import collision_steps, horizon_ticks, warning_summary
+from vlaad_plugin.closedloop.shield_metrics import first_contact_s, horizon_ticks, warning_summary
 from vlaad_plugin.pipeline.diagnosis import calibration_routes
 from vlaad_plugin.pipeline.presets import PRESETS
 from vlaad_plugin.recipes import tfpp
@@ -36,11 +36,15 @@ from vlaad_plugin.recipes import tfpp
 
 def first_contacts(records: Sequence[dict], after: int, control_hz: float) -> dict[str, Any]:
     """Episodes with a contact after the hand-over, and the quartiles of its time after it."""
-    late = [collision_steps(r) for r in records]
-    late = [(steps[0] + 1 - after) / control_hz for steps in late if steps and steps[0] >= after]
-    early = sum(1 for r in records if (s := collision_steps(r)) and s[0] < after)
+    times = first_contact_s(records, control_hz, after_tick=after)
+    late = [t for t in times if t > 0]
     q = [float(v) for v in np.quantile(late, [0.25, 0.5, 0.75])] if late else None
-    return {"episodes": len(records), "during_warmup": early, "after": len(late), "quartiles_s": q}
+    return {
+        "episodes": len(records),
+        "during_warmup": len(times) - len(late),
+        "after": len(late),
+        "quartiles_s": q,
+    }
 
 
 def probe(

@@ -13,6 +13,7 @@ from vlaad_plugin.closedloop.shield_metrics import (
     calibrate_thresholds,
     collision_steps,
     collision_within,
+    first_contact_s,
     intervention_summary,
     replay_rates,
     replay_shield,
@@ -251,3 +252,13 @@ def test_warning_from_a_tick_on_keeps_the_whole_episodes_labels():
         warning_summary(records, "risk", 2, from_tick=-1)
     with pytest.raises(TypeError, match="from_tick"):
         warning_summary(records, "risk", 2, from_tick=1.5)
+
+
+def test_first_contact_times_count_from_a_tick():
+    records = [
+        _record("a", 0, 10, crash_tick=8),  # step 7; the stuck at tick 3 is not a contact
+        _record("b", 0, 10),
+        _record("c", 0, 10, crash_tick=2),  # step 1
+    ]
+    assert first_contact_s(records, 10.0) == [pytest.approx(0.8), pytest.approx(0.2)]
+    assert first_contact_s(records, 10.0, after_tick=4) == [pytest.approx(0.4), pytest.approx(-0.2)]

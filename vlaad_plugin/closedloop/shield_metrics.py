@@ -63,6 +63,7 @@ __all__ = [
     "collision_within",
     "driven_ladder",
     "driven_threshold",
+    "first_contact_s",
     "horizon_ticks",
     "intervention_summary",
     "replay_rates",
@@ -98,6 +99,15 @@ def collision_steps(record: Mapping[str, Any]) -> list[int]:
         for inf in record.get("infractions", [])
         if inf.get("type") in COLLISION_TYPES and "tick" in inf
     )
+
+
+def first_contact_s(
+    records: Sequence[Mapping[str, Any]], control_hz: float, *, after_tick: int = 0
+) -> list[float]:
+    """Per episode that made contact, the time of its first contact after tick ``after_tick``
+    (step ``c`` happened at ``(c + 1) / control_hz``); at or below 0: before that tick."""
+    firsts = [steps[0] for steps in map(collision_steps, records) if steps]
+    return [(c + 1 - after_tick) / control_hz for c in firsts]
 
 
 def collision_within(n_ticks: int, steps: Sequence[int], horizon_ticks: int) -> np.ndarray:

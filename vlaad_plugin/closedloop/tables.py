@@ -16,7 +16,7 @@ import numpy as np
 
 from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.shield_metrics import (
-    collision_steps,
+    first_contact_s,
     horizon_ticks,
     intervention_summary,
 )
@@ -195,9 +195,7 @@ def onset_line(results: Mapping[str, Any], row: str = "baseline") -> str | None:
     records = _rows(results).get(row)
     if not records:
         return None
-    control_hz = _control_hz(results)
-    # the first contact of each episode that made one: step c happened at (c + 1) / control_hz
-    first = [(collision_steps(r)[0] + 1) / control_hz for r in records if collision_steps(r)]
+    first = first_contact_s(records, _control_hz(results))
     if not first:
         return None
     q1, q2, q3 = (float(q) for q in np.quantile(first, [0.25, 0.5, 0.75]))
