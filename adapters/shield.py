@@ -312,12 +312,24 @@ class TraceAgentFactory:
         scorer_dir: the scorer of the ``"token"`` trace (None: no token trace).
         oracle: also trace the oracle (``"oracle"``).
         frame_stride: ticks per token frame.
+        others: ``((name, scorer_dir), ...)``: more tokens traced under their own names on the
+            same episodes (paired comparisons of scorers); after ``"token"`` and ``"oracle"``.
     """
 
     agent: Any
     scorer_dir: str | None = None
     oracle: bool = True
     frame_stride: int = DEFAULT_RATES.frame_stride
+    others: tuple[tuple[str, str], ...] = ()
+
+    def __post_init__(self) -> None:
+        names = [name for name, _ in self.others]
+        taken = {"token", "oracle"} & set(names)
+        if taken or len(set(names)) != len(names):
+            raise ValueError(
+                f"TraceAgentFactory.others: expected unique names other than 'token' and "
+                f"'oracle', got {names}"
+            )
 
     @property
     def policy_dir(self) -> str | None:
@@ -332,4 +344,8 @@ class TraceAgentFactory:
             ).source()
         if self.oracle:
             sources["oracle"] = ShieldAgentFactory(None, "oracle").source()
+        for name, scorer_dir in self.others:
+            sources[name] = ShieldAgentFactory(
+                None, "token", scorer_dir=scorer_dir, frame_stride=self.frame_stride
+            ).source()
         return TracedAgent(self.agent.build(), sources)

@@ -1,15 +1,19 @@
 """Would the token warn if the crashes came later? Its closed-loop warning after an expert warm-up.
 
-    ./run python benchmarks/probe_warmup_warning.py RUN --warmup-s 0 3 [--workers 2] [--out F.json]
+    ./run python benchmarks/probe_warmup_warning.py RUN --warmup-s 0 3 [--scorer DIR] [--workers 2]
+        [--compare NAME=DIR ...] [--fresh-seed-base N] [--out F.json]
 
 RUN is a finished `vlaad demo` run directory (TF++ stack). Its pretrained policy drives the
 calibration routes (training configurations, as the shield calibration) and the evaluation routes
 (seed 0 each), once per warm-up: the privileged expert drives the first ``--warmup-s`` seconds
 (`vlaad_plugin.closedloop.rollout.WarmupAgentFactory`), then the policy takes over, while the
-run's VLAAD-MIL token and the oracle watch every tick (`adapters.shield.TraceAgentFactory`). For
+run's VLAAD-MIL token (or ``--scorer``'s: a scorer directory or shipped name) and the oracle watch
+every tick (`adapters.shield.TraceAgentFactory`). For
 each warm-up it prints the per-tick warning (`closedloop.shield_metrics.warning_summary`, scored
 from the hand-over on) and the first contacts after it. Nothing is trained and no threshold is
-chosen, so the evaluation routes may be used: this is a diagnosis, not a row.
+chosen, so the evaluation routes may be used: this is a diagnosis, not a row. With
+``--fresh-seed-base N`` a third route set, ``fresh``, drives the evaluation configurations with
+route seeds from N on: routes no run has seen. ``--compare NAME=DIR`` traces more scorers on the same episodes.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import numpy as np
 from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.adapters.shield import TraceAgentFactory
 from vlaad_plugin.closedloop.rollout import RolloutConfig, WarmupAgentFactory, evaluate
-from vlaad_plugin.closedloop.routes import Route
+from vlaad_plugin.closedloop.routes import Route, make_routes
 from vlaad_plugin.closedloop.shield_metrics import first_contact_s, horizon_ticks, warning_summary
 from vlaad_plugin.pipeline.diagnosis import calibration_routes
 from vlaad_plugin.pipeline.presets import PRESETS
@@ -48,7 +52,13 @@ def first_contacts(records: Sequence[dict], after: int, control_hz: float) -> di
 
 
 def probe(
-    run: Path, warmups: Sequence[float], workers: int, progress: bool = True
+    run: Path,
+    warmups: Sequence[float],
+    workers: int,
+    progress: bool = True,
+    scorer: str | None = None,
+    fresh_seed_base: int | None = None,
+    compare: Sequence[tuple[str, str]] = (),
 ) -> dict[str, Any]:
     results = json.loads((run / "results.json").read_text())
     if results.get("policy") != "tfpp":
@@ -62,19 +72,30 @@ def probe(
         "calibration": calibration_routes(results["config"]["train_configs"], preset),
         "evaluation": [Route.from_dict(r) for r in results["routes"]],
     }
+    if fresh_seed_base is not None:
+        route_sets["fresh"] = make_routes(
+            results["config"]["held_out_configs"],
+            preset.n_routes,
+            duration_s=preset.route_seconds,
+            seed_base=fresh_seed_base,
+        )
     base = tfpp.RECIPE.agent_factory(str((run / "policies" / "pretrained").resolve()), None)
-    mil_dir = str((run / "scorers" / "vlaad_mil").resolve())
+    if scorer is None:
+        scorer = str((run / "scorers" / "vlaad_mil").resolve())
     horizon = horizon_ticks(rollout.control_hz)
     out: dict[str, Any] = {
         "command": results["config"]["command"],
         "versions": results["versions"],
         "seeds": [0],
+        "scorer": scorer,
+        "fresh_seed_base": fresh_seed_base,
+        "compare": dict(compare),
         "warmups": {},
     }
     for seconds in warmups:
         ticks = int(round(seconds * rollout.control_hz))
         factory = TraceAgentFactory(
-            WarmupAgentFactory(base, ticks), mil_dir, True, rollout.frame_stride
+            WarmupAgentFactory(base, ticks), scorer, True, rollout.frame_stride, tuple(compare)
         )
         entry: dict[str, Any] = {"ticks": ticks}
         for name, routes in route_sets.items():
@@ -87,7 +108,7 @@ def probe(
                 "contacts": first_contacts(records, ticks, rollout.control_hz),
                 **{
                     src: warning_summary(records, src, horizon, from_tick=ticks)
-                    for src in ("token", "oracle")
+                    for src in ("token", "oracle", *(name for name, _ in compare))
                 },
             }
         out["warmups"][f"{seconds:g}"] = entry
@@ -102,18 +123,48 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("run", type=Path, help="a finished vlaad demo run directory (TF++)")
     parser.add_argument("--warmup-s", type=float, nargs="+", default=[0.0, 3.0])
+    parser.add_argument(
+        "--scorer",
+        default=None,
+        help="the token's scorer: a directory or shipped name (default: RUN/scorers/vlaad_mil)",
+    )
+    parser.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        metavar="NAME=DIR",
+        help="also trace this scorer (a directory or shipped name) as NAME",
+    )
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument(
+        "--fresh-seed-base",
+        type=int,
+        default=None,
+        help="also drive the evaluation configurations on routes seeded from this value on",
+    )
     parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     if any(s < 0 for s in args.warmup_s):
         parser.error("--warmup-s: seconds must be >= 0")
-    found = probe(args.run, args.warmup_s, args.workers)
-    print("| warm-up | routes | token AUC (+ / ticks) | oracle AUC | contacts after hand-over "
-          "(quartiles, s) | contacts during warm-up |")  # fmt: skip
-    print("|---:|---|---:|---:|---:|---:|")
+    compare = [tuple(item.split("=", 1)) for item in args.compare]
+    if any(len(c) != 2 or not all(c) for c in compare):
+        parser.error("--compare: expected NAME=DIR")
+    found = probe(
+        args.run,
+        args.warmup_s,
+        args.workers,
+        scorer=args.scorer,
+        fresh_seed_base=args.fresh_seed_base,
+        compare=compare,
+    )
+    others = [name for name, _ in compare]
+    print("| warm-up | routes | token AUC (+ / ticks) | oracle AUC | "
+          + "".join(f"{n} AUC | " for n in others)
+          + "contacts after hand-over (quartiles, s) | contacts during warm-up |")  # fmt: skip
+    print("|---:|---|---:|---:|" + "---:|" * len(others) + "---:|---:|")
     for seconds, entry in found["warmups"].items():
-        for name in ("calibration", "evaluation"):
+        for name in [k for k in entry if k != "ticks"]:
             e = entry[name]
             c = e["contacts"]
             q = (
@@ -121,8 +172,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 if c["quartiles_s"] is None
                 else " / ".join(f"{v:.1f}" for v in c["quartiles_s"])
             )
+            cells = [_fmt(e[src]) for src in ("token", "oracle", *others)]
             print(
-                f"| {seconds} s | {name} | {_fmt(e['token'])} | {_fmt(e['oracle'])} | "
+                f"| {seconds} s | {name} | {' | '.join(cells)} | "
                 f"{c['after']} of {c['episodes']} ({q}) | {c['during_warmup']} |"
             )
     if args.out is not None:

@@ -124,6 +124,9 @@ def test_factory_checks_its_source():
     # cached_agent rebuilds an agent whose checkpoint directory was replaced: it reads policy_dir
     assert ShieldAgentFactory(Checkpoint(), "oracle").policy_dir == "/ckpt"
     assert TraceAgentFactory(Checkpoint()).policy_dir == "/ckpt" and factory.policy_dir is None
+    for others in ((("oracle", "/s"),), (("a", "/s"), ("a", "/t"))):  # a name traced twice
+        with pytest.raises(ValueError, match="unique names other than 'token' and 'oracle'"):
+            TraceAgentFactory(Checkpoint(), "/s", others=others)
 
 
 # ---- SB3 ------------------------------------------------------------------------------------

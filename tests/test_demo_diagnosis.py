@@ -262,7 +262,34 @@ def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_
         assert found["warmups"]["0"]["calibration"][source] == cal[source]["warning"]
     one = found["warmups"]["1"]
     assert one["ticks"] == 20
+    assert found["scorer"] == str((tfpp_run / "scorers" / "vlaad_mil").resolve())
     assert (
         one["calibration"]["token"]["ticks"]
         <= found["warmups"]["0"]["calibration"]["token"]["ticks"]
     )
+
+
+def test_warmup_probe_takes_another_scorer_and_fresh_routes(tfpp_run):
+    bench = _benchmark("probe_warmup_warning")
+    vlaad = str((tfpp_run / "scorers" / "vlaad").resolve())
+    mil = str((tfpp_run / "scorers" / "vlaad_mil").resolve())
+    found = bench.probe(
+        tfpp_run,
+        [0.0],
+        workers=1,
+        progress=False,
+        scorer=vlaad,
+        fresh_seed_base=9_700_000,
+        compare=[("mil", mil)],
+    )
+    entry = found["warmups"]["0"]
+    assert found["scorer"] == vlaad and found["fresh_seed_base"] == 9_700_000
+    assert set(entry) == {"ticks", "calibration", "evaluation", "fresh"}
+    cal = json.loads((tfpp_run / "results.json").read_text())["config"]["diagnosis"][
+        "shield_calibration"
+    ]
+    # the same calibration episodes (the policy drives, the scorer only watches)
+    assert entry["calibration"]["oracle"] == cal["oracle"]["warning"]
+    assert entry["calibration"]["token"]["ticks"] == cal["token"]["warning"]["ticks"]
+    assert entry["calibration"]["mil"] == cal["token"]["warning"]  # the run's token, traced beside
+    assert entry["fresh"]["token"]["ticks"] > 0 and found["compare"] == {"mil": mil}

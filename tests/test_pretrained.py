@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 import warnings
 from pathlib import Path
 
@@ -220,8 +221,10 @@ def test_demo_scorers_flag_defaults_to_training():
     assert parser.parse_args([]).scorers == "train"
     assert parser.parse_args(["--scorers", "shipped"]).scorers == "shipped"
     assert parser.parse_args(["--scorers", "highway-cameras"]).scorers == "highway-cameras"
-    assert S.shipped_source("shipped") == pretrained.DEFAULT and S.shipped_source("train") is None
-    assert S.shipped_source("highway-cameras") == "highway-cameras"
+    assert S.scorers_source("shipped") == pretrained.DEFAULT and S.scorers_source("train") is None
+    assert S.scorers_source("highway-cameras") == "highway-cameras"
+    with pytest.raises(ValueError, match="or a `vlaad train` run directory"):
+        S.scorers_source("no-such-scorer")
 
 
 def test_shipped_scorers_stage_writes_both_demo_scorers(tmp_path):
@@ -271,6 +274,27 @@ def test_the_demo_takes_the_heads_of_a_named_shipped_scorer(tmp_path):
     mil = VLAADScorer.from_pretrained(S.scorer_dirs(tmp_path)["vlaad_mil"])
     assert mil.provenance["shipped"]["name"] == info["shipped"]["name"] == "highway-cameras"
     assert (mil.provenance["variant"], mil.provenance["mil"]) == ("full", True)
+
+
+def test_the_demo_takes_the_heads_of_a_vlaad_train_run_directory(tmp_path):
+    src = tmp_path / "trained"  # any `vlaad train` run: here a copy of a shipped scorer's
+    shutil.copytree(pretrained.resolve("highway-cameras"), src)
+    assert S.scorers_source(str(src)) == str(src.resolve())
+    run = RunDir(tmp_path / "demo", PRESETS["smoke"], S.STAGES, None, lambda _: None)
+    info = run.stage("scorers", scorers_stage_for(run, str(src), PRESETS["smoke"], None, 0, False))
+    assert info["source"] == "directory" and info["directory"] == str(src.resolve())
+    assert "shipped" not in info and info["provenance"]["variant"] == "anticipation_mil"
+    mil = VLAADScorer.from_pretrained(S.scorer_dirs(tmp_path / "demo")["vlaad_mil"])
+    assert (mil.provenance["variant"], mil.provenance["mil"]) == ("full", True)
+    assert info["open_loop"]["vlaad_mil"]["split"] == f"{src} test"
+    assert callable(scorers_stage_for(run, str(src), PRESETS["smoke"], None, 0, False))
+    with pytest.raises(ValueError, match=f"from --scorers {src.resolve()}; .*--redo scorers"):
+        scorers_stage_for(run, "highway-cameras", PRESETS["smoke"], None, 0, False)
+    (src / "heads" / "no_mil_seed0.safetensors").unlink()
+    with pytest.raises(
+        ValueError, match=r"seed-0 heads \['full', 'no_mil'\].*missing \['no_mil'\]"
+    ):
+        S.scorers_source(str(src))
 
 
 def test_build_refuses_another_collection_or_variant_or_a_foreign_out_dir(tmp_path, capsys):

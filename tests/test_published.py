@@ -129,6 +129,12 @@ def test_warning_line_reads_the_diagnosis_warnings():
         "positive, AP 0.148), 0.538 on the evaluation episodes (644 of 3605 ticks positive, "
         "AP n/a)."
     )
+    warn.update(auc_tick_matched=0.5234, auc_clock=0.7369)  # recorded by newer runs
+    assert T.warning_line(results).startswith(
+        "Closed-loop warning (per-tick AUC of the shield's risk against a collision within 3 s; "
+        "0.5 is chance): VLAAD-MIL token 0.394 on the calibration episodes (644 of 3605 ticks "
+        "positive, AP 0.148; same-tick pairs 0.523, the episode clock alone 0.737), 0.538"
+    )
 
 
 def test_onset_line_gives_the_quartiles_of_the_first_contacts():

@@ -17,6 +17,7 @@ from vlaad_plugin.closedloop.shield_metrics import (
     intervention_summary,
     replay_rates,
     replay_shield,
+    tick_matched_auc,
     warning_summary,
     youden_threshold,
 )
@@ -236,6 +237,53 @@ def test_calibrate_budget_rule_records_the_replay_and_keeps_youden_beside_it():
     assert rep["events"] == 1 and rep["event_recall"] == 1.0
     with pytest.raises(ValueError, match="rule"):
         calibrate_thresholds(records, ["risk"], 3, rule="roc")
+
+
+def test_tick_matched_auc_by_hand_and_the_clock_alone():
+    # tick 0: a+ 0.5 vs b- 0.4 (won); tick 1: a+ 0.1 vs b- 0.2 (lost); tick 2: only b
+    records = [
+        _record("a", 0, 2, crash_tick=2, risk=[0.5, 0.1]),
+        _record("b", 0, 3, risk=[0.4, 0.2, 0.9]),
+    ]
+    w = warning_summary(records, "risk", horizon_ticks=3)
+    assert w["auc_tick_matched"] == pytest.approx(0.5)
+    # plain: positives 0.5, 0.1 against 0.4, 0.2, 0.9: 2 of 6 pairs won
+    assert w["auc"] == pytest.approx(2 / 6)
+    # the clock (-tick): positives at ticks 0, 1 vs negatives at 0, 1, 2: 0.5 + 1 + 1 + 0 + 0.5 + 1
+    assert w["auc_clock"] == pytest.approx(4 / 6)
+    assert tick_matched_auc([np.array([0.3])], [np.array([True])]) is None  # no pair at any tick
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    episodes=st.lists(
+        st.tuples(
+            st.lists(st.sampled_from([0.0, 0.25, 0.5, 1.0]), min_size=1, max_size=10),
+            st.one_of(st.none(), st.integers()),
+        ),
+        min_size=1,
+        max_size=6,
+    ),
+    horizon=st.integers(1, 4),
+)
+def test_tick_matched_auc_is_the_share_of_same_tick_pairs_won(episodes, horizon):
+    scores, labels = [], []
+    for risk, crash in episodes:
+        steps = [] if crash is None else [crash % len(risk)]
+        scores.append(np.array(risk))
+        labels.append(collision_within(len(risk), steps, horizon))
+    won = pairs = 0.0
+    for i, (s_i, y_i) in enumerate(zip(scores, labels, strict=True)):
+        for j, (s_j, y_j) in enumerate(zip(scores, labels, strict=True)):
+            for t in range(min(len(y_i), len(y_j))):
+                if i != j and y_i[t] and not y_j[t]:
+                    won += (s_i[t] > s_j[t]) + 0.5 * (s_i[t] == s_j[t])
+                    pairs += 1
+    got = tick_matched_auc(scores, labels)
+    assert got is None if not pairs else got == pytest.approx(won / pairs)
+    # any trace that is a function of the tick alone carries no information once matched
+    clock = [np.cos(np.arange(len(y), dtype=float)) for y in labels]
+    assert tick_matched_auc(clock, labels) in (None, pytest.approx(0.5))
 
 
 def test_warning_from_a_tick_on_keeps_the_whole_episodes_labels():

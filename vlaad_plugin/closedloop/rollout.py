@@ -50,6 +50,7 @@ __all__ = [
     "cached_agent",
     "evaluate",
     "CheckpointAgentFactory",
+    "CollectionDriver",
     "ConstantAgentFactory",
     "ExpertAgentFactory",
     "TimedToken",
@@ -472,6 +473,36 @@ class WarmupAgentFactory:
 
     def build(self) -> Any:
         return _WarmupAgent(self.agent.build(), self.ticks)
+
+
+class CollectionDriver:
+    """A closed-loop agent (``act(env, frame)``) as `vlaad collect`'s failing agent
+    (``agent(env) -> action``): each tick it renders its frame (`render_frame`) as the rollout
+    does, so the collection films the crashes this agent has in closed loop.
+
+    Args:
+        agent: a built agent (``reset()``, ``act(env, frame)``).
+        frame_size: the frame side the agent reads; control_hz: the tick rate it was trained at.
+            The collection's env must match both (`make_env`'s ``frame_size`` and
+            ``control_hz``), else the first call raises ``ValueError``.
+    """
+
+    def __init__(self, agent: Any, *, frame_size: int, control_hz: float) -> None:
+        self.agent, self.frame_size, self.control_hz = agent, int(frame_size), float(control_hz)
+
+    def reset(self) -> None:
+        self.agent.reset()
+
+    def __call__(self, env) -> np.ndarray:
+        got = (int(env.frame_size), float(env.control_hz))
+        if got != (self.frame_size, self.control_hz):
+            raise ValueError(
+                f"CollectionDriver: the agent reads {self.frame_size} px frames at "
+                f"{self.control_hz:g} Hz, the env gives {got[0]} px at {got[1]:g} Hz (collect "
+                f"with --frame-size {self.frame_size} --set control_hz={self.control_hz:g} "
+                f"--set simulation_hz={self.control_hz:g})"
+            )
+        return self.agent.act(env, render_frame(env))
 
 
 # ---- tasks and executors ----------------------------------------------------------------------

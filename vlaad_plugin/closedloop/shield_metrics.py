@@ -70,6 +70,7 @@ __all__ = [
     "replay_shield",
     "replay_summary",
     "shield_episode",
+    "tick_matched_auc",
     "warning_summary",
     "youden_threshold",
 ]
@@ -427,9 +428,12 @@ def warning_summary(
             window holds real frames only); the labels are those of the whole episode.
 
     Returns:
-        ``{"auc", "ap", "ticks", "positives", "episodes"}``: the ROC AUC and average precision
-        of the per-tick risk against "a collision within the horizon" (None when every tick
-        scored has the same label); ``episodes`` counts those with a tick scored.
+        ``{"auc", "ap", "ticks", "positives", "episodes", "auc_clock", "auc_tick_matched"}``:
+        the ROC AUC and average precision of the per-tick risk against "a collision within the
+        horizon" (None when every tick scored has the same label); ``episodes`` counts those
+        with a tick scored; ``auc_clock`` is the AUC the episode clock alone reaches (risk =
+        minus the tick: crashes come early), ``auc_tick_matched`` the `tick_matched_auc` of the
+        trace (the clock taken out).
     """
     if isinstance(from_tick, bool) or not isinstance(from_tick, int):
         raise TypeError(f"from_tick: expected an int, got {type(from_tick).__name__}")
@@ -443,17 +447,51 @@ def warning_summary(
     return _warning([s for s, _ in kept], [y for _, y in kept])
 
 
+def _pairs_won(pos: np.ndarray, neg: np.ndarray) -> float:
+    """Over all (positive, negative) pairs: 1 for each pair the positive outscores, 1/2 a tie."""
+    neg = np.sort(neg)
+    below = np.searchsorted(neg, pos, side="left")  # negatives strictly lower
+    upto = np.searchsorted(neg, pos, side="right")  # ... or equal
+    return float(below.sum() + 0.5 * (upto - below).sum())
+
+
+def tick_matched_auc(scores: Sequence[np.ndarray], labels: Sequence[np.ndarray]) -> float | None:
+    """The ROC AUC over positive/negative pairs of ticks at the *same* time since their episode's
+    start: the share of such pairs whose positive tick has the higher risk (ties 1/2).
+
+    Closed-loop crashes cluster early in an episode, so the plain per-tick AUC rewards any trace
+    that only falls with the episode clock; matching the pairs by tick takes the clock out (any
+    trace that is a function of the tick alone scores exactly 0.5). None: no tick has both
+    labels.
+    """
+    longest = max((len(y) for y in labels), default=0)
+    won = pairs = 0.0
+    for t in range(longest):
+        at = [(s[t], y[t]) for s, y in zip(scores, labels, strict=True) if t < len(y)]
+        s_t = np.array([v for v, _ in at], np.float64)  # (E_t,)
+        y_t = np.array([lab for _, lab in at], bool)  # (E_t,)
+        n_pos = int(y_t.sum())
+        if 0 < n_pos < y_t.size:
+            won += _pairs_won(s_t[y_t], s_t[~y_t])
+            pairs += n_pos * (y_t.size - n_pos)
+    return won / pairs if pairs else None
+
+
 def _warning(scores: Sequence[np.ndarray], labels: Sequence[np.ndarray]) -> dict[str, Any]:
     s = np.concatenate(scores) if scores else np.zeros(0)  # (N,) over all ticks
     y = np.concatenate(labels) if labels else np.zeros(0, bool)  # (N,)
     pos = int(y.sum())
     separable = 0 < pos < y.size
+    clock = [-np.arange(len(lab), dtype=np.float64) for lab in labels]  # earlier = riskier
     return {
         "auc": roc_auc(y, s) if separable else None,
         "ap": average_precision(y, s) if separable else None,
         "ticks": int(y.size),
         "positives": pos,
         "episodes": len(scores),
+        # the time since the start alone, as a risk (earlier = riskier): the plain AUC's floor
+        "auc_clock": roc_auc(y, np.concatenate(clock)) if separable else None,
+        "auc_tick_matched": tick_matched_auc(scores, labels),
     }
 
 

@@ -157,7 +157,8 @@ def shield_table(results: Mapping[str, Any]) -> str | None:
 def warning_line(results: Mapping[str, Any]) -> str | None:
     """Each shield risk's closed-loop warning, as the diagnosis stage recorded it (None when it
     did not): the per-tick AUC against "a collision within the horizon" on the calibration
-    episodes and on the shield row's own evaluation episodes
+    episodes and on the shield row's own evaluation episodes, and (when recorded) the AUC over
+    same-tick pairs and the episode clock's own AUC
     (`vlaad_plugin.closedloop.shield_metrics.warning_summary`; the traces are not published)."""
     diagnosis = (results.get("config") or {}).get("diagnosis") or {}
     calibration = diagnosis.get("shield_calibration") or {}
@@ -173,9 +174,15 @@ def warning_line(results: Mapping[str, Any]) -> str | None:
         cells = []
         for where, w in (("calibration", cal), ("evaluation", ev)):
             if w is not None:
+                matched = ""  # recorded since the tick-matched AUC exists
+                if "auc_tick_matched" in w:
+                    matched = (
+                        f"; same-tick pairs {_fmt(w['auc_tick_matched'], 3)}, the episode clock "
+                        f"alone {_fmt(w['auc_clock'], 3)}"
+                    )
                 cells.append(
                     f"{_fmt(w['auc'], 3)} on the {where} episodes ({w['positives']} of "
-                    f"{w['ticks']} ticks positive, AP {_fmt(w['ap'], 3)})"
+                    f"{w['ticks']} ticks positive, AP {_fmt(w['ap'], 3)}{matched})"
                 )
         parts.append(f"{label} " + ", ".join(cells))
     if not parts:

@@ -43,6 +43,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="'degraded', 'expert' or 'module:factory' (factory(seed=...) -> agent(env) -> action)",
     )
     parser.add_argument(
+        "--failing-agent-checkpoint",
+        default=None,
+        metavar="DIR",
+        help="a checkpoint handed to the 'module:factory' failing agent as "
+        "factory(seed=..., checkpoint=DIR); e.g. --failing-agent "
+        "vlaad_plugin.recipes.tfpp.agent:collection_driver --failing-agent-checkpoint "
+        "RUN/policies/pretrained (a TF++-style policy drives; collect at its clocks: --set "
+        "control_hz=20 --set simulation_hz=20)",
+    )
+    parser.add_argument(
         "--camera",
         choices=list(CAMERAS),
         default=None,
@@ -73,7 +83,9 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
     ``--seed`` / ``--frame-size`` / ... / ``--camera`` / ``--record-oracle``, then each ``--set``."""
     config = preset(args.preset)
     changes = {}
-    for name in ("seed", "frame_size", "captions", "failing_agent", "camera", "record_oracle"):
+    names = ("seed", "frame_size", "captions", "failing_agent", "failing_agent_checkpoint",
+             "camera", "record_oracle")  # fmt: skip
+    for name in names:
         value = getattr(args, name)
         if value is not None:
             changes[name] = value

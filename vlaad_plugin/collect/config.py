@@ -28,7 +28,13 @@ _TUPLE_FIELDS = (
 )
 # written by `to_dict` only when not at their defaults: a default collection's config, card and
 # resume check stay as before the camera and oracle options existed
-_OPTIONAL_FIELDS = ("camera", "camera_scaling_range", "camera_centering_jitter", "record_oracle")
+_OPTIONAL_FIELDS = (
+    "camera",
+    "camera_scaling_range",
+    "camera_centering_jitter",
+    "record_oracle",
+    "failing_agent_checkpoint",
+)
 _INT_BOUNDS = (
     ("failure_episodes", 0, 100_000),
     ("val_failure_episodes", 0, 100_000),
@@ -80,6 +86,11 @@ class CollectConfig(StrictConfig):
         failing_agent: ``"degraded"`` (`DegradedExpert`), ``"expert"``, or ``"module:factory"``
             where ``factory(seed=...)`` returns any ``agent(env) -> action`` callable (the
             TF++-style policy plugs in here).
+        failing_agent_checkpoint: a checkpoint directory handed to a ``"module:factory"``
+            failing agent as ``factory(seed=..., checkpoint=DIR)``; with
+            ``vlaad_plugin.recipes.tfpp.agent:collection_driver`` a saved TF++-style policy
+            drives, so a scorer trained on the collection sees that policy's own crashes.
+            Empty (default): ``factory(seed=...)``.
         frame_format: ``".avi"`` (lossless PNG-in-AVI, default), ``".mkv"`` or ``""`` (PNG folder).
         seed: base seed of all episode seeds.
         captions: ``"template"`` or ``"ollama"`` (local server; falls back to templates).
@@ -157,6 +168,7 @@ class CollectConfig(StrictConfig):
     camera_scaling_range: tuple[float, float] = (1.0, 1.0)
     camera_centering_jitter: float = 0.0
     record_oracle: bool = False
+    failing_agent_checkpoint: str = ""
 
     def __post_init__(self) -> None:
         for name in _TUPLE_FIELDS:  # from_dict / JSON give lists
@@ -173,6 +185,16 @@ class CollectConfig(StrictConfig):
             raise ValueError(
                 f"CollectConfig.failing_agent: expected one of {_FAILING_AGENTS} or "
                 f"'module:factory', got {self.failing_agent!r}"
+            )
+        if not isinstance(self.failing_agent_checkpoint, str):
+            raise TypeError(
+                "CollectConfig.failing_agent_checkpoint: expected a directory path (str), got "
+                f"{type(self.failing_agent_checkpoint).__name__}"
+            )
+        if self.failing_agent_checkpoint and ":" not in self.failing_agent:
+            raise ValueError(
+                "CollectConfig.failing_agent_checkpoint: only a 'module:factory' failing agent "
+                f"takes a checkpoint, got failing_agent {self.failing_agent!r}"
             )
         check_choice(self, "frame_format", (".avi", ".mkv", ""))  # "": a PNG folder
         bad = [m for m in self.multi_agent_scenarios if m not in _MULTI_AGENT_SCENARIOS]
@@ -343,6 +365,24 @@ PRESETS["large"] = PRESETS["medium"].replace(
     failure_episodes=7,
     val_failure_episodes=3,
     test_failure_episodes=4,
+    record_oracle=True,
+)
+
+# A scorer for one policy: quick's scenarios and splits with every episode driven by the failing
+# agent (no expert episodes; normal clips from its collision-free stretches) at a TF++-style
+# policy's 20 Hz clocks, the oracle recorded. With `--failing-agent
+# vlaad_plugin.recipes.tfpp.agent:collection_driver --failing-agent-checkpoint RUN/policies/
+# pretrained` that policy's own crashes (TF++ quick's checkpoint: 105 episodes, 76 collisions,
+# 550 clips in 847 s on 2 cores).
+PRESETS["policy"] = PRESETS["quick"].replace(
+    name="policy",
+    control_hz=20,
+    simulation_hz=20,
+    failure_episodes=6,
+    val_failure_episodes=3,
+    normal_episodes=0,
+    val_normal_episodes=0,
+    failing_normal_clips=3,
     record_oracle=True,
 )
 

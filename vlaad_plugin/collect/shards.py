@@ -144,7 +144,8 @@ def make_agent(config: CollectConfig, shard: Shard):
         return PrivilegedExpert()
     module, _, name = config.failing_agent.partition(":")
     factory = getattr(importlib.import_module(module), name)
-    agent = factory(seed=shard.seed)
+    checkpoint = config.failing_agent_checkpoint
+    agent = factory(seed=shard.seed, **({"checkpoint": checkpoint} if checkpoint else {}))
     if not callable(agent):
         raise TypeError(
             f"failing_agent factory {config.failing_agent!r} returned a non-callable {type(agent).__name__}"

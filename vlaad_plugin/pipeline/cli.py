@@ -77,10 +77,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--scorers",
         default="train",
-        choices=scorer_sources(),
+        metavar="{" + ",".join(scorer_sources()) + "} or DIR",
         help="train: the preset trains its own VLAAD / VLAAD-MIL scorers (default); shipped: "
         "use the VLAAD-MIL / VLAAD heads of the default shipped scorer (highway-embedded); a "
-        "shipped scorer's name: that one's heads",
+        "shipped scorer's name: that one's heads; a `vlaad train` run directory: its seed-0 "
+        "full and no_mil heads (e.g. trained on the crashes of the policy it guards)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--seconds", type=float, default=8.0, help="token preset: seconds to drive")

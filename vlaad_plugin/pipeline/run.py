@@ -85,13 +85,16 @@ def _report_inputs(recipe: Recipe, ctx: StageContext, preset, clips, ev: S.Evalu
 
 
 def scorers_stage_for(run: RunDir, scorers: str, preset, clips, seed: int, progress: bool):
-    """The scorers stage's function for ``scorers`` (``"train"``, ``"shipped"`` or a shipped
-    scorer's name: `S.scorer_sources`); refuses a run directory whose scorers came from another
-    source, unless they are redone."""
-    name = S.shipped_source(scorers)
+    """The scorers stage's function for ``scorers`` (``"train"``, ``"shipped"``, a shipped
+    scorer's name or a `vlaad train` run directory: `S.scorers_source`); refuses a run directory
+    whose scorers came from another source, unless they are redone."""
+    name = S.scorers_source(scorers)
     if run.done("scorers"):
         info = run.info("scorers")
-        had = (info.get("shipped") or {}).get("name") if info.get("source") == "shipped" else None
+        had = {
+            "shipped": (info.get("shipped") or {}).get("name"),
+            "directory": info.get("directory"),
+        }.get(info.get("source"))
         if had != name:
             was = "train" if had is None else had
             raise ValueError(
@@ -135,8 +138,9 @@ def run_pipeline(
         policy: the recipe of the policy stages (`vlaad_plugin.recipes.names()`: ``"tfpp"``,
             ``"sb3"``, ``"lerobot"``).
         scorers: ``"train"`` (the preset trains its own VLAAD and VLAAD-MIL scorers),
-            ``"shipped"`` (`S.shipped_scorers_stage`: the heads of the default shipped scorer) or
-            a shipped scorer's name (its heads; `S.scorer_sources`).
+            ``"shipped"`` (`S.shipped_scorers_stage`: the heads of the default shipped scorer),
+            a shipped scorer's name or a `vlaad train` run directory (its heads;
+            `S.scorers_source`).
     """
     t_start = time.perf_counter()
     # One thread unless asked: the worker processes already use the cores, and on a busy 2-core
@@ -145,6 +149,7 @@ def run_pipeline(
     workers = int(workers or preset.workers)
     if workers < 1:
         raise ValueError(f"workers: expected an int >= 1, got {workers}")
+    S.scorers_source(scorers)  # a bad --scorers fails before any stage runs
     root = Path(out_dir)
     recipe = recipes.get(policy)
     run = RunDir(root, preset, S.STAGES, redo, log)

@@ -35,8 +35,8 @@ __all__ = [
     "scorer_dirs",
     "scorers_stage",
     "scorer_sources",
+    "scorers_source",
     "shipped_scorers_stage",
-    "shipped_source",
     "split_counts",
 ]
 
@@ -47,23 +47,45 @@ STAGES = ("collect", "scorers", *POLICY_STAGES, "evaluate", "diagnosis", "report
 SCORER_SOURCES = ("train", "shipped")
 """Where the demo's scorers come from: trained on the run's data (the default), or the shipped
 `pretrained.DEFAULT` scorer's VLAAD-MIL and VLAAD heads (`shipped_scorers_stage`). A shipped
-scorer's name (`pretrained.names()`) picks that one instead (`scorer_sources`)."""
+scorer's name (`pretrained.names()`) picks that one instead, and a `vlaad train` run directory
+that one's heads (`scorers_source`): e.g. a scorer trained on the crashes of the policy it guards
+(`vlaad collect --failing-agent-checkpoint`)."""
 
 
 def scorer_sources() -> tuple[str, ...]:
-    """Every value ``--scorers`` takes: `SCORER_SOURCES`, then the shipped scorers' names."""
+    """Every name ``--scorers`` takes: `SCORER_SOURCES`, then the shipped scorers' names (or a
+    `vlaad train` run directory)."""
     return (*SCORER_SOURCES, *pretrained.names())
 
 
-def shipped_source(scorers: str) -> str | None:
-    """The shipped scorer a ``--scorers`` value stands for (``"shipped"``: `pretrained.DEFAULT`),
-    or None for ``"train"``.
+def scorers_source(scorers: str) -> str | None:
+    """The scorer a ``--scorers`` value stands for: a shipped scorer's name (``"shipped"``:
+    `pretrained.DEFAULT`), a `vlaad train` run directory (resolved, as a string), or None for
+    ``"train"``. A directory wins over a shipped name, as in `pretrained.resolve`.
 
     Raises:
-        ValueError: not one of `scorer_sources()`.
+        ValueError: neither one of `scorer_sources()` nor a directory holding the seed-0 heads
+            of `SHIPPED_ROWS` (``heads/full_seed0.safetensors``, ``heads/no_mil_seed0...``).
     """
+    path = Path(scorers)
+    if scorers and path.is_dir():
+        missing = [
+            v
+            for v in SHIPPED_ROWS.values()
+            if not (path / "heads" / f"{v}_seed0.safetensors").is_file()
+        ]
+        if missing:
+            raise ValueError(
+                f"--scorers {scorers}: a scorer directory must be a `vlaad train` run with the "
+                f"seed-0 heads {list(SHIPPED_ROWS.values())} (vlaad train --variants "
+                f"full,no_mil,... --seed 0); missing {missing}"
+            )
+        return str(path.resolve())
     if scorers not in scorer_sources():
-        raise ValueError(f"scorers: expected one of {list(scorer_sources())}, got {scorers!r}")
+        raise ValueError(
+            f"scorers: expected one of {list(scorer_sources())} or a `vlaad train` run "
+            f"directory, got {scorers!r}"
+        )
     if scorers == "train":
         return None
     return pretrained.DEFAULT if scorers == "shipped" else scorers
@@ -201,17 +223,20 @@ def scorers_stage(
 
 
 def shipped_scorers_stage(root: Path, name: str = pretrained.DEFAULT) -> dict[str, Any]:
-    """The demo's two scorers from a shipped scorer instead of training: its seed-0 VLAAD-MIL
-    (``full``) and VLAAD (``no_mil``) heads on its frozen backbone, each written as a scorer
-    directory; their open-loop metrics are the shipped training run's (its test split)."""
+    """The demo's two scorers from a shipped scorer (or a `vlaad train` run directory) instead
+    of training: its seed-0 VLAAD-MIL (``full``) and VLAAD (``no_mil``) heads on its frozen
+    backbone, each written as a scorer directory; their open-loop metrics are that scorer's own
+    (its test, else val, split)."""
     source = pretrained.resolve(name)
+    shipped = pretrained.shipped_name(name)
+    label = f"shipped {name}" if shipped is not None else str(source)
     metrics = json.loads((source / "metrics.json").read_text())
     out: dict[str, Any] = {}
     for row, variant in SHIPPED_ROWS.items():
         export_variant(source, variant, scorer_dirs(root)[row], seed=0)
         seed0 = metrics["variants"][variant]["per_seed"][0]
         out[row] = {k: seed0.get(k) for k in ("auc", "f1", "accuracy", "threshold")}
-        out[row]["split"] = f"shipped {name} {metrics.get('split')}"  # not this run's data
+        out[row]["split"] = f"{label} {metrics.get('split')}"  # not this run's data
         out[row]["split_counts"] = {
             "clips": metrics.get("n_clips"),
             "collision_clips": metrics.get("n_collision"),
@@ -219,13 +244,18 @@ def shipped_scorers_stage(root: Path, name: str = pretrained.DEFAULT) -> dict[st
         }
         stream = metrics.get("streaming") or {}
         out[row]["streaming"] = _streaming_summary(stream, variant, seed=0)
-    return {
-        "open_loop": out,
-        "source": "shipped",
-        "shipped": pretrained.shipped_info(name),
-        "note": f"scorers not trained on this run's data: the shipped {name!r} heads "
-        f"{SHIPPED_ROWS}; open-loop metrics are from its own test split (CARD.md)",
-    }
+    info: dict[str, Any] = {"open_loop": out}
+    if shipped is not None:
+        info.update(source="shipped", shipped=pretrained.shipped_info(name))
+    else:
+        provenance = json.loads((source / "config.json").read_text()).get("provenance") or {}
+        info.update(source="directory", directory=str(source.resolve()), provenance=provenance)
+    what = f"the shipped {name!r} heads" if shipped is not None else f"the heads of {source}"
+    info["note"] = (
+        f"scorers not trained on this run's data: {what} {SHIPPED_ROWS}; open-loop metrics are "
+        f"from its own {metrics.get('split')} split" + (" (CARD.md)" if shipped is not None else "")
+    )
+    return info
 
 
 def _streaming_summary(

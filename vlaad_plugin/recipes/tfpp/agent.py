@@ -8,11 +8,11 @@ from typing import Any
 import numpy as np
 
 from vlaad_plugin.adapters.tfpp import from_pretrained
-from vlaad_plugin.closedloop.rollout import CheckpointAgentFactory
+from vlaad_plugin.closedloop.rollout import CheckpointAgentFactory, CollectionDriver
 from vlaad_plugin.policies.controller import TFPPAgent
 from vlaad_plugin.sim.navigation import navigation_command, route_target_point
 
-__all__ = ["TFPPRouteAgent", "TFPPAgentFactory"]
+__all__ = ["TFPPRouteAgent", "TFPPAgentFactory", "collection_driver"]
 
 
 class TFPPRouteAgent:
@@ -54,3 +54,18 @@ class TFPPAgentFactory(CheckpointAgentFactory):
         # from_pretrained re-applies inject_risk for a risk-injected checkpoint (its config says so).
         policy = from_pretrained(self.policy_dir)
         return TFPPRouteAgent(TFPPAgent(policy, token=self.token()))
+
+
+def collection_driver(*, seed: int, checkpoint: str) -> CollectionDriver:
+    """A saved TF++-style policy (no token) as `vlaad collect`'s failing agent: ``--failing-agent
+    vlaad_plugin.recipes.tfpp.agent:collection_driver --failing-agent-checkpoint DIR``. The
+    policy is deterministic, so ``seed`` (the episode's) is not used; a risk-injected checkpoint
+    is refused (`TFPPAgent` needs its token)."""
+    del seed
+    agent = TFPPAgentFactory(str(checkpoint)).build()
+    inner = agent.inner
+    return CollectionDriver(
+        agent,
+        frame_size=inner.policy.config.image_size,
+        control_hz=inner.controller.config.control_hz,
+    )
