@@ -7,13 +7,13 @@ RUN is a finished `vlaad demo` run directory (TF++ stack). Its pretrained policy
 calibration routes (training configurations, as the shield calibration) and the evaluation routes
 (seed 0 each), once per warm-up: the privileged expert drives the first ``--warmup-s`` seconds
 (`vlaad_plugin.closedloop.rollout.WarmupAgentFactory`), then the policy takes over, while the
-run's VLAAD-MIL token (or ``--scorer``'s: a scorer directory or shipped name) and the oracle watch
-every tick (`adapters.shield.TraceAgentFactory`). For
-each warm-up it prints the per-tick warning (`closedloop.shield_metrics.warning_summary`, scored
-from the hand-over on) and the first contacts after it. Nothing is trained and no threshold is
-chosen, so the evaluation routes may be used: this is a diagnosis, not a row. With
-``--fresh-seed-base N`` a third route set, ``fresh``, drives the evaluation configurations with
-route seeds from N on: routes no run has seen. ``--compare NAME=DIR`` traces more scorers on the same episodes.
+run's VLAAD-MIL token (or ``--scorer``'s: a scorer directory or shipped name) and the oracle
+watch every tick (`adapters.shield.TraceAgentFactory`); ``--compare NAME=DIR`` traces more
+scorers on the same episodes. For each warm-up it prints the per-tick warning
+(`closedloop.shield_metrics.warning_summary`, scored from the hand-over on) and the first contacts
+after it. Nothing is trained and no threshold is chosen, so the evaluation routes may be used:
+this is a diagnosis, not a row. With ``--fresh-seed-base N`` a third route set, ``fresh``, drives
+the evaluation configurations with route seeds from N on: routes no run has seen.
 """
 
 from __future__ import annotations

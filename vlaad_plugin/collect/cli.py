@@ -49,8 +49,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="a checkpoint handed to the 'module:factory' failing agent as "
         "factory(seed=..., checkpoint=DIR); e.g. --failing-agent "
         "vlaad_plugin.recipes.tfpp.agent:collection_driver --failing-agent-checkpoint "
-        "RUN/policies/pretrained (a TF++-style policy drives; collect at its clocks: --set "
-        "control_hz=20 --set simulation_hz=20)",
+        "RUN/policies/pretrained with --preset policy (a TF++-style policy drives every "
+        "episode, at its 20 Hz clocks)",
     )
     parser.add_argument(
         "--camera",
