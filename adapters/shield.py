@@ -5,8 +5,10 @@ imported only by its own stack:
 
 - here: any agent of the closed-loop protocol (``reset()`` / ``act(env, frame) -> (2,)``
   ``[acceleration, steering]``): the TF++ agent, and the SB3 / LeRobot closed-loop agents of
-  `vlaad_plugin.recipes` (they share that action convention). Safe action: `brake_action`
-  (acceleration -1 = full braking, steering kept).
+  `vlaad_plugin.recipes` (they share that action convention). Safe actions (`SAFE_ACTIONS`):
+  `brake_action` (full braking to a standstill, never reversing; the agent's steering kept; the
+  default) and `recover_action` (the same brake, steering back onto the route: for road
+  departures, which braking alone does not undo).
 - `vlaad_plugin.adapters.sb3.shield`: SB3 policies (``predict``) and VecEnvs, one `RiskShield` per
   env; safe action: highway-env's ``SLOWER`` meta-action (discrete), full braking (continuous).
 - `vlaad_plugin.adapters.lerobot.shield`: LeRobot policies (``select_action``); safe action: a
@@ -37,6 +39,7 @@ from vlaad_plugin.token import RiskToken
 
 __all__ = [
     "RISK_SOURCES",
+    "SAFE_ACTIONS",
     "ShieldAgentFactory",
     "ShieldedAgent",
     "ShieldedRisk",
@@ -44,6 +47,8 @@ __all__ = [
     "TracedAgent",
     "brake_action",
     "make_shield",
+    "recover_action",
+    "stop_acceleration",
 ]
 
 RISK_SOURCES = ("token", "oracle")
@@ -64,13 +69,66 @@ def make_shield(config: ShieldConfig | RiskShield | None = None) -> RiskShield:
     return RiskShield(config=config)
 
 
-def brake_action(action: Any) -> np.ndarray:
-    """``[acceleration, steering, ...]`` -> a float32 copy with acceleration -1 (full braking)."""
+def brake_action(action: Any, env: Any = None) -> np.ndarray:
+    """``[acceleration, steering, ...]`` -> a float32 copy that brakes, the steering kept.
+
+    With ``env`` (the closed-loop agents pass it), the brake stops the car and holds it at
+    standstill: highway-env's kinematics let the speed go negative (`Vehicle.MIN_SPEED` is
+    -40 m/s), so a full brake held on a stopped car drives it *backwards*. The acceleration is
+    then the one that brings the speed to 0 within this control tick, at most full braking
+    (`stop_acceleration`). Without ``env``: acceleration -1 (full braking; a pure function of the
+    action).
+    """
     out = np.array(action, dtype=np.float32, copy=True)
     if out.ndim == 0 or out.shape[-1] < 1:
         raise ValueError(f"expected an [acceleration, steering] action, got shape {out.shape}")
-    out[..., 0] = -1.0
+    out[..., 0] = -1.0 if env is None else stop_acceleration(env)
     return out
+
+
+def stop_acceleration(env: Any) -> float:
+    """The normalised ``ContinuousAction`` acceleration in [-1, 1] that brings the ego of a
+    highway-env ``env`` to a standstill as fast as it can without reversing: full braking above
+    the speed one control tick of it removes, then exactly that speed (a reversing car is
+    brought back to 0 the same way)."""
+    u = env.unwrapped
+    config = getattr(u, "config", {}) or {}
+    hi = float(np.max(np.abs(config.get("action", {}).get("acceleration_range", (-5.0, 5.0)))))
+    period = 1.0 / float(config.get("policy_frequency", 1))  # the action is held this long [s]
+    return float(np.clip(-float(u.vehicle.speed) / (hi * period), -1.0, 1.0))
+
+
+def recover_action(action: Any, env: Any) -> np.ndarray:
+    """Full braking and steering back onto the route: for the departures braking cannot undo.
+
+    The steering is the TF++-style controller's pure pursuit towards the route's target point
+    (`vlaad_plugin.sim.navigation.route_target_point`, 20 m ahead on the lane centre along the
+    route): the navigation input the agent itself is given, nothing the policy lacks. Without
+    a lateral correction a braking car keeps its heading, so a car leaving the road still leaves
+    it, only slower.
+
+    Returns:
+        (2,) float32 ``[-1, steering]`` in [-1, 1] (highway-env ``ContinuousAction``).
+    """
+    # Local: the simulator room needs the [highway] extra; the shield itself does not.
+    from vlaad_plugin.policies.controller import WaypointController
+    from vlaad_plugin.sim.navigation import route_target_point
+
+    out = brake_action(action, env)
+    if out.shape != (2,):
+        raise ValueError(
+            f"recover_action expects a (2,) [acceleration, steering] action, got {out.shape}"
+        )
+    controller = WaypointController()
+    c = controller.config
+    target = route_target_point(env)[None].astype(np.float64)  # (1, 2) ego frame, y left
+    angle = controller.steering_angle(target, float(env.unwrapped.vehicle.speed))
+    out[1] = np.clip(c.steering_sign * angle / c.max_steering, -1.0, 1.0)
+    return out
+
+
+SAFE_ACTIONS = {"brake": brake_action, "recover": recover_action}
+"""A shield's safe actions by name, each ``(action, env) -> action`` (`ShieldAgentFactory.action`)."""
 
 
 class ShieldedRisk:
@@ -150,7 +208,8 @@ class ShieldedAgent:
         risk: the shield's risk source (a `RiskToken`, or an env-bound `OracleToken`).
         config: a `ShieldConfig` (or a `RiskShield`); choose its threshold on training
             configurations.
-        safe_action: ``action -> action`` while engaged (default `brake_action`).
+        safe_action: ``(action, env) -> action`` while engaged (default `brake_action`; see
+            `SAFE_ACTIONS`).
 
     Attributes:
         token: the `ShieldedRisk` the rollout steps through (its ``stats`` hold the episode log).
@@ -187,7 +246,7 @@ class ShieldedAgent:
         self.token.step(frame)  # updates the shield (through the rollout's timer, if any)
         act = self.agent.act if hasattr(self.agent, "act") else self.agent
         action = act(env, frame)
-        return self.safe_action(action) if self.shield.engaged else action
+        return self.safe_action(action, env) if self.shield.engaged else action
 
 
 @dataclass(frozen=True)
@@ -203,6 +262,7 @@ class ShieldAgentFactory:
         frame_stride: ticks per token frame.
         oracle: ``(name, value)`` pairs of the oracle's `vlaad_plugin.sim.oracle.OracleConfig`
             (``"oracle"`` source; empty: its defaults).
+        action: the safe action's name in `SAFE_ACTIONS` (``"brake"``, ``"recover"``).
     """
 
     agent: Any
@@ -211,8 +271,14 @@ class ShieldAgentFactory:
     scorer_dir: str | None = None
     frame_stride: int = DEFAULT_RATES.frame_stride
     oracle: tuple[tuple[str, Any], ...] = ()
+    action: str = "brake"
 
     def __post_init__(self) -> None:
+        if self.action not in SAFE_ACTIONS:
+            raise ValueError(
+                f"ShieldAgentFactory.action: expected one of {tuple(SAFE_ACTIONS)}, got "
+                f"{self.action!r}"
+            )
         if self.risk not in RISK_SOURCES:
             raise ValueError(
                 f"ShieldAgentFactory.risk: expected one of {RISK_SOURCES}, got {self.risk!r}"
@@ -238,7 +304,9 @@ class ShieldAgentFactory:
         return RiskToken.from_pretrained(self.scorer_dir, frame_stride=self.frame_stride)
 
     def build(self) -> ShieldedAgent:
-        return ShieldedAgent(self.agent.build(), self.source(), self.config)
+        return ShieldedAgent(
+            self.agent.build(), self.source(), self.config, safe_action=SAFE_ACTIONS[self.action]
+        )
 
 
 class RiskTraces:

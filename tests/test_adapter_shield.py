@@ -17,6 +17,7 @@ from vlaad_plugin.adapters.shield import (
     TraceAgentFactory,
     brake_action,
     make_shield,
+    recover_action,
 )
 from vlaad_plugin.shield import RiskShield, ShieldConfig
 
@@ -114,6 +115,8 @@ def test_factory_checks_its_source():
         ShieldAgentFactory(agent=None, risk="token")
     with pytest.raises(ValueError, match="expected one of"):
         ShieldAgentFactory(agent=None, risk="lidar")
+    with pytest.raises(ValueError, match="action: expected one of"):
+        ShieldAgentFactory(agent=None, risk="oracle", action="swerve")
     factory = ShieldAgentFactory(agent=None, risk="oracle", oracle=(("horizon_s", 2.0),))
     assert factory.source().config.horizon_s == 2.0
     assert hash(factory) == hash(ShieldAgentFactory(None, "oracle", oracle=(("horizon_s", 2.0),)))
@@ -341,6 +344,88 @@ def test_oracle_shield_avoids_the_stalled_car_in_closed_loop():
     ep = rec["token_stats"]["shield_episode"]
     assert ep["interventions"] > 0 and ep["ticks"] == rec["ticks"]
     assert len(rec["risk"]) == rec["ticks"] and max(rec["risk"]) >= 0.3
+
+
+class IntoTheRoadside:
+    """Clears the road and steers hard towards the roadside at 15 m/s."""
+
+    def reset(self):
+        self.tick = 0
+
+    def act(self, env, frame):
+        u = env.unwrapped
+        if self.tick == 0:
+            u.road.vehicles[:] = [u.vehicle]
+            u.road.objects[:] = []
+            u.vehicle.speed = 15.0
+        self.tick += 1
+        return np.array([0.2, 0.5], np.float32)
+
+
+class Cruise:
+    """Clears the road, starts at 5 m/s, asks for no acceleration; records the ego's speed."""
+
+    def reset(self):
+        self.speeds = []
+
+    def act(self, env, frame):
+        u = env.unwrapped
+        if not self.speeds:
+            u.road.vehicles[:] = [u.vehicle]
+            u.road.objects[:] = []
+            u.vehicle.speed = 5.0
+        self.speeds.append(float(u.vehicle.speed))
+        return np.array([0.0, 0.0], np.float32)
+
+
+def test_brake_stops_the_car_and_never_reverses_it():
+    from vlaad_plugin.closedloop.progress import RouteGoal
+    from vlaad_plugin.closedloop.rollout import RolloutConfig, run_episode
+    from vlaad_plugin.closedloop.routes import Route
+
+    config = RolloutConfig(frame_size=32, stuck_seconds=30.0)
+    route = Route("highway", 0, 1, 3.0, RouteGoal("ahead", 1000.0))
+    always = ShieldConfig(threshold=0.5)
+    speeds = {}
+    for name, action in {"env": brake_action, "blind": lambda a, env: brake_action(a)}.items():
+        agent = Cruise()
+        run_episode(
+            ShieldedAgent(agent, ListRisk([1.0] * 100), always, safe_action=action),
+            route,
+            0,
+            config,
+        )
+        speeds[name] = np.array(agent.speeds)
+    # highway-env lets the speed go negative: the blind full brake reverses the stopped car
+    assert speeds["blind"].min() < -1.0
+    assert speeds["env"].min() >= 0.0 and speeds["env"][-1] == pytest.approx(0.0, abs=1e-6)
+    # full braking while fast: 5 m/s go in 1 s at 5 m/s^2 (20 ticks), then held at 0
+    assert np.all(np.diff(speeds["env"][:20]) < 0) and np.all(speeds["env"][21:] == 0.0)
+
+
+def test_recover_action_keeps_a_departing_car_on_the_road_where_braking_does_not():
+    from vlaad_plugin.closedloop.progress import RouteGoal
+    from vlaad_plugin.closedloop.rollout import RolloutConfig, run_episode
+    from vlaad_plugin.closedloop.routes import Route
+
+    config = RolloutConfig(frame_size=32, stuck_seconds=2.0)
+    route = Route("highway", 0, 1, 8.0, RouteGoal("ahead", 1000.0))
+    always = ShieldConfig(threshold=0.5)
+    outcomes = {}
+    for name, agent in {
+        "plain": IntoTheRoadside(),
+        "brake": ShieldedAgent(IntoTheRoadside(), ListRisk([1.0] * 400), always),
+        "recover": ShieldedAgent(
+            IntoTheRoadside(), ListRisk([1.0] * 400), always, safe_action=recover_action
+        ),
+    }.items():
+        rec = run_episode(agent, route, 0, config)
+        outcomes[name] = (rec["outcome"], [i["type"] for i in rec["infractions"]])
+    # braking alone keeps the heading: the car still leaves the road, only slower
+    assert outcomes["plain"] == outcomes["brake"] == ("collision", ["offroad"])
+    assert outcomes["recover"][0] != "collision" and "offroad" not in outcomes["recover"][1]
+    with pytest.raises(ValueError, match=r"\(2,\)"):
+        recover_action(np.zeros(3, np.float32), None)
 
 
 def test_traced_agent_records_every_trace_and_calibrates():

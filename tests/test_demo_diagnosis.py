@@ -48,6 +48,7 @@ def _check_run(out: Path, policy: str) -> dict:
         "shield_rule": "budget",  # the default: the most recall within 10 % interventions
         "shield_budget": 0.1,
         "shield_min_hold_ticks": 10,
+        "shield_action": "brake",  # the default: brake, the agent's steering kept
     }
     for source in ("token", "oracle"):
         assert 0.0 < cal[source]["used"] <= 1.0 and cal[source]["rule"] == "budget"
@@ -212,11 +213,24 @@ def test_shield_rule_flags_reach_the_preset_and_are_validated():
 
     parser = argparse.ArgumentParser()
     demo_cli.add_arguments(parser)
-    args = parser.parse_args(["--shield-rule", "youden", "--shield-budget", "0.05"])
-    assert (args.shield_rule, args.shield_budget) == ("youden", 0.05)
+    args = parser.parse_args(
+        ["--shield-rule", "youden", "--shield-budget", "0.05", "--shield-action", "recover"]
+    )
+    assert (args.shield_rule, args.shield_budget, args.shield_action) == ("youden", 0.05, "recover")
     preset = PRESETS["quick"]
-    assert (preset.shield_rule, preset.shield_budget) == ("budget", 0.10)
-    assert {"shield_rule", "shield_budget"} <= set(DIAGNOSIS_FIELDS)  # re-runs diagnosis only
+    assert (preset.shield_rule, preset.shield_budget, preset.shield_action) == (
+        "budget",
+        0.10,
+        "brake",
+    )
+    # re-runs diagnosis only
+    assert {"shield_rule", "shield_budget", "shield_action"} <= set(DIAGNOSIS_FIELDS)
+    with pytest.raises(ValueError, match="shield_action"):
+        preset.replace(shield_action="swerve")
+    from vlaad_plugin.pipeline.diagnosis import DiagnosisConfig
+
+    with pytest.raises(ValueError, match="shield_action"):
+        DiagnosisConfig(shield_action="swerve")
     with pytest.raises(ValueError, match="shield_rule"):
         preset.replace(shield_rule="median")
     with pytest.raises(ValueError, match="shield_budget"):

@@ -141,6 +141,7 @@ def test_drive_ladder_stops_each_source_at_its_first_fit(monkeypatch):
     def fake_evaluate(factories, rts, seeds, rollout, *, executor, progress):
         assert list(rts) == routes and list(seeds) == [0]  # the calibration routes, seed 0
         calls.append({k: f.config.threshold for k, f in factories.items()})
+        assert all(f.action == "recover" for f in factories.values())  # the config's safe action
         out = {}
         for kind, f in factories.items():
             # the driven shield overrides 20 - 20 * threshold of 20 ticks per episode
@@ -153,7 +154,7 @@ def test_drive_ladder_stops_each_source_at_its_first_fit(monkeypatch):
     ctx = SimpleNamespace(policy_dirs={"baseline": "/p"}, scorer_dirs={"vlaad_mil": "/s"})
     rollout = SimpleNamespace(control_hz=20)
     ladders = {"oracle": [0.5, 0.8, 0.95, 0.99], "token": [0.9, 0.95]}
-    config = D.DiagnosisConfig(shield_rule="driven", shield_budget=0.1)
+    config = D.DiagnosisConfig(shield_rule="driven", shield_budget=0.1, shield_action="recover")
     driven, episodes = D.drive_ladder(
         recipe, ctx, rollout, routes, twins, ladders, executor=None, progress=False, config=config
     )

@@ -63,6 +63,34 @@ def test_balance_keeps_the_collision_mix_of_two_agents():
     assert c["agent_auc"] == pytest.approx(0.5)
 
 
+def test_keep_collision_types_drops_only_the_other_collisions():
+    kinds = ("vehicle", "offroad", "pedestrian", "offroad", None)
+    recs = [
+        dataclasses.replace(
+            _rec(i, "collision", "policy"),
+            infraction=None
+            if k is None
+            else {"type": k, "frame": 10, "message": "m", "scenario": "s"},
+        )
+        for i, k in enumerate(kinds)
+    ]
+    recs += [_rec(10 + i, "normal", "policy") for i in range(3)]
+    idx = np.arange(len(recs))
+    kept = B.keep_collision_types(recs, idx, ("vehicle", "pedestrian"))
+    assert kept.tolist() == [0, 2, 5, 6, 7]  # no departure, no collision of unknown kind
+    assert B.keep_collision_types(recs, idx[5:], ("vehicle",)).tolist() == [5, 6, 7]
+    assert B.keep_collision_types(recs, idx[:0], ("vehicle",)).size == 0
+    for bad in ((), ("vehicle", "curb")):
+        with pytest.raises(ValueError, match="non-empty subset"):
+            B.keep_collision_types(recs, idx, bad)
+    parser = argparse.ArgumentParser()
+    cli.add_train_arguments(parser)
+    args = parser.parse_args(
+        ["--manifest", "m", "--out", "o", "--collision-types", "vehicle, layout"]
+    )
+    assert args.collision_types == "vehicle, layout"
+
+
 def _episode(name, split, collision, length=24, scenario="highway"):
     return Episode(name, split, scenario, "degraded" if collision else "expert", 4.0, 0,
                    length, collision, ())  # fmt: skip

@@ -3,7 +3,9 @@
 While the shield (`vlaad_plugin.shield.RiskShield`, one per batch element) is engaged, the
 action becomes a stop action: in this project's action convention (``[acceleration, steering]``
 in [-1, 1], `vlaad_plugin.recipes.lerobot`) full braking, acceleration -1 with the steering kept
-(`brake_tensor`; a zero acceleration would only hold the speed). The policy's own
+(`brake_tensor`; a zero acceleration would only hold the speed; held on a stopped highway-env car
+it reverses it, which `vlaad_plugin.adapters.shield.ShieldedAgent` avoids by braking to a
+standstill with the env at hand: pass ``stop=`` for that here). The policy's own
 ``select_action`` runs on every call, engaged or not, so its action queue (ACT's chunk) advances
 as without the shield. Below the threshold the action passes through untouched::
 

@@ -6,7 +6,11 @@ safe one while its shield is engaged (`vlaad_plugin.adapters.shield` explains th
 - **discrete** action spaces (highway-env's ``DiscreteMetaAction``): the ``SLOWER`` meta-action
   (`slower_index`: read from the env's action type, else highway-env's default numbering);
 - **continuous** (``Box``): full braking, the first action dimension (acceleration) at its lower
-  bound, the rest (steering) kept.
+  bound, the rest (steering) kept. These wrappers see actions, not the simulator: in highway-env
+  a full brake held on a stopped car drives it backwards (its speed may go negative), which the
+  closed-loop `vlaad_plugin.adapters.shield.ShieldedAgent` avoids by braking to a standstill
+  (`vlaad_plugin.adapters.shield.stop_acceleration`); prefer it, or the discrete ``SLOWER``,
+  where long engagements are expected.
 
 The risk is the observation's ``"risk"`` key (`RiskObservationWrapper` / `RiskVecEnvWrapper`), or
 ``risk_fn(observation) -> (n_envs,)`` for any other source (e.g. the oracle). Below the threshold

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from vlaad_plugin import recipes
+from vlaad_plugin.adapters.shield import SAFE_ACTIONS
 from vlaad_plugin.closedloop.shield_metrics import THRESHOLD_RULES
 from vlaad_plugin.executors import add_executor_arguments, executor_from_args
 from vlaad_plugin.pipeline.presets import PRESETS
@@ -75,6 +76,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the budget / driven rules' intervention budget, a fraction of ticks (default 0.10)",
     )
     parser.add_argument(
+        "--shield-action",
+        default=None,
+        choices=tuple(SAFE_ACTIONS),
+        help="what the shield rows do while engaged: brake (full braking, the agent's steering "
+        "kept; the default) or recover (full braking, steering back onto the route)",
+    )
+    parser.add_argument(
         "--scorers",
         default="train",
         metavar="{" + ",".join(scorer_sources()) + "} or DIR",
@@ -106,6 +114,8 @@ def run(args: argparse.Namespace) -> int:
             preset = preset.replace(shield_rule=args.shield_rule)
         if args.shield_budget is not None:
             preset = preset.replace(shield_budget=args.shield_budget)
+        if args.shield_action is not None:
+            preset = preset.replace(shield_action=args.shield_action)
         run_pipeline(
             preset,
             out,

@@ -55,7 +55,7 @@ from typing import Any
 
 from vlaad_plugin import recipes
 from vlaad_plugin._io import atomic_write_json
-from vlaad_plugin.adapters.shield import ShieldAgentFactory, TraceAgentFactory
+from vlaad_plugin.adapters.shield import SAFE_ACTIONS, ShieldAgentFactory, TraceAgentFactory
 from vlaad_plugin.closedloop.figures import avoided_collision, plot_shield_episode
 from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate, run_episode
 from vlaad_plugin.closedloop.routes import Route, make_routes
@@ -124,13 +124,17 @@ class DiagnosisConfig(StrictConfig):
             calibration ticks.
         shield_min_hold_ticks: the shield's minimum hold, in the calibration replay and in the
             evaluated rows (`vlaad_plugin.shield.ShieldConfig.min_hold_ticks`).
+        shield_action: the rows' safe action, a name in
+            `vlaad_plugin.adapters.shield.SAFE_ACTIONS` (``"brake"``, ``"recover"``).
     """
 
     shield_rule: str = DEFAULT_SHIELD_RULE
     shield_budget: float = DEFAULT_BUDGET
     shield_min_hold_ticks: int = DEFAULT_RATES.ticks(0.5)
+    shield_action: str = "brake"
 
     def __post_init__(self) -> None:
+        check_choice(self, "shield_action", tuple(SAFE_ACTIONS))
         check_choice(self, "shield_rule", THRESHOLD_RULES)
         check_float(self, "shield_budget", minimum=0.0, maximum=1.0)
         check_int(self, "shield_min_hold_ticks", minimum=1)
@@ -163,6 +167,7 @@ def _shield_factory(
         kind,
         config.shield(threshold),
         scorer_dir=mil_dir if kind == "token" else None,
+        action=config.shield_action,
     )
 
 

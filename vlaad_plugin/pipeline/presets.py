@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from vlaad_plugin.adapters.shield import SAFE_ACTIONS
 from vlaad_plugin.closedloop.shield_metrics import (
     DEFAULT_BUDGET,
     DEFAULT_SHIELD_RULE,
@@ -25,7 +26,7 @@ __all__ = ["DIAGNOSIS_FIELDS", "EVALUATION_FIELDS", "PRESETS", "PipelinePreset"]
 # Preset fields that only change the evaluation: a run directory can be re-evaluated with them.
 EVALUATION_FIELDS = ("n_routes", "n_seeds", "route_seconds", "workers")
 # Preset fields that only change the diagnosis rows: the diagnosis stage and the report re-run.
-DIAGNOSIS_FIELDS = ("rows", "shield_rule", "shield_budget")
+DIAGNOSIS_FIELDS = ("rows", "shield_rule", "shield_budget", "shield_action")
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,9 @@ class PipelinePreset(StrictConfig):
             calibration routes overrides at most ``shield_budget``)
             (`vlaad_plugin.pipeline.diagnosis.DiagnosisConfig`).
         shield_budget: the budget / driven rules' intervention budget, a fraction of ticks.
+        shield_action: what the shield rows do while engaged
+            (`vlaad_plugin.adapters.shield.SAFE_ACTIONS`): ``"brake"`` (the default; the agent's
+            steering kept) or ``"recover"`` (braking and steering back onto the route).
         notes: free-form notes.
     """
 
@@ -96,6 +100,7 @@ class PipelinePreset(StrictConfig):
     rows: tuple[str, ...] = ()
     shield_rule: str = DEFAULT_SHIELD_RULE
     shield_budget: float = DEFAULT_BUDGET
+    shield_action: str = "brake"
     notes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
@@ -108,6 +113,7 @@ class PipelinePreset(StrictConfig):
         check_choice(self, "risk_input", RISK_INPUTS)
         check_choice(self, "shield_rule", THRESHOLD_RULES)
         check_float(self, "shield_budget", minimum=0.0, maximum=1.0)
+        check_choice(self, "shield_action", tuple(SAFE_ACTIONS))
         check_float(self, "risk_lr_scale", minimum=0.0, inclusive=False)
         for name in (
             "head_epochs",

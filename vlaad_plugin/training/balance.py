@@ -5,7 +5,8 @@ expert, so "which agent drove" alone predicts the label. `agent_confound` measur
 does (the AUC of the agent's in-sample collision share as a score: 0.5 = no confound);
 `balance_by_agent` keeps every collision clip and subsamples the normal clips so each agent's
 share among normal clips equals its share among collision clips (an agent without collisions
-keeps no normal clip), which makes that AUC 0.5.
+keeps no normal clip), which makes that AUC 0.5. `keep_collision_types` keeps only the collisions of some kinds
+(e.g. the contacts a brake can prevent, without the road departures it cannot).
 """
 
 from __future__ import annotations
@@ -14,9 +15,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from vlaad_plugin.data.manifest import INFRACTION_TYPES
 from vlaad_plugin.training import metrics as M
 
-__all__ = ["agent_confound", "balance_by_agent"]
+__all__ = ["agent_confound", "balance_by_agent", "keep_collision_types"]
 
 
 def _agents(records: Sequence, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -61,3 +63,27 @@ def balance_by_agent(records: Sequence, idx: np.ndarray, seed: int) -> np.ndarra
         n = int(np.floor(total * share[a] + 1e-9))
         keep.append(rng.permutation(members)[:n])
     return np.sort(np.concatenate(keep))
+
+
+def keep_collision_types(records: Sequence, idx: np.ndarray, types: Sequence[str]) -> np.ndarray:
+    """A subset of ``idx``: every normal clip, and the collision clips whose
+    ``infraction["type"]`` is in ``types`` (a collision clip without an infraction is dropped).
+
+    Raises:
+        ValueError: ``types`` is empty or names a type outside
+            `vlaad_plugin.data.manifest.INFRACTION_TYPES`.
+    """
+    types = tuple(types)
+    unknown = sorted(set(types) - set(INFRACTION_TYPES))
+    if not types or unknown:
+        raise ValueError(
+            f"collision types: expected a non-empty subset of {INFRACTION_TYPES}, got {list(types)}"
+        )
+    idx = np.asarray(idx, dtype=np.int64)
+
+    def kept(record) -> bool:
+        if record.label != "collision":
+            return True
+        return (record.infraction or {}).get("type") in types
+
+    return idx[np.array([kept(records[i]) for i in idx], dtype=bool)] if idx.size else idx

@@ -110,6 +110,13 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
         help="subsample normal clips so the driving agent does not predict the label",
     )
     parser.add_argument(
+        "--collision-types",
+        default=None,
+        help="comma list of infraction types (vehicle, pedestrian, layout, offroad): learn only "
+        "from those collision clips (e.g. vehicle,pedestrian,layout: the contacts braking can "
+        "prevent); default all",
+    )
+    parser.add_argument(
         "--preset",
         choices=("embedded", "tiny"),
         default="embedded",
@@ -199,6 +206,10 @@ def _shipped_or_path(path: Path | None) -> Path | None:
     return path
 
 
+def _collision_types(text: str | None) -> tuple[str, ...] | None:
+    return None if text is None else tuple(t.strip() for t in text.split(",") if t.strip())
+
+
 def run_train(args: argparse.Namespace) -> int:
     # Import-time cost (torch + transformers, ~2 s): loaded when training runs, not for --help.
     from vlaad_plugin.training import BackboneTrainConfig, TrainConfig, train_scorer
@@ -239,6 +250,7 @@ def run_train(args: argparse.Namespace) -> int:
             anticipation=AnticipationConfig(horizon_s=args.horizon, after_impact=args.after_impact),
             streaming=_streaming_config(args),
             balance_agents=args.balance_agents,
+            collision_types=_collision_types(args.collision_types),
         )
     except (ValueError, FileNotFoundError) as err:
         print(f"vlaad train: error: {err}", file=sys.stderr)

@@ -37,7 +37,7 @@ from vlaad_plugin.config import ScorerConfig
 from vlaad_plugin.scorer import VLAADScorer
 from vlaad_plugin.training.anticipation import AnticipationConfig, train_anticipation_variants
 from vlaad_plugin.training.backbone_training import BackboneTrainConfig, train_backbone
-from vlaad_plugin.training.balance import agent_confound, balance_by_agent
+from vlaad_plugin.training.balance import agent_confound, balance_by_agent, keep_collision_types
 from vlaad_plugin.training.cache import (
     CachedEmbeddings,
     LoadedManifest,
@@ -352,6 +352,22 @@ def _run_info(t0, manifest, man, cache, splits, seeds, variants, main_variant, s
     }
 
 
+def _splits(
+    records: list, seed: int, val_fraction: float, balance: bool, types: tuple[str, ...] | None
+) -> tuple[dict[str, np.ndarray], int]:
+    """The train / val / test indices: only the collisions of ``types`` (None: all), then
+    balanced by driving agent if asked; and how many collision clips the types dropped."""
+    splits = split_indices(records, seed, val_fraction)
+    dropped = 0
+    if types is not None:
+        kept = {k: keep_collision_types(records, v, types) for k, v in splits.items()}
+        dropped = sum(splits[k].size - kept[k].size for k in splits)
+        splits = kept
+    if balance:
+        splits = {k: balance_by_agent(records, v, seed) for k, v in splits.items()}
+    return splits, dropped
+
+
 def train_scorer(
     manifest: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -376,6 +392,7 @@ def train_scorer(
     anticipation: AnticipationConfig | None = None,
     streaming: StreamingConfig | None = None,
     balance_agents: bool = False,
+    collision_types: tuple[str, ...] | None = None,
 ) -> Path:
     """Train VLAAD / VLAAD-MIL (+ ablations over ``n_seeds`` seeds) and write a run directory.
 
@@ -409,6 +426,10 @@ def train_scorer(
             (`streaming_eval`): ``metrics.json["streaming"]``, ``streaming.md``, a plot.
         balance_agents: subsample normal clips so the driving agent does not predict the label
             (`balance.balance_by_agent`, per split).
+        collision_types: learn (and pick thresholds) only from the collision clips of these
+            infraction types (`balance.keep_collision_types`, every split; normal clips all kept;
+            None: all). The streaming evaluation still runs over whole episodes, every collision
+            counted.
 
     Returns:
         The run directory.
@@ -441,9 +462,8 @@ def train_scorer(
 
     cache = hooks.embedding_cache(scorer, man, cache_dir, skip_bad=skip_bad, progress=progress)
     data = align_data(man, cache, captions_all)
-    splits = split_indices(data.records, seed, tcfg.val_fraction)
-    if balance_agents:
-        splits = {k: balance_by_agent(data.records, v, seed) for k, v in splits.items()}
+    splits, dropped = _splits(data.records, seed, tcfg.val_fraction, balance_agents,
+                              collision_types)  # fmt: skip
     seeds = list(range(seed, seed + n_seeds))
 
     results: list[HeadResult] = []
@@ -479,6 +499,8 @@ def train_scorer(
         **_streaming_stage(run_dir, scorer, results, man, cache_dir, streaming, plots, progress),
     }
     run_info["balance_agents"] = balance_agents
+    run_info["collision_types"] = None if collision_types is None else list(collision_types)
+    run_info["collision_clips_dropped"] = dropped
     write_outputs(run_dir, final, results, data, splits[eval_split], eval_split,
                   tcfg.eval_batch_size, main_variant, note, extra, plots)  # fmt: skip
     run_info["timings_s"]["total"] = time.perf_counter() - t0
