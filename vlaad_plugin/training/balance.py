@@ -5,8 +5,8 @@ expert, so "which agent drove" alone predicts the label. `agent_confound` measur
 does (the AUC of the agent's in-sample collision share as a score: 0.5 = no confound);
 `balance_by_agent` keeps every collision clip and subsamples the normal clips so each agent's
 share among normal clips equals its share among collision clips (an agent without collisions
-keeps no normal clip), which makes that AUC 0.5. `keep_collision_types` keeps only the collisions of some kinds
-(e.g. the contacts a brake can prevent, without the road departures it cannot).
+keeps no normal clip), which makes that AUC 0.5. `keep_collision_types` keeps only the
+collisions of some kinds (e.g. the contacts a brake can prevent, not the road departures).
 """
 
 from __future__ import annotations
