@@ -16,24 +16,15 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import subprocess
 import sys
 from pathlib import Path
 
 from vlaad_plugin._io import atomic_write_json
+from vlaad_plugin.pipeline.report import git_head
 from vlaad_plugin.training.metrics import mean_std
 
 FIGURES = ("window_auc", "window_ap", "episode_auc", "mtta_s", "tta_at_recall_s",
            "peak_within_tol", "false_alarms_per_min", "threshold")  # fmt: skip
-
-
-def _git_head() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).resolve().parent, check=True)  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return out.stdout.strip()
 
 
 def _per_camera(per_seed: list[dict]) -> dict[str, dict]:
@@ -139,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     doc = {
         "what": args.what,
         "machine": args.machine,
-        "git_head": _git_head(),
+        "git_head": git_head(),
         "python": platform.python_version(),
         "command": ["benchmarks/summarize_scorer_runs.py", *(argv or sys.argv[1:])],
         "collections": collections,

@@ -307,3 +307,46 @@ def test_warmup_probe_takes_another_scorer_and_fresh_routes(tfpp_run):
     assert entry["calibration"]["token"]["ticks"] == cal["token"]["warning"]["ticks"]
     assert entry["calibration"]["mil"] == cal["token"]["warning"]  # the run's token, traced beside
     assert entry["fresh"]["token"]["ticks"] > 0 and found["compare"] == {"mil": mil}
+
+
+def test_pipeline_seeds_pool_routes_of_each_run_as_their_own_pairs(tfpp_run, tmp_path, capsys):
+    bench = _benchmark("summarize_pipeline_seeds")
+    results = json.loads((tfpp_run / "results.json").read_text())
+    other = json.loads(json.dumps(results))
+    other["config"]["seed"] = results["config"]["seed"] + 1
+    for records in other["rows"].values():  # a different run: every DS shifted by its row
+        for r in records:
+            r["driving_score"] = float(r["driving_score"]) + 1.0
+    other["rows"]["finetune_vlaad_mil"] = [
+        {**r, "driving_score": r["driving_score"] + 2.0}
+        for r in other["rows"]["finetune_vlaad_mil"]
+    ]
+    other["rows"].pop("baseline_shield")  # a row one run lacks is left out of the pool
+    second = tmp_path / "other.json"
+    second.write_text(json.dumps(other))
+    out = tmp_path / "pooled.json"
+    assert bench.main([str(tfpp_run), str(second), "--what", "test", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    pooled = doc["pooled"]
+    assert pooled["rows_left_out"] == ["baseline_shield"]
+    n_routes = len(results["routes"])
+    tests = {t["alternative"]: t for t in pooled["wilcoxon"]}
+    first = {t["alternative"]: t for t in doc["runs"][0]["wilcoxon"]}
+    test = tests["finetune_vlaad_mil > finetune_no_token"]
+    assert test["n"] == 2 * n_routes  # (pipeline seed, route) pairs, never averaged across runs
+    # the second run's differences are the first's + 2: the pooled mean is their average
+    assert test["mean_diff"] == pytest.approx(first[test["alternative"]]["mean_diff"] + 1.0)
+    ds = {k: v["ds"] for k, v in pooled["rows"].items()}
+    assert ds["baseline"] == pytest.approx(
+        (doc["runs"][0]["rows"]["baseline"]["ds"] + doc["runs"][1]["rows"]["baseline"]["ds"]) / 2
+    )
+    assert "| VLAAD-MIL > w/o VLAAD |" in capsys.readouterr().out
+    # the same pipeline seed twice, or other routes, are refused with the reason
+    with pytest.raises(SystemExit):
+        bench.main([str(tfpp_run), str(tfpp_run / "results.json"), "--what", "t"])
+    assert "one run per pipeline seed" in capsys.readouterr().err
+    other["routes"] = other["routes"][1:]
+    second.write_text(json.dumps(other))
+    with pytest.raises(SystemExit):
+        bench.main([str(tfpp_run), str(second), "--what", "t"])
+    assert "evaluation routes differ" in capsys.readouterr().err

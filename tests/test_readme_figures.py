@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from vlaad_plugin.closedloop import tables
+from vlaad_plugin.closedloop import seeds, tables
 from vlaad_plugin.closedloop.published import load_results
 from vlaad_plugin.closedloop.report import FORMAT as RESULTS_FORMAT
 from vlaad_plugin.pipeline import levers
@@ -65,5 +65,26 @@ def test_readme_shows_the_lever_table_its_results_file_regenerates(path):
     table = levers.lever_table(json.loads(path.read_text()))
     assert table in readme, (
         f"README.md does not show the lever table that {path.relative_to(ROOT)} regenerates:\n"
+        f"{table}"
+    )
+
+
+SEED_FILES = [
+    p
+    for p in sorted((ROOT / "docs" / "results").glob("*.json"))
+    if json.loads(p.read_text()).get("format") == seeds.FORMAT
+]
+
+
+@pytest.mark.parametrize("path", SEED_FILES, ids=[p.stem for p in SEED_FILES])
+def test_readme_shows_the_pooled_seeds_its_published_runs_regenerate(path):
+    doc = json.loads(path.read_text())
+    sources = [r["results"] for r in doc["runs"]]
+    assert all(s.startswith("docs/results/") for s in sources), "pool the published files"
+    pooled = seeds.pool([load_results(ROOT / s) for s in sources], sources)
+    assert json.loads(json.dumps(pooled["pooled"])) == doc["pooled"]
+    table = seeds.seeds_table(pooled)
+    assert table in (ROOT / "README.md").read_text(), (
+        f"README.md does not show the pooled tables that {path.relative_to(ROOT)} regenerates:\n"
         f"{table}"
     )

@@ -19,6 +19,8 @@ from vlaad_plugin.closedloop import metrics, progress, routes, rollout, stats, t
 - :mod:`~vlaad_plugin.closedloop.report`: ``results.md``, ``results.json`` and the plots.
 - :mod:`~vlaad_plugin.closedloop.published`: ``vlaad report``, a run's results under
   ``docs/results/`` and the README's tables from them.
+- :mod:`~vlaad_plugin.closedloop.seeds`: runs that differ only in their pipeline seed, pooled
+  into one comparison over (pipeline seed, route) pairs.
 
 The evaluator knows no policy stack: agents arrive as factories (each recipe in
 `vlaad_plugin.recipes` has one). Submodules are imported on first use, so importing this package
@@ -29,7 +31,17 @@ from __future__ import annotations
 
 import importlib
 
-__all__ = ["metrics", "progress", "routes", "rollout", "stats", "tables", "report", "published"]
+__all__ = [
+    "metrics",
+    "progress",
+    "routes",
+    "rollout",
+    "stats",
+    "tables",
+    "report",
+    "published",
+    "seeds",
+]
 
 
 def __getattr__(name: str):

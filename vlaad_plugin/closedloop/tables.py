@@ -28,6 +28,7 @@ __all__ = [
     "ROW_LABELS",
     "SHIELD_ROWS",
     "SHORT_LABELS",
+    "format_p",
     "method_table",
     "onset_line",
     "open_loop_line",
@@ -76,7 +77,8 @@ def _fmt(v: float | None, digits: int) -> str:
     return f"{v:.{digits}f}"
 
 
-def _p(p: float) -> str:
+def format_p(p: float) -> str:
+    """A p-value as the tables print it (``< 0.001`` below that)."""
     return "< 0.001" if p < 0.001 else f"{p:.3f}"
 
 
@@ -120,7 +122,7 @@ def wilcoxon_table(results: Mapping[str, Any]) -> str:
         lo, hi = t["ci95"]
         lines.append(
             f"| {a} > {b} | {t['n']} ({t['n_nonzero']}) | {t['mean_diff']:+.2f} | "
-            f"[{lo:+.2f}, {hi:+.2f}] | {t['W']:g} | {_p(t['p'])} | {t['method']} |"
+            f"[{lo:+.2f}, {hi:+.2f}] | {t['W']:g} | {format_p(t['p'])} | {t['method']} |"
         )
     return "\n".join(lines)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 from collections.abc import Mapping
@@ -25,7 +26,7 @@ from vlaad_plugin.recipes.base import stored_rates
 from vlaad_plugin.scorer import VLAADScorer
 from vlaad_plugin.token import RiskToken
 
-__all__ = ["finalise_timings", "versions", "write_report"]
+__all__ = ["finalise_timings", "git_head", "versions", "write_report"]
 
 _VERSIONED = (
     "vlaad-plugin",
@@ -50,6 +51,21 @@ def versions() -> dict[str, str]:
             out[pkg] = "not installed"
     out["cpus"] = str(os.cpu_count())
     return out
+
+
+def git_head() -> str | None:
+    """The commit of the checkout this package runs from (None outside a git checkout)."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).resolve().parent,
+            check=True,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out.stdout.strip()
 
 
 def _collision_episode(rows: Mapping[str, list[dict]]) -> tuple[str, dict] | None:
