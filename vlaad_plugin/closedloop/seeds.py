@@ -32,6 +32,7 @@ __all__ = ["FORMAT", "check_comparable", "pool", "pooled_rows", "seeds_table", "
 
 FORMAT = "vlaad-pipeline-seeds"
 FIGURES = ("km", "col_per_km", "rc", "is", "ds", "collisions", "episodes", "infractions")
+POOLED_FIGURES = FIGURES[1:]  # a pooled row's km would add up the runs' per-seed kilometres
 
 Results = Mapping[str, Any]
 
@@ -102,7 +103,7 @@ def pool(runs: Sequence[Results], sources: Sequence[str]) -> dict[str, Any]:
             "rows_left_out": sorted({n for run in runs for n in run["rows"]} - set(names)),
             "rows": {
                 name: {
-                    **{k: v for k, v in aggregate(records).items() if k in FIGURES},
+                    **{k: v for k, v in aggregate(records).items() if k in POOLED_FIGURES},
                     **row_intervals(records),
                 }
                 for name, records in rows.items()
