@@ -257,6 +257,51 @@ def test_sb3_vec_env_exact_pass_through_continuous():
     assert got.tobytes() == sent[:, 0].tobytes()
 
 
+def test_sb3_vec_env_standstill_brake_stops_a_real_highway_car_without_reversing():
+    import highway_env  # noqa: F401  (registers the envs)
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    config = {
+        "action": {"type": "ContinuousAction"},
+        "vehicles_count": 0,
+        "policy_frequency": 5,
+        "duration": 100,
+        "offroad_terminal": False,
+    }
+
+    def make():
+        return gym.make("highway-v0", config=config)
+
+    speeds = {}
+    for standstill in (False, True):
+        venv = sb3_shield.ShieldVecEnv(
+            DummyVecEnv([make]),
+            ShieldConfig(threshold=0.5),
+            risk_fn=lambda obs: np.ones(1),
+            standstill=standstill,
+        )
+        venv.seed(0)
+        venv.reset()
+        trace = []
+        for _ in range(60):  # the policy asks to cruise; the shield is engaged on every step
+            venv.step(np.zeros((1, 2), np.float32))
+            trace.append(float(venv.venv.envs[0].unwrapped.vehicle.speed))
+        speeds[standstill] = np.array(trace)
+        assert venv.intervention_rate == 1.0
+    # full braking held on the stopped car reverses it; the standstill brake holds it at 0
+    assert speeds[False].min() < -1.0
+    assert speeds[True].min() >= -1e-6 and abs(speeds[True][-1]) < 1e-6
+    first = int(np.argmax(speeds[True] < 1e-6))
+    assert np.all(np.diff(speeds[True][:first]) < 0)  # full braking until it stops
+
+
+def test_sb3_vec_env_standstill_needs_a_normalised_continuous_space():
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    with pytest.raises(ValueError, match="ContinuousAction"):
+        sb3_shield.ShieldVecEnv(DummyVecEnv([lambda: RiskEnv([0.1])]), CONFIG, standstill=True)
+
+
 # ---- LeRobot --------------------------------------------------------------------------------
 torch = pytest.importorskip("torch")
 lr_shield = pytest.importorskip("vlaad_plugin.adapters.lerobot.shield")

@@ -6,11 +6,13 @@ safe one while its shield is engaged (`vlaad_plugin.adapters.shield` explains th
 - **discrete** action spaces (highway-env's ``DiscreteMetaAction``): the ``SLOWER`` meta-action
   (`slower_index`: read from the env's action type, else highway-env's default numbering);
 - **continuous** (``Box``): full braking, the first action dimension (acceleration) at its lower
-  bound, the rest (steering) kept. These wrappers see actions, not the simulator: in highway-env
-  a full brake held on a stopped car drives it backwards (its speed may go negative), which the
-  closed-loop `vlaad_plugin.adapters.shield.ShieldedAgent` avoids by braking to a standstill
-  (`vlaad_plugin.adapters.shield.stop_acceleration`); prefer it, or the discrete ``SLOWER``,
-  where long engagements are expected.
+  bound, the rest (steering) kept. In highway-env a full brake held on a stopped car drives it
+  backwards (its speed may go negative). `ShieldVecEnv(..., standstill=True)` reads each engaged
+  env's ego speed (``venv.get_attr("unwrapped")``) and brakes to a standstill instead
+  (`vlaad_plugin.adapters.shield.stop_acceleration`, as the closed-loop
+  `vlaad_plugin.adapters.shield.ShieldedAgent` does); `ShieldedPolicy` sees observations only and
+  keeps the full brake: prefer the VecEnv wrapper, or the discrete ``SLOWER``, where long
+  engagements are expected.
 
 The risk is the observation's ``"risk"`` key (`RiskObservationWrapper` / `RiskVecEnvWrapper`), or
 ``risk_fn(observation) -> (n_envs,)`` for any other source (e.g. the oracle). Below the threshold
@@ -32,7 +34,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from vlaad_plugin.adapters.sb3.wrappers import RISK_KEY
-from vlaad_plugin.adapters.shield import make_shield
+from vlaad_plugin.adapters.shield import make_shield, stop_acceleration
 from vlaad_plugin.shield import RiskShield, ShieldConfig
 
 __all__ = [
@@ -206,6 +208,10 @@ class ShieldVecEnv(VecEnvWrapper):
         config: the shield's `ShieldConfig`.
         risk_fn: ``observation -> (n_envs,)`` risks (default: the ``"risk"`` key).
         slower: ``SLOWER``'s index for a discrete action space (default: asked of the first env).
+        standstill: continuous highway-env actions only: brake each engaged env to a standstill
+            and hold it there (`stop_acceleration` of its ego's speed) instead of full braking,
+            which reverses a stopped car. Cheap on a ``DummyVecEnv``; a ``SubprocVecEnv`` sends
+            each engaged env back per step (``get_attr``).
 
     Attributes:
         episode_log: per finished episode, ``{"env", "ticks", "interventions"}``.
@@ -218,8 +224,19 @@ class ShieldVecEnv(VecEnvWrapper):
         *,
         risk_fn: Callable[[Any], Any] | None = None,
         slower: int | None = None,
+        standstill: bool = False,
     ) -> None:
         super().__init__(venv)
+        if standstill:
+            space = self.action_space
+            if not isinstance(space, spaces.Box) or not (
+                float(np.ravel(space.low)[0]) == -1.0 and float(np.ravel(space.high)[0]) == 1.0
+            ):
+                raise ValueError(
+                    "standstill=True brakes highway-env's ContinuousAction (acceleration in "
+                    f"[-1, 1] first); got the action space {space}"
+                )
+        self.standstill = bool(standstill)
         self.risk_fn = risk_fn or observation_risk
         if slower is None and isinstance(self.action_space, spaces.Discrete):
             try:
@@ -268,9 +285,13 @@ class ShieldVecEnv(VecEnvWrapper):
         self._episode[:, 1] += self._engaged
         batch = np.asarray(actions).reshape((self.num_envs, *self.action_space.shape))
         if self._engaged.any():
-            actions = safe_actions(self.action_space, batch, self._engaged, self.slower).reshape(
-                np.shape(actions)
-            )
+            safe = safe_actions(self.action_space, batch, self._engaged, self.slower)
+            if self.standstill:
+                engaged = np.flatnonzero(self._engaged)
+                envs = self.venv.get_attr("unwrapped", engaged.tolist())
+                for i, env in zip(engaged, envs, strict=True):
+                    safe[i, ..., 0] = stop_acceleration(env)
+            actions = safe.reshape(np.shape(actions))
         self.venv.step_async(actions)
 
     def step_wait(self) -> Any:
