@@ -1,7 +1,8 @@
 """`vlaad demo` runs that differ only in their pipeline seed, pooled into one comparison.
 
-One run gives each row 20 routes x 5 episode seeds, all from one pretrained checkpoint, one
-collection and one scorer; its tests say nothing about another pipeline seed. `pool` takes runs
+One run gives each row its routes x episode seeds (20 x 5 in the quick preset), all from one
+pretrained checkpoint, one collection and one scorer; its tests say nothing about another
+pipeline seed. `pool` takes runs
 that share the policy, the preset, the evaluation routes and the episode seeds and differ in
 ``config.seed`` (the pipeline seed: collection, scorers, demonstrations, pretraining and
 fine-tuning) and gives, over the rows every run has:
