@@ -7,8 +7,9 @@ imported only by its own stack:
   ``[acceleration, steering]``): the TF++ agent, and the SB3 / LeRobot closed-loop agents of
   `vlaad_plugin.recipes` (they share that action convention). Safe actions (`SAFE_ACTIONS`):
   `brake_action` (full braking to a standstill, never reversing; the agent's steering kept; the
-  default) and `recover_action` (the same brake, steering back onto the route: for road
-  departures, which braking alone does not undo).
+  default), `recover_action` (the same brake, steering back onto the route: for road
+  departures, which braking alone does not undo) and `expert_action` (a fallback controller takes
+  the tick: the privileged expert, Simplex-style; it reads the simulator state).
 - `vlaad_plugin.adapters.sb3.shield`: SB3 policies (``predict``) and VecEnvs, one `RiskShield` per
   env; safe action: highway-env's ``SLOWER`` meta-action (discrete), full braking (continuous).
 - `vlaad_plugin.adapters.lerobot.shield`: LeRobot policies (``select_action``); safe action: a
@@ -28,6 +29,7 @@ Example (TF++; any closed-loop agent the same way)::
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,6 +48,7 @@ __all__ = [
     "TraceAgentFactory",
     "TracedAgent",
     "brake_action",
+    "expert_action",
     "make_shield",
     "recover_action",
     "stop_acceleration",
@@ -127,7 +130,37 @@ def recover_action(action: Any, env: Any) -> np.ndarray:
     return out
 
 
-SAFE_ACTIONS = {"brake": brake_action, "recover": recover_action}
+@functools.cache
+def _fallback_expert() -> Any:
+    # One expert per process: its per-vehicle state (the shadow IDM driver) lives on each ego
+    # vehicle under this object's id, so it must outlive a single tick.
+    from vlaad_plugin.policies.expert import PrivilegedExpert
+
+    return PrivilegedExpert(check_every=1)
+
+
+def expert_action(action: Any, env: Any) -> np.ndarray:
+    """The tick handed to a fallback controller: the privileged expert's action.
+
+    The Simplex pattern: while the risk is high a simpler controller drives, here
+    `vlaad_plugin.policies.expert.PrivilegedExpert` (IDM + MOBIL along the route, and in urban
+    scenes a look-ahead over speed caps, re-decided on every engaged tick). It reads every actor's
+    state, so a shield row with it bounds what a capable fallback can add; a deployed stack brings
+    its own planner (`ShieldedAgent(..., safe_action=my_fallback)`). The agent's action is only
+    checked for shape.
+
+    Returns:
+        (2,) float32 ``[acceleration, steering]`` in [-1, 1] (highway-env ``ContinuousAction``).
+    """
+    shape = np.shape(action)
+    if shape != (2,):
+        raise ValueError(
+            f"expert_action expects a (2,) [acceleration, steering] action, got {shape}"
+        )
+    return np.asarray(_fallback_expert().act(env), dtype=np.float32)
+
+
+SAFE_ACTIONS = {"brake": brake_action, "recover": recover_action, "expert": expert_action}
 """A shield's safe actions by name, each ``(action, env) -> action`` (`ShieldAgentFactory.action`)."""
 
 
@@ -262,7 +295,8 @@ class ShieldAgentFactory:
         frame_stride: ticks per token frame.
         oracle: ``(name, value)`` pairs of the oracle's `vlaad_plugin.sim.oracle.OracleConfig`
             (``"oracle"`` source; empty: its defaults).
-        action: the safe action's name in `SAFE_ACTIONS` (``"brake"``, ``"recover"``).
+        action: the safe action's name in `SAFE_ACTIONS` (``"brake"``, ``"recover"``,
+            ``"expert"``).
     """
 
     agent: Any

@@ -11,11 +11,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vlaad_plugin.adapters.shield import (
+    SAFE_ACTIONS,
     ShieldAgentFactory,
     ShieldedAgent,
     ShieldedRisk,
     TraceAgentFactory,
     brake_action,
+    expert_action,
     make_shield,
     recover_action,
 )
@@ -471,6 +473,27 @@ def test_recover_action_keeps_a_departing_car_on_the_road_where_braking_does_not
     assert outcomes["recover"][0] != "collision" and "offroad" not in outcomes["recover"][1]
     with pytest.raises(ValueError, match=r"\(2,\)"):
         recover_action(np.zeros(3, np.float32), None)
+
+
+def test_expert_action_hands_the_engaged_ticks_to_the_privileged_expert():
+    from vlaad_plugin.closedloop.progress import RouteGoal
+    from vlaad_plugin.closedloop.rollout import RolloutConfig, run_episode
+    from vlaad_plugin.closedloop.routes import Route
+
+    config = RolloutConfig(frame_size=32, stuck_seconds=2.0)
+    route = Route("highway", 0, 1, 8.0, RouteGoal("ahead", 1000.0))
+    always = ShieldConfig(threshold=0.5)
+    agent = ShieldedAgent(
+        IntoTheRoadside(), ListRisk([1.0] * 400), always, safe_action=expert_action
+    )
+    rec = run_episode(agent, route, 0, config)
+    # the agent alone leaves the road (test above); the expert keeps the lane and drives on
+    assert rec["outcome"] != "collision" and not rec["infractions"]
+    assert agent.episode["interventions"] == agent.episode["ticks"] > 100
+    assert SAFE_ACTIONS["expert"] is expert_action
+    assert ShieldAgentFactory(None, "oracle", action="expert").action == "expert"
+    with pytest.raises(ValueError, match=r"\(2,\)"):
+        expert_action(np.zeros(3, np.float32), None)
 
 
 def test_traced_agent_records_every_trace_and_calibrates():

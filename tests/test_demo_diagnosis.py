@@ -3,12 +3,12 @@ shield rows are trained / calibrated / evaluated, and the paper's four rows stay
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 from pathlib import Path
 
 import pytest
+from benchmark_scripts import benchmark
 from golden.regenerate import golden_rows, mismatch
 
 from vlaad_plugin import pipeline
@@ -237,17 +237,8 @@ def test_shield_rule_flags_reach_the_preset_and_are_validated():
         preset.replace(shield_budget=1.5)
 
 
-def _benchmark(name: str):
-    """A script of benchmarks/ (not a package), imported from its path."""
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_closedloop_warning_benchmark_splits_the_runs_warnings(tfpp_run, tmp_path, capsys):
-    bench = _benchmark("closedloop_warning")
+    bench = benchmark("closedloop_warning")
     assert bench.main([str(tfpp_run), "--out", str(tmp_path / "w.json")]) == 0
     written = json.loads((tmp_path / "w.json").read_text())["runs"][tfpp_run.name]
     results = json.loads((tfpp_run / "results.json").read_text())
@@ -266,8 +257,46 @@ def test_closedloop_warning_benchmark_splits_the_runs_warnings(tfpp_run, tmp_pat
     assert "| tfpp | token, evaluation |" in capsys.readouterr().out
 
 
+def test_shield_timing_probe_replays_the_row_and_moves_only_its_times(tfpp_run, tmp_path):
+    from vlaad_plugin.closedloop.shield_metrics import shield_episode
+
+    def engaged(rec):
+        return {t for a, b in shield_episode(rec)["intervals"] for t in range(a, b)}
+
+    bench = benchmark("probe_shield_timing")
+    row = "baseline_oracle_shield"
+    shielded = json.loads((tfpp_run / "eval" / "diagnosis_records.json").read_text())[row]
+    kept = bench.probe(tfpp_run, row, keep_times=True, workers=1, progress=False)
+    # the row's own engagement times, replayed: the row's episodes, exactly
+    assert kept["episodes_equal_to_row"] == len(shielded)
+    assert [engaged(r) for r in kept["placebo_records"]] == [engaged(r) for r in shielded]
+    assert {t["alternative"] for t in kept["wilcoxon"]} == {
+        f"{row} > placebo",
+        "placebo > baseline",
+        f"{row} > baseline",
+    }
+    # a copy whose row engaged on ticks 1, 2 and 5 of every episode (the smoke shield may never
+    # engage): the replay engages on those ticks, the shuffle on as many, elsewhere
+    run = tmp_path / "run"
+    shutil.copytree(tfpp_run, run)
+    path = run / "eval" / "diagnosis_records.json"
+    records = json.loads(path.read_text())
+    for rec in records[row]:
+        rec["shield"] = {**rec["shield"], "intervals": [[1, 3], [5, 6]], "interventions": 3}
+        assert rec["shield"]["ticks"] >= 6
+    path.write_text(json.dumps(records))
+    planned = {1, 2, 5}
+    kept = bench.probe(run, row, keep_times=True, workers=1, progress=False)
+    for rec in kept["placebo_records"]:
+        assert engaged(rec) == {t for t in planned if t < rec["ticks"]}
+    moved = bench.probe(run, row, keep_times=False, workers=1, progress=False)
+    for rec in moved["placebo_records"]:
+        assert len(engaged(rec)) <= 3  # as many overrides, fewer if the episode ends sooner
+    assert any(engaged(r) != planned for r in moved["placebo_records"])
+
+
 def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_path):
-    bench = _benchmark("probe_warmup_warning")
+    bench = benchmark("probe_warmup_warning")
     found = bench.probe(tfpp_run, [0.0, 1.0], workers=1, progress=False)
     cal = json.loads((tfpp_run / "results.json").read_text())["config"]["diagnosis"][
         "shield_calibration"
@@ -284,7 +313,7 @@ def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_
 
 
 def test_warmup_probe_takes_another_scorer_and_fresh_routes(tfpp_run):
-    bench = _benchmark("probe_warmup_warning")
+    bench = benchmark("probe_warmup_warning")
     vlaad = str((tfpp_run / "scorers" / "vlaad").resolve())
     mil = str((tfpp_run / "scorers" / "vlaad_mil").resolve())
     found = bench.probe(
@@ -310,7 +339,7 @@ def test_warmup_probe_takes_another_scorer_and_fresh_routes(tfpp_run):
 
 
 def test_pipeline_seeds_pool_routes_of_each_run_as_their_own_pairs(tfpp_run, tmp_path, capsys):
-    bench = _benchmark("summarize_pipeline_seeds")
+    bench = benchmark("summarize_pipeline_seeds")
     results = json.loads((tfpp_run / "results.json").read_text())
     other = json.loads(json.dumps(results))
     other["config"]["seed"] = results["config"]["seed"] + 1

@@ -14,6 +14,7 @@ from vlaad_plugin.placebo import (
     fit_length,
     placebo_assignment,
     placebo_risk,
+    shuffled_schedule,
 )
 
 
@@ -115,3 +116,54 @@ def test_placebo_token_replays_the_donor_trace_and_holds_the_last_value():
     with pytest.raises(KeyError, match="no donor trace"):
         token.step()
     assert token.ready and token.stats["ticks"] == 5
+
+
+@st.composite
+def _episode_intervals(draw):
+    """An episode length and non-overlapping [start, end) engagements within it."""
+    n = draw(st.integers(0, 300))
+    cuts = sorted(draw(st.lists(st.integers(0, n), max_size=12)))
+    pairs = [(a, b) for a, b in zip(cuts[::2], cuts[1::2], strict=False) if b > a]
+    return n, pairs
+
+
+@settings(max_examples=80, deadline=None)
+@given(_episode_intervals(), st.integers(0, 2**31 - 1), st.randoms(use_true_random=False))
+def test_shuffled_schedule_keeps_the_engaged_ticks_and_not_their_times(episode, seed, rnd):
+    from vlaad_plugin.adapters.shield import ShieldedRisk
+    from vlaad_plugin.shield import RiskShield
+
+    n, intervals = episode
+    out = shuffled_schedule(intervals, n, seed)
+    assert out.shape == (n + 1,) and out.dtype == np.float32 and out[-1] == 0.0
+    assert set(np.unique(out)) <= {0.0, 1.0}
+    assert int(out.sum()) == sum(b - a for a, b in intervals)  # as many overrides, same budget
+    # where the intervals were does not matter: the same lengths elsewhere, same schedule
+    lengths = [b - a for a, b in intervals]
+    rnd.shuffle(lengths)
+    t, moved = 0, []
+    for length in lengths:
+        moved.append((t, t + length))
+        t += length
+    assert np.array_equal(shuffled_schedule(moved, n, seed), out)
+    assert np.array_equal(shuffled_schedule(intervals, n, seed), out)  # seeded
+    # replayed behind a shield that holds one tick, it overrides exactly the scheduled ticks
+    token = PlaceboToken({0: out}, key=lambda env: 0).bind(object())
+    risk = ShieldedRisk(token, RiskShield(threshold=0.5, min_hold_ticks=1))
+    risk.reset()
+    engaged = np.zeros(n + 5, dtype=np.float32)
+    for k in range(n + 5):
+        risk.step()
+        engaged[k] = risk.shield.engaged
+    assert np.array_equal(engaged[: n + 1], out) and not engaged[n:].any()
+
+
+def test_shuffled_schedule_refuses_bad_intervals():
+    assert shuffled_schedule([], 0, 1).tolist() == [0.0]
+    for bad, n in (([[3, 2]], 5), ([[0, 6]], 5), ([[0, 3], [2, 4]], 5), ([[-1, 2]], 5)):
+        with pytest.raises(ValueError, match="non-overlapping"):
+            shuffled_schedule(bad, n, 0)
+    with pytest.raises(ValueError, match="n_ticks"):
+        shuffled_schedule([], -1, 0)
+    differ = {shuffled_schedule([[0, 5], [10, 12]], 60, s).tobytes() for s in range(8)}
+    assert len(differ) > 1  # the seed moves the engagements

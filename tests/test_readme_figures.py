@@ -12,8 +12,10 @@ import json
 from pathlib import Path
 
 import pytest
+from benchmark_scripts import benchmark
 
 from vlaad_plugin.closedloop import seeds, tables
+from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.published import load_results
 from vlaad_plugin.closedloop.report import FORMAT as RESULTS_FORMAT
 from vlaad_plugin.pipeline import levers
@@ -88,3 +90,50 @@ def test_readme_shows_the_pooled_seeds_its_published_runs_regenerate(path):
         f"README.md does not show the pooled tables that {path.relative_to(ROOT)} regenerates:\n"
         f"{table}"
     )
+
+
+TIMING_FILES = sorted((ROOT / "docs" / "results").glob("shield-timing-*.json"))
+TIMING_TABLE = [
+    ("TF++", "tfpp-quick-policy-scorer-expert-oracle"),
+    ("TF++", "tfpp-quick-policy-scorer-expert-token"),
+    ("TF++", "tfpp-quick-diagnosis-stopbrake-oracle"),
+    ("SB3", "sb3-quick-diagnosis-expert-token"),
+    ("SB3", "sb3-quick-diagnosis-expert-oracle"),
+    ("SB3", "sb3-quick-diagnosis-stopbrake-token"),
+    ("ACT", "lerobot-quick-diagnosis-expert-token"),
+    ("ACT", "lerobot-quick-diagnosis-expert-oracle"),
+    ("ACT", "lerobot-quick-diagnosis-stopbrake-oracle"),
+]
+"""The README's shield-timing table: (label, file stem after ``shield-timing-``), in order."""
+
+
+@pytest.mark.parametrize("path", TIMING_FILES, ids=[p.stem for p in TIMING_FILES])
+def test_shield_timing_files_agree_with_their_runs_published_rows(path):
+    """``shield-timing-<results stem>-<token|oracle>[-kept].json`` probes a row of
+    ``<results stem>.json``: its baseline and shield rows are that file's, its placebo row is
+    its own records'."""
+    doc = json.loads(path.read_text())
+    stem, kind = path.stem.removeprefix("shield-timing-").removesuffix("-kept").rsplit("-", 1)
+    row = {"token": "baseline_shield", "oracle": "baseline_oracle_shield"}[kind]
+    assert doc["row"] == row and doc["keep_times"] == path.stem.endswith("-kept")
+    results = load_results(ROOT / "docs" / "results" / f"{stem}.json")
+    assert doc["safe_action"] == results["config"]["preset"]["shield_action"]
+    for name in ("baseline", row):
+        assert doc["rows"][name] == json.loads(json.dumps(aggregate(results["rows"][name])))
+    assert doc["rows"]["placebo"] == json.loads(json.dumps(aggregate(doc["placebo_records"])))
+    if doc["keep_times"]:  # the replay of the row's own times is the row
+        assert doc["rows"]["placebo"] == doc["rows"][row]
+
+
+def test_readme_shows_the_shield_timing_table():
+    bench = benchmark("probe_shield_timing")
+    docs = ROOT / "docs" / "results"
+    found = [
+        (label, json.loads((docs / f"shield-timing-{s}.json").read_text()))
+        for label, s in TIMING_TABLE
+    ]
+    table = bench.table(found)
+    readme = (ROOT / "README.md").read_text()
+    assert table in readme, f"README.md does not show the shield-timing table:\n{table}"
+    for label, stem in TIMING_TABLE:  # and the command that prints it
+        assert f"{label}=docs/results/shield-timing-{stem}.json" in readme

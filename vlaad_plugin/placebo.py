@@ -11,6 +11,10 @@ Episodes of different lengths: the donor's sequence is resampled to the recipien
 nearest index (``donor[floor(k * len_donor / len_recipient)]``), which keeps its temporal shape
 and takes only its values; with equal lengths it is the donor's sequence itself, so the multiset
 of all values is exactly preserved.
+
+The shield's placebo is a timing placebo (`shuffled_schedule`): a shield row's own engagements
+in an episode, the same lengths, moved to random times within the episode; replayed through
+`PlaceboToken` it overrides as much as the shield did, only not when its risk said so.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ __all__ = [
     "fit_length",
     "placebo_assignment",
     "placebo_risk",
+    "shuffled_schedule",
 ]
 
 
@@ -96,6 +101,50 @@ def placebo_risk(risk: np.ndarray, episode: np.ndarray, seed: int) -> np.ndarray
     out = np.empty_like(risk)
     for recipient, rows in slices.items():
         out[rows] = fit_length(risk[slices[donors[recipient]]], rows.stop - rows.start)
+    return out
+
+
+def shuffled_schedule(intervals: Sequence[Sequence[int]], n_ticks: int, seed: int) -> np.ndarray:
+    """An episode's engagements at random times: the shield's timing placebo.
+
+    The ``[start, end)`` intervals' lengths are kept, their order is shuffled and the free ticks
+    are split into random gaps around them (a uniform composition), all seeded by ``seed`` and
+    independent of where the intervals were.
+
+    Args:
+        intervals: ``[[start, end), ...]`` non-overlapping engaged ticks within ``n_ticks``.
+        n_ticks: the episode's length in ticks.
+        seed: the shuffle's seed (e.g. the episode's reset seed).
+
+    Returns:
+        ``(n_ticks + 1,)`` float32, 1.0 on the engaged ticks, 0.0 elsewhere; the last entry is 0,
+        so a `PlaceboToken` replaying it stays at 0 past the episode's length.
+    """
+    if isinstance(n_ticks, bool) or not isinstance(n_ticks, int | np.integer) or n_ticks < 0:
+        raise ValueError(f"shuffled_schedule: n_ticks must be an int >= 0, got {n_ticks!r}")
+    lengths = []
+    taken = np.zeros(int(n_ticks), dtype=bool)
+    for iv in intervals:
+        start, end = (int(v) for v in iv)
+        if not 0 <= start < end <= n_ticks or taken[start:end].any():
+            raise ValueError(
+                f"shuffled_schedule: expected non-overlapping [start, end) within "
+                f"[0, {n_ticks}], got {list(intervals)}"
+            )
+        taken[start:end] = True
+        lengths.append(end - start)
+    lengths.sort()  # only the multiset of lengths counts, not the intervals' order or times
+    rng = np.random.default_rng([int(seed), 0x5C4ED])
+    order = rng.permutation(len(lengths))
+    free = int(n_ticks) - sum(lengths)
+    cuts = np.sort(rng.integers(0, free + 1, size=len(lengths)))  # (k,) gap boundaries
+    gaps = np.diff(np.r_[0, cuts])  # (k,) the free ticks before each interval
+    out = np.zeros(int(n_ticks) + 1, dtype=np.float32)
+    t = 0
+    for gap, k in zip(gaps, order, strict=True):
+        t += int(gap)
+        out[t : t + lengths[k]] = 1.0
+        t += lengths[k]
     return out
 
 

@@ -125,7 +125,8 @@ class DiagnosisConfig(StrictConfig):
         shield_min_hold_ticks: the shield's minimum hold, in the calibration replay and in the
             evaluated rows (`vlaad_plugin.shield.ShieldConfig.min_hold_ticks`).
         shield_action: the rows' safe action, a name in
-            `vlaad_plugin.adapters.shield.SAFE_ACTIONS` (``"brake"``, ``"recover"``).
+            `vlaad_plugin.adapters.shield.SAFE_ACTIONS` (``"brake"``, ``"recover"``,
+            ``"expert"``).
     """
 
     shield_rule: str = DEFAULT_SHIELD_RULE
