@@ -33,6 +33,7 @@ from vlaad_plugin import recipes
 from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.adapters.shield import SAFE_ACTIONS, ShieldedAgent
 from vlaad_plugin.closedloop.metrics import aggregate
+from vlaad_plugin.closedloop.published import load_labelled
 from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate
 from vlaad_plugin.closedloop.routes import Route
 from vlaad_plugin.closedloop.shield_metrics import (
@@ -186,10 +187,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     if args.table:
-        pairs = [item.split("=", 1) for item in args.table]
-        if any(len(p) != 2 or not all(p) for p in pairs):
-            parser.error("--table: expected LABEL=FILE")
-        print(table([(label, json.loads(Path(f).read_text())) for label, f in pairs]))
+        try:
+            print(table(load_labelled(args.table)))
+        except ValueError as err:
+            parser.error(f"--table: {err}")
         return 0
     if args.run is None:
         parser.error("a run directory is needed (or --table)")
@@ -199,24 +200,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"times: {found['episodes_equal_to_row']} of {len(found['placebo_records'])} "
         "episodes equal to the row's"
     )
-    print("| row | Col/km | DS | intervention rate (paired) |")
-    print("|---|---:|---:|---:|")
-    for name, agg in found["rows"].items():
-        iv = found["interventions"].get(name)
-        rate = (
-            "–"
-            if iv is None
-            else f"{100 * iv['intervention_rate']:.1f} % ({100 * iv['paired_intervention_rate']:.1f} %)"
-        )
-        print(f"| {name} | {agg['col_per_km']:.3f} | {agg['ds']:.2f} | {rate} |")
-    print("| comparison (one-sided) | routes (non-zero) | ΔDS | 95 % CI | p |")
-    print("|---|---:|---:|---:|---:|")
-    for t in found["wilcoxon"]:
-        lo, hi = t["ci95"]
-        print(
-            f"| {t['alternative']} | {t['n']} ({t['n_nonzero']}) | {t['mean_diff']:+.2f} | "
-            f"[{lo:+.2f}, {hi:+.2f}] | {format_p(t['p'])} |"
-        )
+    print(table([(args.run.name, found)]))
     if args.out is not None:
         command = " ".join(["python benchmarks/probe_shield_timing.py", *argv])
         atomic_write_json(args.out, {"format": "vlaad-shield-timing", "probe": command, **found})

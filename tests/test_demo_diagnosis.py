@@ -295,6 +295,29 @@ def test_shield_timing_probe_replays_the_row_and_moves_only_its_times(tfpp_run, 
     assert any(engaged(r) != planned for r in moved["placebo_records"])
 
 
+def test_fresh_routes_probe_reproduces_the_run_on_its_own_routes(tfpp_run):
+    from vlaad_plugin.closedloop.metrics import aggregate
+    from vlaad_plugin.closedloop.routes import ROUTE_SEED_BASE
+
+    bench = benchmark("probe_fresh_routes")
+    results = json.loads((tfpp_run / "results.json").read_text())
+    rows = ["baseline_oracle_shield", "baseline_shield"]
+    same = bench.probe(tfpp_run, ROUTE_SEED_BASE, rows, workers=1, progress=False)
+    # the run's own route seeds: its routes, and its baseline and shield rows episode for episode
+    assert same["routes"] == results["routes"]
+    for name in ["baseline", *rows]:
+        assert same["rows"][name] == json.loads(json.dumps(aggregate(results["rows"][name])))
+    cal = results["config"]["diagnosis"]["shield_calibration"]
+    assert same["thresholds"] == {
+        "baseline_oracle_shield": cal["oracle"]["used"],
+        "baseline_shield": cal["token"]["used"],
+    }
+    fresh = bench.probe(tfpp_run, 9_800_000, rows[:1], workers=1, progress=False)
+    assert fresh["routes"] != results["routes"] and set(fresh["rows"]) == {"baseline", rows[0]}
+    with pytest.raises(SystemExit, match="no shield row"):
+        bench.probe(tfpp_run, 9_800_000, ["finetune_oracle"], workers=1, progress=False)
+
+
 def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_path):
     bench = benchmark("probe_warmup_warning")
     found = bench.probe(tfpp_run, [0.0, 1.0], workers=1, progress=False)

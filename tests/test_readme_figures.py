@@ -137,3 +137,48 @@ def test_readme_shows_the_shield_timing_table():
     assert table in readme, f"README.md does not show the shield-timing table:\n{table}"
     for label, stem in TIMING_TABLE:  # and the command that prints it
         assert f"{label}=docs/results/shield-timing-{stem}.json" in readme
+
+
+FRESH_FILES = sorted((ROOT / "docs" / "results").glob("fresh-routes-*.json"))
+FRESH_TABLE = [
+    ("TF++", "tfpp-quick-policy-scorer-expert"),
+    ("TF++", "tfpp-quick-diagnosis-stopbrake"),
+    ("SB3", "sb3-quick-diagnosis-expert"),
+    ("ACT", "lerobot-quick-diagnosis-expert"),
+]
+"""The README's fresh-routes table: (label, file stem after ``fresh-routes-``), in order."""
+
+
+@pytest.mark.parametrize("path", FRESH_FILES, ids=[p.stem for p in FRESH_FILES])
+def test_fresh_routes_files_recompute_from_their_records(path):
+    """``fresh-routes-<results stem>.json`` drives the shields of ``<results stem>.json`` at its
+    calibrated thresholds on other routes; its rows and tests recompute from its records."""
+    from vlaad_plugin.closedloop.stats import compare_rows
+
+    doc = json.loads(path.read_text())
+    results = load_results(
+        ROOT / "docs" / "results" / f"{path.stem.removeprefix('fresh-routes-')}.json"
+    )
+    cal = results["config"]["diagnosis"]["shield_calibration"]
+    kinds = {"baseline_shield": "token", "baseline_oracle_shield": "oracle"}
+    assert doc["thresholds"] == {row: cal[kinds[row]]["used"] for row in doc["thresholds"]}
+    assert doc["safe_action"] == cal["config"]["shield_action"]
+    assert not {r["name"] for r in doc["routes"]} & {r["name"] for r in results["routes"]}
+    for name, recs in doc["records"].items():
+        assert doc["rows"][name] == json.loads(json.dumps(aggregate(recs)))
+    pairs = [(row, "baseline") for row in doc["thresholds"]]
+    assert doc["wilcoxon"] == json.loads(json.dumps(compare_rows(doc["records"], pairs=pairs)))
+
+
+def test_readme_shows_the_fresh_routes_table():
+    bench = benchmark("probe_fresh_routes")
+    docs = ROOT / "docs" / "results"
+    found = [
+        (label, json.loads((docs / f"fresh-routes-{s}.json").read_text()))
+        for label, s in FRESH_TABLE
+    ]
+    table = bench.table(found)
+    readme = (ROOT / "README.md").read_text()
+    assert table in readme, f"README.md does not show the fresh-routes table:\n{table}"
+    for label, stem in FRESH_TABLE:  # and the command that prints it
+        assert f"{label}=docs/results/fresh-routes-{stem}.json" in readme

@@ -24,7 +24,7 @@ import json
 import math
 import os
 import sys
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ from vlaad_plugin.closedloop.tables import readme_tables
 __all__ = [
     "DROPPED_RECORD_KEYS",
     "add_arguments",
+    "load_labelled",
     "load_results",
     "publish",
     "published_name",
@@ -58,6 +59,18 @@ def load_results(path: str | os.PathLike) -> dict[str, Any]:
     results = json.loads(path.read_text())
     validate_results(results)
     return results
+
+
+def load_labelled(items: Sequence[str]) -> list[tuple[str, Any]]:
+    """``["LABEL=FILE", ...]`` -> ``[(label, the file's JSON), ...]``: the labelled sources of a
+    benchmark's summary table (``--table``); ValueError for an item without both parts."""
+    out = []
+    for item in items:
+        label, sep, path = item.partition("=")
+        if not (sep and label and path):
+            raise ValueError(f"expected LABEL=FILE, got {item!r}")
+        out.append((label, json.loads(Path(path).read_text())))
+    return out
 
 
 def _close(a: Any, b: Any) -> bool:

@@ -1,0 +1,160 @@
+"""Do a run's shield rows hold on routes nobody has seen? The same shields on fresh routes.
+
+    ./run python benchmarks/probe_fresh_routes.py RUN --seed-base N
+        [--rows baseline_oracle_shield,baseline_shield] [--workers 2] [--out F.json]
+    ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...]
+
+RUN is a finished `vlaad demo` run directory (any stack) with shield rows. Its pretrained policy,
+alone and behind each shield row (the threshold the run calibrated on the training
+configurations, its minimum hold, its safe action, its VLAAD-MIL scorer for the token shield),
+drives the run's held-out configurations on ``n_routes`` routes seeded from ``N`` on
+(`closedloop.routes.make_routes`), with the run's evaluation seeds. Nothing is chosen again:
+the thresholds come from results.json, so the fresh routes test them as they were. Printed: each
+row's Col/km and DS, the shields' intervention rates, and route-paired one-sided Wilcoxon tests
+of each shield row against the baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from vlaad_plugin import recipes
+from vlaad_plugin._io import atomic_write_json
+from vlaad_plugin.adapters.shield import ShieldAgentFactory
+from vlaad_plugin.closedloop.metrics import aggregate
+from vlaad_plugin.closedloop.published import load_labelled
+from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate
+from vlaad_plugin.closedloop.routes import make_routes
+from vlaad_plugin.closedloop.shield_metrics import horizon_ticks, intervention_summary
+from vlaad_plugin.closedloop.stats import compare_rows
+from vlaad_plugin.closedloop.tables import format_p
+from vlaad_plugin.pipeline.report import git_head
+from vlaad_plugin.recipes.diagnosis import SHIELD_ROWS
+from vlaad_plugin.shield import ShieldConfig
+
+
+def probe(
+    run: Path, seed_base: int, rows: Sequence[str], workers: int, progress: bool = True
+) -> dict[str, Any]:
+    results = json.loads((run / "results.json").read_text())
+    recipe = recipes.get(results["policy"])
+    config = results["config"]
+    kinds = dict(SHIELD_ROWS)
+    unknown = [r for r in rows if r not in kinds or r not in results["rows"]]
+    if unknown:
+        raise SystemExit(f"{run}: no shield row(s) {unknown} (shield rows: {list(kinds)})")
+    calibration = config["diagnosis"]["shield_calibration"]
+    hold = calibration["config"]["shield_min_hold_ticks"]
+    action = calibration["config"]["shield_action"]
+    pretrained = run / f"policies{recipe.dir_suffix}" / "pretrained"
+    base = recipe.agent_factory(str(pretrained.resolve()), None)
+    mil = str((run / "scorers" / "vlaad_mil").resolve())
+    factories: dict[str, Any] = {"baseline": base}
+    thresholds = {}
+    for row in rows:
+        kind = kinds[row]
+        thresholds[row] = float(calibration[kind]["used"])
+        factories[row] = ShieldAgentFactory(
+            base,
+            kind,
+            ShieldConfig(threshold=thresholds[row], min_hold_ticks=hold),
+            scorer_dir=mil if kind == "token" else None,
+            action=action,
+        )
+    preset = config["preset"]
+    routes = make_routes(
+        config["held_out_configs"],
+        preset["n_routes"],
+        duration_s=preset["route_seconds"],
+        seed_base=seed_base,
+    )
+    rollout = RolloutConfig.from_dict(config["rollout"])
+    records = evaluate(
+        factories, routes, results["seeds"], rollout, workers=workers, progress=progress
+    )
+    horizon = horizon_ticks(rollout.control_hz)
+    return {
+        "run": str(run),
+        "seed_base": seed_base,
+        "routes": [r.to_dict() for r in routes],
+        "seeds": results["seeds"],
+        "safe_action": action,
+        "thresholds": thresholds,
+        "command": config["command"],
+        "versions": results["versions"],
+        "git_head": git_head(),
+        "rows": {name: aggregate(recs) for name, recs in records.items()},
+        "interventions": {
+            row: intervention_summary(records[row], records["baseline"], horizon) for row in rows
+        },
+        "wilcoxon": compare_rows(records, pairs=[(row, "baseline") for row in rows]),
+        "records": {
+            name: [{k: v for k, v in r.items() if k != "risk"} for r in recs]
+            for name, recs in records.items()
+        },
+    }
+
+
+def table(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
+    """One line per shield row of each written probe (``--out`` files)."""
+    lines = [
+        "| stack | shield (safe action) | threshold | overrides (paired) | Col/km: baseline → "
+        "shield | ΔDS [95 % CI] | p |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for label, found in labelled:
+        rows, base = found["rows"], found["rows"]["baseline"]["col_per_km"]
+        for t in found["wilcoxon"]:
+            row, iv = t["a"], found["interventions"][t["a"]]
+            col = rows[row]["col_per_km"]
+            lo, hi = t["ci95"]
+            lines.append(
+                f"| {label} | {'oracle' if 'oracle' in row else 'token'} ({found['safe_action']}) "
+                f"| {found['thresholds'][row]:.3f} | {100 * iv['intervention_rate']:.1f} % "
+                f"({100 * iv['paired_intervention_rate']:.1f} %) | {base:.2f} → {col:.2f} "
+                f"({100 * (col / base - 1):+.0f} %) | {t['mean_diff']:+.2f} [{lo:+.2f}, {hi:+.2f}] "
+                f"| {format_p(t['p'])} |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("run", type=Path, nargs="?", help="a finished vlaad demo run directory")
+    parser.add_argument("--seed-base", type=int, help="the fresh routes' first seed")
+    parser.add_argument(
+        "--table",
+        nargs="+",
+        metavar="LABEL=FILE",
+        help="print the summary table of written probes (--out files) instead of probing",
+    )
+    parser.add_argument("--rows", default="baseline_oracle_shield,baseline_shield")
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(argv)
+    if args.table:
+        try:
+            print(table(load_labelled(args.table)))
+        except ValueError as err:
+            parser.error(f"--table: {err}")
+        return 0
+    if args.run is None or args.seed_base is None:
+        parser.error("a run directory and --seed-base are needed (or --table)")
+    rows = [r for r in args.rows.split(",") if r]
+    found = probe(args.run, args.seed_base, rows, args.workers)
+    print(f"{len(found['routes'])} fresh routes from seed {args.seed_base} x {found['seeds']}")
+    print(table([(args.run.name, found)]))
+    if args.out is not None:
+        command = " ".join(["python benchmarks/probe_fresh_routes.py", *argv])
+        atomic_write_json(args.out, {"format": "vlaad-fresh-routes", "probe": command, **found})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
