@@ -108,8 +108,8 @@ def shuffled_schedule(intervals: Sequence[Sequence[int]], n_ticks: int, seed: in
     """An episode's engagements at random times: the shield's timing placebo.
 
     The ``[start, end)`` intervals' lengths are kept, their order is shuffled and the free ticks
-    are split into random gaps around them (a uniform composition), all seeded by ``seed`` and
-    independent of where the intervals were.
+    are split into random gaps around them (at sorted uniform cut points), all seeded by
+    ``seed`` and independent of where the intervals were.
 
     Args:
         intervals: ``[[start, end), ...]`` non-overlapping engaged ticks within ``n_ticks``.
