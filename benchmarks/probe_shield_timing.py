@@ -106,9 +106,9 @@ def probe(
         base, tuple((k, tuple(float(x) for x in v)) for k, v in found.items()), action
     )
     routes = [Route.from_dict(r) for r in results["routes"]]
-    placebo = evaluate({"placebo": factory}, routes, results["seeds"], rollout, workers=workers)[
-        "placebo"
-    ]
+    placebo = evaluate(
+        {"placebo": factory}, routes, results["seeds"], rollout, workers=workers, progress=progress
+    )["placebo"]
     rows = {"baseline": baseline, row: shielded[row], "placebo": placebo}
     horizon = horizon_ticks(rollout.control_hz)
     same = sum(
