@@ -33,7 +33,7 @@ from vlaad_plugin import recipes
 from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.adapters.shield import SAFE_ACTIONS, ShieldedAgent
 from vlaad_plugin.closedloop.metrics import aggregate
-from vlaad_plugin.closedloop.published import load_labelled
+from vlaad_plugin.closedloop.published import add_probe_arguments, print_labelled_table
 from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate
 from vlaad_plugin.closedloop.routes import Route
 from vlaad_plugin.closedloop.shield_metrics import (
@@ -171,27 +171,15 @@ def table(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("run", type=Path, nargs="?", help="a finished vlaad demo run directory")
-    parser.add_argument(
-        "--table",
-        nargs="+",
-        metavar="LABEL=FILE",
-        help="print the summary table of written probes (--out files) instead of probing",
-    )
+    add_probe_arguments(parser)
     parser.add_argument("--row", default="baseline_oracle_shield", help="the shield row")
     parser.add_argument(
         "--keep-times", action="store_true", help="replay the row's own times (a check)"
     )
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     if args.table:
-        try:
-            print(table(load_labelled(args.table)))
-        except ValueError as err:
-            parser.error(f"--table: {err}")
-        return 0
+        return print_labelled_table(parser, args.table, table)
     if args.run is None:
         parser.error("a run directory is needed (or --table)")
     found = probe(args.run, args.row, args.keep_times, args.workers)

@@ -125,20 +125,6 @@ def test_shield_timing_files_agree_with_their_runs_published_rows(path):
         assert doc["rows"]["placebo"] == doc["rows"][row]
 
 
-def test_readme_shows_the_shield_timing_table():
-    bench = benchmark("probe_shield_timing")
-    docs = ROOT / "docs" / "results"
-    found = [
-        (label, json.loads((docs / f"shield-timing-{s}.json").read_text()))
-        for label, s in TIMING_TABLE
-    ]
-    table = bench.table(found)
-    readme = (ROOT / "README.md").read_text()
-    assert table in readme, f"README.md does not show the shield-timing table:\n{table}"
-    for label, stem in TIMING_TABLE:  # and the command that prints it
-        assert f"{label}=docs/results/shield-timing-{stem}.json" in readme
-
-
 FRESH_FILES = sorted((ROOT / "docs" / "results").glob("fresh-routes-*.json"))
 FRESH_TABLE = [
     ("TF++", "tfpp-quick-policy-scorer-expert"),
@@ -170,15 +156,21 @@ def test_fresh_routes_files_recompute_from_their_records(path):
     assert doc["wilcoxon"] == json.loads(json.dumps(compare_rows(doc["records"], pairs=pairs)))
 
 
-def test_readme_shows_the_fresh_routes_table():
-    bench = benchmark("probe_fresh_routes")
+@pytest.mark.parametrize(
+    ("script", "prefix", "labelled"),
+    [
+        ("probe_shield_timing", "shield-timing", TIMING_TABLE),
+        ("probe_fresh_routes", "fresh-routes", FRESH_TABLE),
+    ],
+)
+def test_readme_shows_the_probe_tables(script, prefix, labelled):
+    bench = benchmark(script)
     docs = ROOT / "docs" / "results"
     found = [
-        (label, json.loads((docs / f"fresh-routes-{s}.json").read_text()))
-        for label, s in FRESH_TABLE
+        (label, json.loads((docs / f"{prefix}-{s}.json").read_text())) for label, s in labelled
     ]
     table = bench.table(found)
     readme = (ROOT / "README.md").read_text()
-    assert table in readme, f"README.md does not show the fresh-routes table:\n{table}"
-    for label, stem in FRESH_TABLE:  # and the command that prints it
-        assert f"{label}=docs/results/fresh-routes-{stem}.json" in readme
+    assert table in readme, f"README.md does not show the {prefix} table:\n{table}"
+    for label, stem in labelled:  # and the command that prints it
+        assert f"{label}=docs/results/{prefix}-{stem}.json" in readme

@@ -24,7 +24,7 @@ import json
 import math
 import os
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +36,9 @@ from vlaad_plugin.closedloop.tables import readme_tables
 __all__ = [
     "DROPPED_RECORD_KEYS",
     "add_arguments",
+    "add_probe_arguments",
     "load_labelled",
+    "print_labelled_table",
     "load_results",
     "publish",
     "published_name",
@@ -71,6 +73,33 @@ def load_labelled(items: Sequence[str]) -> list[tuple[str, Any]]:
             raise ValueError(f"expected LABEL=FILE, got {item!r}")
         out.append((label, json.loads(Path(path).read_text())))
     return out
+
+
+def add_probe_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments every run probe of ``benchmarks/`` shares: ``RUN`` (optional with
+    ``--table``), ``--table LABEL=FILE ...``, ``--workers`` and ``--out``."""
+    parser.add_argument("run", type=Path, nargs="?", help="a finished vlaad demo run directory")
+    parser.add_argument(
+        "--table",
+        nargs="+",
+        metavar="LABEL=FILE",
+        help="print the summary table of written probes (--out files) instead of probing",
+    )
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON")
+
+
+def print_labelled_table(
+    parser: argparse.ArgumentParser,
+    items: Sequence[str],
+    table: Callable[[list[tuple[str, Any]]], str],
+) -> int:
+    """Print ``table`` of the ``--table`` items (``parser.error`` on a malformed one); 0."""
+    try:
+        print(table(load_labelled(items)))
+    except ValueError as err:
+        parser.error(f"--table: {err}")
+    return 0
 
 
 def _close(a: Any, b: Any) -> bool:
