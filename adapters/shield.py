@@ -8,7 +8,9 @@ imported only by its own stack:
   `vlaad_plugin.recipes` (they share that action convention). Safe actions (`SAFE_ACTIONS`):
   `brake_action` (full braking to a standstill, never reversing; the agent's steering kept; the
   default), `recover_action` (the same brake, steering back onto the route: for road
-  departures, which braking alone does not undo) and `expert_action` (a fallback controller takes
+  departures, which braking alone does not undo), `follow_action` (a fallback a car has: adaptive
+  cruise on what a forward sensor sees, holding the speed and braking for the nearest object in
+  the ego's corridor, steering along the route) and `expert_action` (a fallback controller takes
   the tick: the privileged expert, Simplex-style; it reads the simulator state).
 - `vlaad_plugin.adapters.sb3.shield`: SB3 policies (``predict``) and VecEnvs, one `RiskShield` per
   env; safe action: highway-env's ``SLOWER`` meta-action (discrete), full braking (continuous).
@@ -49,6 +51,8 @@ __all__ = [
     "TracedAgent",
     "brake_action",
     "expert_action",
+    "follow_action",
+    "lead_gap",
     "make_shield",
     "recover_action",
     "stop_acceleration",
@@ -96,9 +100,14 @@ def stop_acceleration(env: Any) -> float:
     brought back to 0 the same way)."""
     u = env.unwrapped
     config = getattr(u, "config", {}) or {}
-    hi = float(np.max(np.abs(config.get("action", {}).get("acceleration_range", (-5.0, 5.0)))))
     period = 1.0 / float(config.get("policy_frequency", 1))  # the action is held this long [s]
-    return float(np.clip(-float(u.vehicle.speed) / (hi * period), -1.0, 1.0))
+    return float(np.clip(-float(u.vehicle.speed) / (_acceleration_scale(env) * period), -1, 1))
+
+
+def _acceleration_scale(env: Any) -> float:
+    """m/s^2 at normalised acceleration 1 (``ContinuousAction``'s ``acceleration_range``)."""
+    config = getattr(env.unwrapped, "config", {}) or {}
+    return float(np.max(np.abs(config.get("action", {}).get("acceleration_range", (-5.0, 5.0)))))
 
 
 def recover_action(action: Any, env: Any) -> np.ndarray:
@@ -127,6 +136,79 @@ def recover_action(action: Any, env: Any) -> np.ndarray:
     target = route_target_point(env)[None].astype(np.float64)  # (1, 2) ego frame, y left
     angle = controller.steering_angle(target, float(env.unwrapped.vehicle.speed))
     out[1] = np.clip(c.steering_sign * angle / c.max_steering, -1.0, 1.0)
+    return out
+
+
+FOLLOW_RANGE_M = 60.0
+"""How far `lead_gap`'s forward sensor sees (bumper to bumper, metres)."""
+FOLLOW_HALF_WIDTH_M = 2.0
+"""Half the width of the corridor it watches (half a 4 m lane), to which an object's half-width
+is added."""
+_IDM_ACC_MAX = 3.0  # m/s^2, highway-env's IDMVehicle.COMFORT_ACC_MAX
+_IDM_DECEL = 5.0  # m/s^2, -IDMVehicle.COMFORT_ACC_MIN
+_IDM_GAP_M = 5.0  # m, the standstill gap (IDMVehicle.DISTANCE_WANTED less a car length)
+_IDM_TIME_S = 1.5  # s, IDMVehicle.TIME_WANTED
+
+
+def lead_gap(
+    env: Any, *, range_m: float = FOLLOW_RANGE_M, half_width_m: float = FOLLOW_HALF_WIDTH_M
+) -> tuple[float, float] | None:
+    """What a forward radar measures: the gap to the nearest object ahead in the ego's corridor.
+
+    The corridor is the strip straight ahead of the ego along its heading, ``half_width_m`` (plus
+    the object's half-width) to either side, up to ``range_m`` from the ego's front bumper to the
+    object's rear one; vehicles, pedestrians and obstacles alike. Nothing else of the scene is read
+    (no lanes, routes or other actors' plans).
+
+    Returns:
+        ``(gap_m, closing_mps)``: the bumper gap (>= 0) and the ego's speed less the object's speed
+        along the ego's heading; None when the corridor is empty.
+    """
+    from vlaad_plugin.sim.env import ego_frame  # local: the simulator room needs [highway]
+
+    u = env.unwrapped
+    ego = u.vehicle
+    actors = [a for a in list(u.road.vehicles) + list(u.road.objects) if a is not ego]
+    if not actors:
+        return None
+    at = ego_frame(ego.position, float(ego.heading), [a.position for a in actors])  # (N, 2)
+    half_length = np.array([float(a.LENGTH) for a in actors]) / 2.0  # (N,)
+    half_width = np.array([float(a.WIDTH) for a in actors]) / 2.0  # (N,)
+    gap = at[:, 0] - half_length - float(ego.LENGTH) / 2.0  # (N,) front bumper to rear bumper
+    seen = (at[:, 0] > 0.0) & (gap <= range_m) & (np.abs(at[:, 1]) <= half_width_m + half_width)
+    if not seen.any():
+        return None
+    i = int(np.argmin(np.where(seen, gap, np.inf)))
+    lead = actors[i]
+    along = float(getattr(lead, "speed", 0.0)) * np.cos(float(lead.heading) - float(ego.heading))
+    return max(float(gap[i]), 0.0), float(ego.speed) - float(along)
+
+
+def follow_action(action: Any, env: Any) -> np.ndarray:
+    """Adaptive cruise on a forward sensor: hold the speed, brake for what is ahead, follow the route.
+
+    A fallback a production car has, not a privileged one: the longitudinal command is IDM's with
+    the desired speed set to the current one (so it never speeds up while engaged) against
+    `lead_gap`'s nearest object, ``-a_max (s*/s)^2`` with ``s* = s0 + max(0, v T + v dv /
+    (2 sqrt(a_max b)))`` (highway-env's IDM parameters); nothing in the corridor: 0 (hold). It
+    never reverses (`stop_acceleration` bounds it). The steering is `recover_action`'s, towards
+    the route's target point. Crossing traffic is seen only once it is in front of the car.
+
+    Returns:
+        (2,) float32 ``[acceleration, steering]`` in [-1, 1] (highway-env ``ContinuousAction``).
+    """
+    out = recover_action(action, env)  # (2,): its steering along the route, checked for shape
+    lead = lead_gap(env)
+    acceleration = 0.0
+    if lead is not None:
+        gap, closing = lead
+        v = max(float(env.unwrapped.vehicle.speed), 0.0)
+        wanted = _IDM_GAP_M + max(
+            0.0, v * _IDM_TIME_S + v * closing / (2.0 * np.sqrt(_IDM_ACC_MAX * _IDM_DECEL))
+        )
+        acceleration = -_IDM_ACC_MAX * (wanted / max(gap, 1e-3)) ** 2
+    normalised = float(np.clip(acceleration / _acceleration_scale(env), -1.0, 1.0))
+    out[0] = max(normalised, stop_acceleration(env))
     return out
 
 
@@ -160,7 +242,12 @@ def expert_action(action: Any, env: Any) -> np.ndarray:
     return np.asarray(_fallback_expert().act(env), dtype=np.float32)
 
 
-SAFE_ACTIONS = {"brake": brake_action, "recover": recover_action, "expert": expert_action}
+SAFE_ACTIONS = {
+    "brake": brake_action,
+    "recover": recover_action,
+    "follow": follow_action,
+    "expert": expert_action,
+}
 """A shield's safe actions by name, each ``(action, env) -> action`` (`ShieldAgentFactory.action`)."""
 
 

@@ -2,7 +2,7 @@
 
     ./run python benchmarks/probe_fresh_routes.py RUN --seed-base N
         [--rows baseline_oracle_shield,baseline_shield] [--workers 2] [--out F.json]
-    ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...]
+    ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...] [--pool]
 
 RUN is a finished `vlaad demo` run directory (any stack) with shield rows. Its pretrained policy,
 alone and behind each shield row (the threshold the run calibrated on the training
@@ -12,6 +12,11 @@ drives the run's held-out configurations on ``n_routes`` routes seeded from ``N`
 the thresholds come from results.json, so the fresh routes test them as they were. Printed: each
 row's Col/km and DS, the shields' intervention rates, and route-paired one-sided Wilcoxon tests
 of each shield row against the baseline.
+
+With ``--pool``, the ``--table`` files that share a label are one line per shield row: runs of
+one stack at different pipeline seeds on the same fresh routes, each (pipeline seed, route) its
+own pair as in `vlaad_plugin.closedloop.seeds` (the overrides over the pooled ticks; each run
+keeps the threshold it calibrated, so the line has none).
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.published import add_probe_arguments, print_labelled_table
 from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate
 from vlaad_plugin.closedloop.routes import make_routes
+from vlaad_plugin.closedloop.seeds import pooled_rows
 from vlaad_plugin.closedloop.shield_metrics import horizon_ticks, intervention_summary
 from vlaad_plugin.closedloop.stats import compare_rows
 from vlaad_plugin.closedloop.tables import format_p
@@ -77,9 +83,9 @@ def probe(
     records = evaluate(
         factories, routes, results["seeds"], rollout, workers=workers, progress=progress
     )
-    horizon = horizon_ticks(rollout.control_hz)
     return {
         "run": str(run),
+        "pipeline_seed": config["seed"],
         "seed_base": seed_base,
         "routes": [r.to_dict() for r in routes],
         "seeds": results["seeds"],
@@ -88,16 +94,57 @@ def probe(
         "command": config["command"],
         "versions": results["versions"],
         "git_head": git_head(),
-        "rows": {name: aggregate(recs) for name, recs in records.items()},
-        "interventions": {
-            row: intervention_summary(records[row], records["baseline"], horizon) for row in rows
-        },
-        "wilcoxon": compare_rows(records, pairs=[(row, "baseline") for row in rows]),
+        **summarize(records, rows, horizon_ticks(rollout.control_hz)),
         "records": {
             name: [{k: v for k, v in r.items() if k != "risk"} for r in recs]
             for name, recs in records.items()
         },
     }
+
+
+def summarize(
+    records: dict[str, list[dict[str, Any]]], rows: Sequence[str], horizon: int
+) -> dict[str, Any]:
+    """Each row's figures, each shield row's interventions and its test against the baseline."""
+    return {
+        "rows": {name: aggregate(recs) for name, recs in records.items()},
+        "interventions": {
+            row: intervention_summary(records[row], records["baseline"], horizon) for row in rows
+        },
+        "wilcoxon": compare_rows(records, pairs=[(row, "baseline") for row in rows]),
+    }
+
+
+def pool(found: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Probes of one stack at different pipeline seeds, on the same fresh routes and seeds, as
+    one: (pipeline seed, route) pairs (`seeds.pooled_rows`), thresholds left out (None)."""
+    first = found[0]
+    shields = list(first["thresholds"])
+    pipeline_seeds = [f.get("pipeline_seed") for f in found]
+    if None in pipeline_seeds or len(set(pipeline_seeds)) != len(found):
+        raise ValueError(f"expected one probe per pipeline seed, got seeds {pipeline_seeds}")
+    for f in found[1:]:
+        for key in ("seed_base", "seeds", "routes", "safe_action"):
+            if f[key] != first[key]:
+                raise ValueError(f"probe of seed {f['pipeline_seed']}: {key} differs")
+        if list(f["thresholds"]) != shields:
+            raise ValueError(f"probe of seed {f['pipeline_seed']}: other shield rows")
+    runs = [{"config": {"seed": f["pipeline_seed"]}, "rows": f["records"]} for f in found]
+    horizon = first["interventions"][shields[0]]["horizon_ticks"]
+    records = pooled_rows(runs, ["baseline", *shields])
+    return {
+        "safe_action": first["safe_action"],
+        "thresholds": dict.fromkeys(shields),
+        **summarize(records, shields, horizon),
+    }
+
+
+def pooled_labelled(labelled: Sequence[tuple[str, dict[str, Any]]]) -> list[tuple[str, Any]]:
+    """``labelled`` with the probes that share a label pooled (`pool`), in first-seen order."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for label, found in labelled:
+        groups.setdefault(label, []).append(found)
+    return [(label, pool(group)) for label, group in groups.items()]
 
 
 def table(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
@@ -115,7 +162,7 @@ def table(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
             lo, hi = t["ci95"]
             lines.append(
                 f"| {label} | {'oracle' if 'oracle' in row else 'token'} ({found['safe_action']}) "
-                f"| {found['thresholds'][row]:.3f} | {100 * iv['intervention_rate']:.1f} % "
+                f"| {_threshold(found['thresholds'][row])} | {100 * iv['intervention_rate']:.1f} % "
                 f"({100 * iv['paired_intervention_rate']:.1f} %) | {base:.2f} → {col:.2f} "
                 f"({100 * (col / base - 1):+.0f} %) | {t['mean_diff']:+.2f} [{lo:+.2f}, {hi:+.2f}] "
                 f"| {format_p(t['p'])} |"
@@ -123,15 +170,27 @@ def table(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
+def pooled_table(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
+    """`table` of the probes with those that share a label pooled (`pooled_labelled`)."""
+    return table(pooled_labelled(labelled))
+
+
+def _threshold(value: float | None) -> str:
+    return "per seed" if value is None else f"{value:.3f}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_probe_arguments(parser)
     parser.add_argument("--seed-base", type=int, help="the fresh routes' first seed")
     parser.add_argument("--rows", default="baseline_oracle_shield,baseline_shield")
+    parser.add_argument(
+        "--pool", action="store_true", help="with --table: pool the files that share a label"
+    )
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     if args.table:
-        return print_labelled_table(parser, args.table, table)
+        return print_labelled_table(parser, args.table, pooled_table if args.pool else table)
     if args.run is None or args.seed_base is None:
         parser.error("a run directory and --seed-base are needed (or --table)")
     rows = [r for r in args.rows.split(",") if r]

@@ -18,6 +18,8 @@ from vlaad_plugin.adapters.shield import (
     TraceAgentFactory,
     brake_action,
     expert_action,
+    follow_action,
+    lead_gap,
     make_shield,
     recover_action,
 )
@@ -494,6 +496,66 @@ def test_expert_action_hands_the_engaged_ticks_to_the_privileged_expert():
     assert ShieldAgentFactory(None, "oracle", action="expert").action == "expert"
     with pytest.raises(ValueError, match=r"\(2,\)"):
         expert_action(np.zeros(3, np.float32), None)
+
+
+class Watch:
+    """Wraps an agent; records the ego's speed and `lead_gap` on every tick."""
+
+    def __init__(self, agent):
+        self.agent = agent
+
+    def reset(self):
+        self.speeds, self.gaps = [], []
+        self.agent.reset()
+
+    def act(self, env, frame):
+        action = self.agent.act(env, frame)
+        self.speeds.append(float(env.unwrapped.vehicle.speed))
+        self.gaps.append(lead_gap(env))
+        return action
+
+
+def test_follow_action_holds_the_speed_and_stops_behind_what_its_sensor_sees():
+    from vlaad_plugin.closedloop.progress import RouteGoal
+    from vlaad_plugin.closedloop.rollout import RolloutConfig, run_episode
+    from vlaad_plugin.closedloop.routes import Route
+
+    config = RolloutConfig(frame_size=32, stuck_seconds=30.0)
+    always = ShieldConfig(threshold=0.5)
+    # the stalled car 70 m ahead: out of the 60 m sensor at first (held speed), then a stop
+    stalled = Route("highway", 0, 1, 12.0, RouteGoal("ahead", 1000.0))
+    watch = Watch(IntoStalledCar())
+    agent = ShieldedAgent(watch, ListRisk([1.0] * 400), always, safe_action=follow_action)
+    rec = run_episode(agent, stalled, 0, config)
+    speeds = np.array(watch.speeds)
+    assert rec["outcome"] != "collision" and not rec["infractions"]
+    assert watch.gaps[1] is None and speeds[2] == pytest.approx(15.0)  # nothing seen: held
+    first = next(i for i, g in enumerate(watch.gaps) if g is not None)
+    gap, closing = watch.gaps[first]
+    assert 59.0 < gap <= 60.0 and closing == pytest.approx(speeds[first])
+    assert speeds.min() >= -1e-9 and speeds[-1] == pytest.approx(0.0, abs=1e-6)  # no reversing
+    final_gap = watch.gaps[-1][0]
+    assert 5.0 < final_gap < 15.0  # stopped behind it: never closer than IDM's 5 m standstill gap
+    # an empty road: the speed held exactly (the brake would stop the car)
+    cruise = Route("highway", 0, 1, 3.0, RouteGoal("ahead", 1000.0))
+    car = Cruise()
+    run_episode(
+        ShieldedAgent(car, ListRisk([1.0] * 100), always, safe_action=follow_action),
+        cruise,
+        0,
+        config,
+    )
+    assert np.allclose(car.speeds, 5.0)
+    # departing: it steers back onto the route as recover does
+    side = Route("highway", 0, 1, 8.0, RouteGoal("ahead", 1000.0))
+    shielded = ShieldedAgent(
+        IntoTheRoadside(), ListRisk([1.0] * 400), always, safe_action=follow_action
+    )
+    rec = run_episode(shielded, side, 0, RolloutConfig(frame_size=32, stuck_seconds=2.0))
+    assert rec["outcome"] != "collision" and not rec["infractions"]
+    assert SAFE_ACTIONS["follow"] is follow_action
+    with pytest.raises(ValueError, match=r"\(2,\)"):
+        follow_action(np.zeros(3, np.float32), None)
 
 
 def test_traced_agent_records_every_trace_and_calibrates():

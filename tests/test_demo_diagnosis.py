@@ -316,6 +316,22 @@ def test_fresh_routes_probe_reproduces_the_run_on_its_own_routes(tfpp_run):
     assert fresh["routes"] != results["routes"] and set(fresh["rows"]) == {"baseline", rows[0]}
     with pytest.raises(SystemExit, match="no shield row"):
         bench.probe(tfpp_run, 9_800_000, ["finetune_oracle"], workers=1, progress=False)
+    # --pool: another pipeline seed's probe of the same fresh routes, its shield 1 DS better
+    found = json.loads(json.dumps(fresh))
+    other = json.loads(json.dumps(fresh))
+    other["pipeline_seed"] = fresh["pipeline_seed"] + 1
+    for r in other["records"][rows[0]]:
+        r["driving_score"] += 1.0
+    ((label, both),) = bench.pooled_labelled([("TF++", found), ("TF++", other)])
+    one, two = fresh["interventions"][rows[0]], both["interventions"][rows[0]]
+    assert label == "TF++" and both["thresholds"] == {rows[0]: None}
+    assert (two["ticks"], two["interventions"]) == (2 * one["ticks"], 2 * one["interventions"])
+    test, alone = both["wilcoxon"][0], fresh["wilcoxon"][0]
+    assert test["n"] == 2 * len(fresh["routes"])  # (pipeline seed, route) pairs
+    assert test["mean_diff"] == pytest.approx(alone["mean_diff"] + 0.5)
+    assert "| TF++ | oracle (brake) | per seed |" in bench.pooled_table([("TF++", found)])
+    with pytest.raises(ValueError, match="one probe per pipeline seed"):
+        bench.pool([found, found])
 
 
 def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_path):
@@ -392,7 +408,18 @@ def test_pipeline_seeds_pool_routes_of_each_run_as_their_own_pairs(tfpp_run, tmp
     assert ds["baseline"] == pytest.approx(
         (doc["runs"][0]["rows"]["baseline"]["ds"] + doc["runs"][1]["rows"]["baseline"]["ds"]) / 2
     )
-    assert "| VLAAD-MIL > w/o VLAAD |" in capsys.readouterr().out
+    # the shield both runs have: its overrides over the pooled ticks, each run's threshold kept
+    shield = [run["shields"]["baseline_oracle_shield"] for run in doc["runs"]]
+    together = pooled["shields"]["baseline_oracle_shield"]
+    assert list(pooled["shields"]) == ["baseline_oracle_shield"]
+    assert shield[0] == shield[1]  # the second run's episodes are the first's, rescored
+    assert together["ticks"] == 2 * shield[0]["ticks"]
+    assert together["interventions"] == 2 * shield[0]["interventions"]
+    assert together["threshold"] is None  # each run calibrated its own
+    assert together["intervention_rate"] == pytest.approx(shield[0]["intervention_rate"])
+    printed = capsys.readouterr().out
+    assert "| VLAAD-MIL > w/o VLAAD |" in printed
+    assert f"| pretrained + shield (oracle) | {shield[0]['threshold']:.3f}, " in printed
     # the same pipeline seed twice, or other routes, are refused with the reason
     with pytest.raises(SystemExit):
         bench.main([str(tfpp_run), str(tfpp_run / "results.json"), "--what", "t"])

@@ -27,13 +27,22 @@ from vlaad_plugin.closedloop.figures import row_intervals
 from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.report import recompute_summary
 from vlaad_plugin.closedloop.stats import compare_rows
-from vlaad_plugin.closedloop.tables import ROW_LABELS, SHORT_LABELS, format_p
+from vlaad_plugin.closedloop.tables import ROW_LABELS, SHORT_LABELS, format_p, shield_summaries
 
 __all__ = ["FORMAT", "check_comparable", "pool", "pooled_rows", "seeds_table", "shared_rows"]
 
 FORMAT = "vlaad-pipeline-seeds"
 FIGURES = ("km", "col_per_km", "rc", "is", "ds", "collisions", "episodes", "infractions")
 POOLED_FIGURES = FIGURES[1:]  # a pooled row's km would add up the runs' per-seed kilometres
+SHIELD_FIGURES = (
+    "threshold",
+    "ticks",
+    "interventions",
+    "intervention_rate",
+    "paired_ticks",
+    "paired_intervention_rate",
+    "false_intervention_rate",
+)
 
 Results = Mapping[str, Any]
 
@@ -42,9 +51,13 @@ def _route_names(results: Results) -> list[str]:
     return sorted(str(r["name"]) for r in results["routes"])
 
 
+def _control_hz(results: Results) -> Any:
+    return ((results.get("config") or {}).get("rollout") or {}).get("control_hz")
+
+
 def check_comparable(runs: Sequence[Results]) -> None:
-    """``ValueError`` unless there are two runs or more, they share policy, preset, routes and
-    episode seeds, and each has its own pipeline seed."""
+    """``ValueError`` unless there are two runs or more, they share policy, preset, routes,
+    episode seeds and control rate, and each has its own pipeline seed."""
     if len(runs) < 2:
         raise ValueError(f"expected the results of at least two pipeline seeds, got {len(runs)}")
     seeds = [r["config"].get("seed") for r in runs]
@@ -57,6 +70,11 @@ def check_comparable(runs: Sequence[Results]) -> None:
                 raise ValueError(f"run {i}: {key} {run[key]!r} differs from run 0's {first[key]!r}")
         if _route_names(run) != _route_names(first):
             raise ValueError(f"run {i}: its evaluation routes differ from run 0's")
+        if _control_hz(run) != _control_hz(first):
+            raise ValueError(
+                f"run {i}: control rate {_control_hz(run)!r} differs from run 0's "
+                f"{_control_hz(first)!r}"
+            )
 
 
 def shared_rows(runs: Sequence[Results]) -> list[str]:
@@ -74,6 +92,11 @@ def pooled_rows(runs: Sequence[Results], names: Sequence[str]) -> dict[str, list
     return rows
 
 
+def _shields(results: Results, names: Sequence[str]) -> dict[str, dict[str, Any]]:
+    summaries = shield_summaries({**results, "rows": {n: results["rows"][n] for n in names}})
+    return {row: {k: s[k] for k in SHIELD_FIGURES} for row, s in summaries.items()}
+
+
 def pool(runs: Sequence[Results], sources: Sequence[str]) -> dict[str, Any]:
     """The pooled comparison of ``runs`` (``sources``: where each was read from, recorded)."""
     check_comparable(runs)
@@ -89,8 +112,10 @@ def pool(runs: Sequence[Results], sources: Sequence[str]) -> dict[str, Any]:
             "command": run["config"].get("command"),
             "rows": {name: {k: summary[name][k] for k in FIGURES} for name in names},
             "wilcoxon": compare_rows({name: run["rows"][name] for name in names}),
+            "shields": _shields(run, names),
         })  # fmt: skip
     rows = pooled_rows(runs, names)
+    together = {"rows": rows, "config": {"rollout": {"control_hz": _control_hz(runs[0])}}}
     return {
         "format": FORMAT,
         "policy": runs[0]["policy"],
@@ -110,6 +135,7 @@ def pool(runs: Sequence[Results], sources: Sequence[str]) -> dict[str, Any]:
                 for name, records in rows.items()
             },  # fmt: skip
             "wilcoxon": compare_rows(rows),
+            "shields": _shields(together, names),
         },
     }
 
@@ -140,4 +166,33 @@ def seeds_table(doc: Mapping[str, Any]) -> str:
         )
         a, b = SHORT_LABELS.get(test["a"], test["a"]), SHORT_LABELS.get(test["b"], test["b"])
         lines.append(f"| {a} > {b} | " + " | ".join(cells) + " |")
+    if pooled["shields"]:
+        lines += [
+            "",
+            f"| shield: threshold, overrides (paired), Col/km vs baseline | {head} | pooled |",
+            align,
+        ]
+        for name, p in pooled["shields"].items():
+            cells = [
+                f"{_threshold(r['shields'][name])}, {_overrides(r['shields'][name])}, "
+                f"{_col_change(r['rows'], name)}"
+                for r in runs
+            ]
+            cells.append(f"{_overrides(p)}, {_col_change(pooled['rows'], name)}")
+            lines.append(f"| {ROW_LABELS.get(name, name)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _threshold(s: Mapping[str, Any]) -> str:
+    return "n/a" if s["threshold"] is None else f"{s['threshold']:.3f}"
+
+
+def _overrides(s: Mapping[str, Any]) -> str:
+    return f"{100 * s['intervention_rate']:.1f} % ({100 * s['paired_intervention_rate']:.1f} %)"
+
+
+def _col_change(rows: Mapping[str, Mapping[str, Any]], name: str) -> str:
+    base = rows.get("baseline", {}).get("col_per_km")
+    if not base:
+        return "n/a"
+    return f"{100 * (rows[name]['col_per_km'] / base - 1):+.0f} %"

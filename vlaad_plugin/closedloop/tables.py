@@ -33,6 +33,7 @@ __all__ = [
     "onset_line",
     "open_loop_line",
     "readme_tables",
+    "shield_summaries",
     "shield_table",
     "ties_line",
     "warning_line",
@@ -127,28 +128,40 @@ def wilcoxon_table(results: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def shield_summaries(results: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """Each shield row's interventions, recomputed from the records: `intervention_summary`
+    against the baseline row's twin episodes, plus ``threshold``, the one the run calibrated on
+    its training configurations (None where the results record none, e.g. pooled runs)."""
+    rows = _rows(results)
+    config = results.get("config") or {}
+    chosen = ((config.get("diagnosis") or {}).get("shield_calibration")) or {}
+    horizon = horizon_ticks(_control_hz(results))
+    return {
+        row: {
+            "threshold": (chosen.get(DIAGNOSIS_ROWS[row]) or {}).get("used"),
+            **intervention_summary(rows[row], rows.get("baseline"), horizon),
+        }
+        for row in SHIELD_ROWS
+        if row in rows
+    }
+
+
 def shield_table(results: Mapping[str, Any]) -> str | None:
-    """The shield rows' interventions, recomputed from the records (None without shield rows):
-    the threshold (chosen on training configurations), the intervention rate (ticks overridden)
+    """The shield rows' interventions (`shield_summaries`; None without shield rows): the
+    threshold (chosen on training configurations), the intervention rate (ticks overridden)
     and the false interventions (overrides with no collision within the horizon in the baseline
     row's twin episode; `vlaad_plugin.closedloop.shield_metrics`)."""
-    rows = _rows(results)
-    present = [r for r in SHIELD_ROWS if r in rows]
-    if not present:
+    summaries = shield_summaries(results)
+    if not summaries:
         return None
-    config = results.get("config") or {}
-    control_hz = _control_hz(results)
-    chosen = ((config.get("diagnosis") or {}).get("shield_calibration")) or {}
     lines = [
         "| shield | threshold | intervention rate | false interventions | episodes overridden "
         "(no baseline collision) |",
         "|---|---:|---:|---:|---:|",
     ]
-    for row in present:
-        s = intervention_summary(rows[row], rows.get("baseline"), horizon_ticks(control_hz))
-        threshold = (chosen.get(DIAGNOSIS_ROWS[row]) or {}).get("used")
+    for row, s in summaries.items():
         lines.append(
-            f"| {ROW_LABELS.get(row, row)} | {_fmt(threshold, 3)} | "
+            f"| {ROW_LABELS.get(row, row)} | {_fmt(s['threshold'], 3)} | "
             f"{100 * s['intervention_rate']:.1f} % | {s['false_interventions']} of "
             f"{s['interventions']} ({100 * s['false_intervention_rate']:.0f} %) | "
             f"{s['episodes_with_interventions']} ({100 * s['false_episode_rate']:.0f} %) |"

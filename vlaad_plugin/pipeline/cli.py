@@ -80,8 +80,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         choices=tuple(SAFE_ACTIONS),
         help="what the shield rows do while engaged: brake (full braking, the agent's steering "
-        "kept; the default), recover (full braking, steering back onto the route) or expert (the "
-        "privileged expert drives the engaged ticks: a fallback controller)",
+        "kept; the default), recover (full braking, steering back onto the route), follow "
+        "(adaptive cruise on a forward sensor: hold the speed, brake for what is ahead, steer "
+        "along the route) or expert (the privileged expert drives the engaged ticks: a fallback "
+        "controller)",
     )
     parser.add_argument(
         "--scorers",

@@ -126,7 +126,7 @@ class DiagnosisConfig(StrictConfig):
             evaluated rows (`vlaad_plugin.shield.ShieldConfig.min_hold_ticks`).
         shield_action: the rows' safe action, a name in
             `vlaad_plugin.adapters.shield.SAFE_ACTIONS` (``"brake"``, ``"recover"``,
-            ``"expert"``).
+            ``"follow"``, ``"expert"``).
     """
 
     shield_rule: str = DEFAULT_SHIELD_RULE

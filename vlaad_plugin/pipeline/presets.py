@@ -72,8 +72,10 @@ class PipelinePreset(StrictConfig):
         shield_budget: the budget / driven rules' intervention budget, a fraction of ticks.
         shield_action: what the shield rows do while engaged
             (`vlaad_plugin.adapters.shield.SAFE_ACTIONS`): ``"brake"`` (the default; the agent's
-            steering kept), ``"recover"`` (braking and steering back onto the route) or
-            ``"expert"`` (the privileged expert drives the engaged ticks: a fallback controller).
+            steering kept), ``"recover"`` (braking and steering back onto the route),
+            ``"follow"`` (adaptive cruise on a forward sensor: hold the speed, brake for what is
+            ahead, steer along the route) or ``"expert"`` (the privileged expert drives the
+            engaged ticks: a fallback controller).
         notes: free-form notes.
     """
 
