@@ -128,11 +128,18 @@ def test_shield_timing_files_agree_with_their_runs_published_rows(path):
 FRESH_FILES = sorted((ROOT / "docs" / "results").glob("fresh-routes-*.json"))
 FRESH_TABLE = [
     ("TF++", "tfpp-quick-policy-scorer-expert"),
+    ("TF++", "tfpp-quick-policy-scorer-follow"),
     ("TF++", "tfpp-quick-diagnosis-stopbrake"),
     ("SB3", "sb3-quick-diagnosis-expert"),
+    ("SB3", "sb3-quick-diagnosis-follow"),
     ("ACT", "lerobot-quick-diagnosis-expert"),
+    ("ACT", "lerobot-quick-diagnosis-follow"),
 ]
 """The README's fresh-routes table: (label, file stem after ``fresh-routes-``), in order."""
+FRESH_SEEDS = [(f"TF++ seed {n}", f"tfpp-quick-vehicle-expert-seed{n}") for n in range(3)]
+"""The README's fresh-routes table of the expert shield at three pipeline seeds."""
+FRESH_POOLED = [("TF++ seeds 0-2", stem) for _, stem in FRESH_SEEDS]
+"""The same files pooled (``--pool``): (pipeline seed, route) pairs."""
 
 
 @pytest.mark.parametrize("path", FRESH_FILES, ids=[p.stem for p in FRESH_FILES])
@@ -157,19 +164,22 @@ def test_fresh_routes_files_recompute_from_their_records(path):
 
 
 @pytest.mark.parametrize(
-    ("script", "prefix", "labelled"),
+    ("script", "prefix", "labelled", "printer"),
     [
-        ("probe_shield_timing", "shield-timing", TIMING_TABLE),
-        ("probe_fresh_routes", "fresh-routes", FRESH_TABLE),
+        ("probe_shield_timing", "shield-timing", TIMING_TABLE, "table"),
+        ("probe_fresh_routes", "fresh-routes", FRESH_TABLE, "table"),
+        ("probe_fresh_routes", "fresh-routes", FRESH_SEEDS, "table"),
+        ("probe_fresh_routes", "fresh-routes", FRESH_POOLED, "pooled_table"),
     ],
+    ids=["timing", "fresh", "fresh-seeds", "fresh-pooled"],
 )
-def test_readme_shows_the_probe_tables(script, prefix, labelled):
+def test_readme_shows_the_probe_tables(script, prefix, labelled, printer):
     bench = benchmark(script)
     docs = ROOT / "docs" / "results"
     found = [
         (label, json.loads((docs / f"{prefix}-{s}.json").read_text())) for label, s in labelled
     ]
-    table = bench.table(found)
+    table = getattr(bench, printer)(found)
     readme = (ROOT / "README.md").read_text()
     assert table in readme, f"README.md does not show the {prefix} table:\n{table}"
     for label, stem in labelled:  # and the command that prints it
