@@ -96,6 +96,7 @@ TIMING_FILES = sorted((ROOT / "docs" / "results").glob("shield-timing-*.json"))
 TIMING_TABLE = [
     ("TF++", "tfpp-quick-policy-scorer-expert-oracle"),
     ("TF++", "tfpp-quick-policy-scorer-expert-token"),
+    ("TF++", "tfpp-quick-policy-scorer-follow-oracle"),
     ("TF++", "tfpp-quick-diagnosis-stopbrake-oracle"),
     ("SB3", "sb3-quick-diagnosis-expert-token"),
     ("SB3", "sb3-quick-diagnosis-expert-oracle"),
