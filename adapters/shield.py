@@ -122,21 +122,31 @@ def recover_action(action: Any, env: Any) -> np.ndarray:
     Returns:
         (2,) float32 ``[-1, steering]`` in [-1, 1] (highway-env ``ContinuousAction``).
     """
+    out = _checked_pair(action, "recover_action")
+    out[0] = stop_acceleration(env)
+    out[1] = _route_steering(env)
+    return out
+
+
+def _checked_pair(action: Any, name: str) -> np.ndarray:
+    """A float32 copy of a (2,) ``[acceleration, steering]`` action (``ValueError`` otherwise)."""
+    out = np.array(action, dtype=np.float32, copy=True)
+    if out.shape != (2,):
+        raise ValueError(f"{name} expects a (2,) [acceleration, steering] action, got {out.shape}")
+    return out
+
+
+def _route_steering(env: Any) -> float:
+    """The TF++-style controller's pure-pursuit steering towards the route's target point."""
     # Local: the simulator room needs the [highway] extra; the shield itself does not.
     from vlaad_plugin.policies.controller import WaypointController
     from vlaad_plugin.sim.navigation import route_target_point
 
-    out = brake_action(action, env)
-    if out.shape != (2,):
-        raise ValueError(
-            f"recover_action expects a (2,) [acceleration, steering] action, got {out.shape}"
-        )
     controller = WaypointController()
     c = controller.config
     target = route_target_point(env)[None].astype(np.float64)  # (1, 2) ego frame, y left
     angle = controller.steering_angle(target, float(env.unwrapped.vehicle.speed))
-    out[1] = np.clip(c.steering_sign * angle / c.max_steering, -1.0, 1.0)
-    return out
+    return float(np.clip(c.steering_sign * angle / c.max_steering, -1.0, 1.0))
 
 
 FOLLOW_RANGE_M = 60.0
@@ -197,7 +207,7 @@ def follow_action(action: Any, env: Any) -> np.ndarray:
     Returns:
         (2,) float32 ``[acceleration, steering]`` in [-1, 1] (highway-env ``ContinuousAction``).
     """
-    out = recover_action(action, env)  # (2,): its steering along the route, checked for shape
+    out = _checked_pair(action, "follow_action")
     lead = lead_gap(env)
     acceleration = 0.0
     if lead is not None:
@@ -209,6 +219,7 @@ def follow_action(action: Any, env: Any) -> np.ndarray:
         acceleration = -_IDM_ACC_MAX * (wanted / max(gap, 1e-3)) ** 2
     normalised = float(np.clip(acceleration / _acceleration_scale(env), -1.0, 1.0))
     out[0] = max(normalised, stop_acceleration(env))
+    out[1] = _route_steering(env)
     return out
 
 
@@ -234,11 +245,7 @@ def expert_action(action: Any, env: Any) -> np.ndarray:
     Returns:
         (2,) float32 ``[acceleration, steering]`` in [-1, 1] (highway-env ``ContinuousAction``).
     """
-    shape = np.shape(action)
-    if shape != (2,):
-        raise ValueError(
-            f"expert_action expects a (2,) [acceleration, steering] action, got {shape}"
-        )
+    _checked_pair(action, "expert_action")
     return np.asarray(_fallback_expert().act(env), dtype=np.float32)
 
 

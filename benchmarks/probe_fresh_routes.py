@@ -29,10 +29,9 @@ from pathlib import Path
 from typing import Any
 
 from vlaad_plugin import recipes
-from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.adapters.shield import ShieldAgentFactory
 from vlaad_plugin.closedloop.metrics import aggregate
-from vlaad_plugin.closedloop.published import add_probe_arguments, print_labelled_table
+from vlaad_plugin.closedloop.published import add_probe_arguments, print_labelled_table, write_probe
 from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate
 from vlaad_plugin.closedloop.routes import make_routes
 from vlaad_plugin.closedloop.seeds import pooled_rows
@@ -197,9 +196,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     found = probe(args.run, args.seed_base, rows, args.workers)
     print(f"{len(found['routes'])} fresh routes from seed {args.seed_base} x {found['seeds']}")
     print(table([(args.run.name, found)]))
-    if args.out is not None:
-        command = " ".join(["python benchmarks/probe_fresh_routes.py", *argv])
-        atomic_write_json(args.out, {"format": "vlaad-fresh-routes", "probe": command, **found})
+    write_probe(args.out, "vlaad-fresh-routes", "benchmarks/probe_fresh_routes.py", argv, found)
     return 0
 
 

@@ -30,10 +30,9 @@ from typing import Any
 import numpy as np
 
 from vlaad_plugin import recipes
-from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.adapters.shield import SAFE_ACTIONS, ShieldedAgent
 from vlaad_plugin.closedloop.metrics import aggregate
-from vlaad_plugin.closedloop.published import add_probe_arguments, print_labelled_table
+from vlaad_plugin.closedloop.published import add_probe_arguments, print_labelled_table, write_probe
 from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate
 from vlaad_plugin.closedloop.routes import Route
 from vlaad_plugin.closedloop.shield_metrics import (
@@ -189,9 +188,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "episodes equal to the row's"
     )
     print(table([(args.run.name, found)]))
-    if args.out is not None:
-        command = " ".join(["python benchmarks/probe_shield_timing.py", *argv])
-        atomic_write_json(args.out, {"format": "vlaad-shield-timing", "probe": command, **found})
+    write_probe(args.out, "vlaad-shield-timing", "benchmarks/probe_shield_timing.py", argv, found)
     return 0
 
 

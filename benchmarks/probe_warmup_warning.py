@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.adapters.shield import TraceAgentFactory
+from vlaad_plugin.closedloop.published import write_probe
 from vlaad_plugin.closedloop.rollout import RolloutConfig, WarmupAgentFactory, evaluate
 from vlaad_plugin.closedloop.routes import Route, make_routes
 from vlaad_plugin.closedloop.shield_metrics import first_contact_s, horizon_ticks, warning_summary
@@ -177,9 +177,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"| {seconds} s | {name} | {' | '.join(cells)} | "
                 f"{c['after']} of {c['episodes']} ({q}) | {c['during_warmup']} |"
             )
-    if args.out is not None:
-        command = " ".join(["python benchmarks/probe_warmup_warning.py", *argv])
-        atomic_write_json(args.out, {"format": "vlaad-warmup-warning", "probe": command, **found})
+    write_probe(args.out, "vlaad-warmup-warning", "benchmarks/probe_warmup_warning.py", argv, found)
     return 0
 
 

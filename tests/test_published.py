@@ -156,3 +156,15 @@ def test_onset_line_gives_the_quartiles_of_the_first_contacts():
     for rec in base:
         rec["infractions"] = [{"type": "stuck", "tick": 5}]  # not a contact
     assert T.onset_line(results) is None
+
+
+def test_write_probe_records_the_command_and_writes_nothing_without_a_path(tmp_path):
+    out = tmp_path / "probe.json"
+    P.write_probe(out, "vlaad-x", "benchmarks/x.py", ["RUN", "--row", "r"], {"rows": {"a": 1}})
+    assert json.loads(out.read_text()) == {
+        "format": "vlaad-x",
+        "probe": "python benchmarks/x.py RUN --row r",
+        "rows": {"a": 1},
+    }
+    P.write_probe(None, "vlaad-x", "benchmarks/x.py", [], {"rows": {}})  # no --out: nothing
+    assert [p.name for p in tmp_path.iterdir()] == ["probe.json"]

@@ -40,6 +40,7 @@ __all__ = [
     "load_labelled",
     "print_labelled_table",
     "load_results",
+    "write_probe",
     "publish",
     "published_name",
     "run",
@@ -100,6 +101,20 @@ def print_labelled_table(
     except ValueError as err:
         parser.error(f"--table: {err}")
     return 0
+
+
+def write_probe(
+    out: str | os.PathLike | None,
+    fmt: str,
+    script: str,
+    argv: Sequence[str],
+    found: Mapping[str, Any],
+) -> None:
+    """Write a run probe's figures to ``out`` (its ``--out``; None: nothing), atomically, as
+    ``{"format": fmt, "probe": "python <script> <argv>", **found}``."""
+    if out is not None:
+        command = " ".join([f"python {script}", *argv])
+        atomic_write_json(out, {"format": fmt, "probe": command, **found})
 
 
 def _close(a: Any, b: Any) -> bool:
