@@ -275,6 +275,36 @@ def test_results_json_schema_and_recompute(tmp_path):
         R.validate_results(bad_rc)
 
 
+def test_scenario_table_splits_every_row_by_scenario():
+    from vlaad_plugin.closedloop import tables
+
+    def shielded(rec, ticks, interventions):
+        return dict(
+            rec, token_stats={"shield_episode": {"ticks": ticks, "interventions": interventions}}
+        )
+
+    base = [
+        _record("merge/v3@0", 0, 100.0, ["vehicle"]),  # merge: 1 collision in 0.3 km
+        _record("merge/v3@1", 0, 200.0, []),
+        _record("highway/v1@2", 0, 50.0, ["vehicle"]),  # highway: 1 in 0.05 km
+    ]
+    shield = [
+        shielded(_record("merge/v3@0", 0, 200.0, []), 100, 10),  # merge: 0 in 0.4 km, 10/200
+        shielded(_record("merge/v3@1", 0, 200.0, []), 100, 10),
+        shielded(_record("highway/v1@2", 0, 100.0, ["vehicle"]), 50, 25),  # 1 in 0.1 km, 50 %
+    ]
+    md = tables.scenario_table({"rows": {"baseline": base, "baseline_oracle_shield": shield}})
+    lines = md.splitlines()
+    assert lines[0] == "| row | highway | merge |"
+    ds_merge = (50 / 1.7 + 100) / 2
+    assert lines[2] == f"| pretrained (baseline) | 20.0 / {25 / 1.7:.1f} | 3.3 / {ds_merge:.1f} |"
+    assert lines[3] == (
+        f"| pretrained + shield (oracle) | 10.0 / {50 / 1.7:.1f} (50 %) | 0.0 / 100.0 (10 %) |"
+    )
+    only_merge = {"rows": {"baseline": base, "baseline_shield": shield[:2]}}
+    assert tables.scenario_table(only_merge).splitlines()[3].endswith("| – | 0.0 / 100.0 (10 %) |")
+
+
 def test_plots_and_gif_are_written(tmp_path):
     rows = _fake_rows()
     results = R.build_results(rows, [], routes=[], seeds=[0, 1], config={}, versions={})

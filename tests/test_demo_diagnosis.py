@@ -237,6 +237,42 @@ def test_shield_rule_flags_reach_the_preset_and_are_validated():
         preset.replace(shield_budget=1.5)
 
 
+def test_shield_hold_flag_reaches_the_rows_in_ticks(monkeypatch, tmp_path):
+    import argparse
+
+    from vlaad_plugin.pipeline import cli as demo_cli
+    from vlaad_plugin.pipeline.presets import DIAGNOSIS_FIELDS, PRESETS
+
+    parser = argparse.ArgumentParser()
+    demo_cli.add_arguments(parser)
+    assert parser.parse_args([]).shield_hold is None
+    assert parser.parse_args(["--shield-hold", "0.1"]).shield_hold == 0.1
+    assert PRESETS["quick"].shield_hold_s == 0.5
+    assert "shield_hold_s" in DIAGNOSIS_FIELDS  # a new hold re-runs the diagnosis stage only
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="shield_hold_s"):
+            PRESETS["quick"].replace(shield_hold_s=bad)
+
+    seen = {}
+
+    def fake_pipeline(preset, out, **kwargs):
+        seen["preset"] = preset
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(demo_cli, "run_pipeline", fake_pipeline)
+    args = parser.parse_args(["--preset", "smoke", "--out", str(tmp_path), "--shield-hold", "0.1"])
+    assert demo_cli.run(args) == 2
+    assert seen["preset"].shield_hold_s == 0.1
+    # the run turns seconds into control ticks, at least one
+    from vlaad_plugin.pipeline.diagnosis import DiagnosisConfig
+
+    for hold, hz, ticks in ((0.5, 20, 10), (0.1, 20, 2), (0.01, 20, 1), (0.25, 4, 1)):
+        config = DiagnosisConfig.from_preset(PRESETS["quick"].replace(shield_hold_s=hold), hz)
+        assert config.shield_min_hold_ticks == ticks
+        assert config.shield(0.3).min_hold_ticks == ticks
+    assert DiagnosisConfig.from_preset(PRESETS["quick"], 20) == DiagnosisConfig()
+
+
 def test_closedloop_warning_benchmark_splits_the_runs_warnings(tfpp_run, tmp_path, capsys):
     bench = benchmark("closedloop_warning")
     assert bench.main([str(tfpp_run), "--out", str(tmp_path / "w.json")]) == 0

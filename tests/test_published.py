@@ -95,6 +95,28 @@ def test_report_command_writes_the_published_file_and_prints_the_tables(tmp_path
     assert "no such results file" in capsys.readouterr().err
 
 
+def test_report_command_pools_several_files_per_scenario(tmp_path, capsys):
+    results = fake_results()
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    R.write_results_json(results, a)
+    R.write_results_json(results, b)
+    assert main(["report", str(a), "--scenarios"]) == 0
+    one = capsys.readouterr().out
+    assert one == T.readme_tables(results) + "\n" + T.scenario_table(results) + "\n"
+    assert main(["report", str(a), str(b), "--scenarios"]) == 0
+    pooled = P.pooled_rows([results, results])
+    assert capsys.readouterr().out == T.scenario_table(pooled) + "\n"
+    assert all(len(pooled["rows"][r]) == 2 * len(results["rows"][r]) for r in results["rows"])
+    # every rate recomputes from the doubled episodes: the same Col/km and DS per scenario
+    assert T.scenario_table(pooled) == T.scenario_table(results)
+    assert main(["report", str(a), str(b)]) == 2  # several files: --scenarios only
+    assert "--scenarios" in capsys.readouterr().err
+    assert main(["report", str(a), str(b), "--scenarios", "--write", str(tmp_path / "w")]) == 2
+    fewer = dict(results, rows={k: v for k, v in results["rows"].items() if k != "finetune_vlaad"})
+    with pytest.raises(ValueError, match="same rows"):
+        P.pooled_rows([results, fewer])
+
+
 def test_open_loop_line_names_the_split_and_its_collision_events():
     results = fake_results()
     assert T.open_loop_line(results) is None

@@ -141,6 +141,11 @@ FRESH_SEEDS = [(f"TF++ seed {n}", f"tfpp-quick-vehicle-expert-seed{n}") for n in
 """The README's fresh-routes table of the expert shield at three pipeline seeds."""
 FRESH_POOLED = [("TF++ seeds 0-2", stem) for _, stem in FRESH_SEEDS]
 """The same files pooled (``--pool``): (pipeline seed, route) pairs."""
+FRESH_HOLD = [
+    (f"TF++ seed {n}, hold 0.1 s", f"tfpp-quick-vehicle-expert-hold01-seed{n}") for n in range(3)
+]
+"""The same three seeds with a 0.1 s minimum hold (``--shield-hold 0.1``)."""
+FRESH_HOLD_POOLED = [("TF++ seeds 0-2, hold 0.1 s", stem) for _, stem in FRESH_HOLD]
 
 
 @pytest.mark.parametrize("path", FRESH_FILES, ids=[p.stem for p in FRESH_FILES])
@@ -171,8 +176,10 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         ("probe_fresh_routes", "fresh-routes", FRESH_TABLE, "table"),
         ("probe_fresh_routes", "fresh-routes", FRESH_SEEDS, "table"),
         ("probe_fresh_routes", "fresh-routes", FRESH_POOLED, "pooled_table"),
+        ("probe_fresh_routes", "fresh-routes", FRESH_HOLD, "table"),
+        ("probe_fresh_routes", "fresh-routes", FRESH_HOLD_POOLED, "pooled_table"),
     ],
-    ids=["timing", "fresh", "fresh-seeds", "fresh-pooled"],
+    ids=["timing", "fresh", "fresh-seeds", "fresh-pooled", "fresh-hold", "fresh-hold-pooled"],
 )
 def test_readme_shows_the_probe_tables(script, prefix, labelled, printer):
     bench = benchmark(script)
@@ -185,3 +192,20 @@ def test_readme_shows_the_probe_tables(script, prefix, labelled, printer):
     assert table in readme, f"README.md does not show the {prefix} table:\n{table}"
     for label, stem in labelled:  # and the command that prints it
         assert f"{label}=docs/results/{prefix}-{stem}.json" in readme
+
+
+SCENARIO_TABLES = [[f"tfpp-quick-vehicle-expert-seed{n}" for n in range(3)]]
+"""The README's per-scenario tables: the published files each pools (``vlaad report ...
+--scenarios``)."""
+
+
+@pytest.mark.parametrize("stems", SCENARIO_TABLES, ids=[s[0] for s in SCENARIO_TABLES])
+def test_readme_shows_the_per_scenario_tables_and_their_command(stems):
+    from vlaad_plugin.closedloop.published import pooled_rows
+
+    docs = ROOT / "docs" / "results"
+    table = tables.scenario_table(pooled_rows([load_results(docs / f"{s}.json") for s in stems]))
+    readme = (ROOT / "README.md").read_text()
+    assert table in readme, f"README.md does not show the per-scenario table:\n{table}"
+    command = " ".join(f"docs/results/{s}.json" for s in stems) + " --scenarios"
+    assert command in " ".join(readme.split()), f"README.md lacks `vlaad report {command}`"

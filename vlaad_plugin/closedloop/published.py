@@ -3,6 +3,7 @@
 ```
 vlaad report runs/demo-quick/results.json --write docs/results   # -> docs/results/tfpp-quick.json
 vlaad report docs/results/tfpp-quick.json                         # the tables, recomputed
+vlaad report A.json B.json C.json --scenarios                     # + Col/km, DS per scenario
 ```
 
 A *published* results file (``docs/results/<policy>-<preset>.json``) keeps the schema ``vlaad
@@ -31,7 +32,7 @@ from typing import Any
 from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.closedloop.report import build_results, validate_results
 from vlaad_plugin.closedloop.stats import compare_rows, ties
-from vlaad_plugin.closedloop.tables import readme_tables
+from vlaad_plugin.closedloop.tables import readme_tables, scenario_table
 
 __all__ = [
     "DROPPED_RECORD_KEYS",
@@ -43,6 +44,7 @@ __all__ = [
     "write_probe",
     "publish",
     "published_name",
+    "pooled_rows",
     "run",
     "write_published",
 ]
@@ -183,7 +185,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "results",
         type=Path,
-        help="a results.json, a run directory, or a published docs/results/<policy>-<preset>.json",
+        nargs="+",
+        help="a results.json, a run directory, or a published docs/results/<policy>-<preset>.json "
+        "(several: with --scenarios only, their episodes pooled)",
+    )
+    parser.add_argument(
+        "--scenarios",
+        action="store_true",
+        help="also print each row's Col/km and DS per scenario (tables.scenario_table)",
     )
     parser.add_argument(
         "--write",
@@ -194,15 +203,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def pooled_rows(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """A results object whose rows hold the episodes of every one of ``results`` (for the
+    per-scenario table; the rows must be the same in all)."""
+    names = [list(r["rows"]) for r in results]
+    if any(n != names[0] for n in names):
+        raise ValueError(f"results to pool: expected the same rows in every file, got {names}")
+    return {"rows": {row: [rec for r in results for rec in r["rows"][row]] for row in names[0]}}
+
+
 def run(args: argparse.Namespace) -> int:
+    paths = list(args.results)
     try:
-        results = load_results(args.results)
+        if len(paths) > 1 and (args.write is not None or not args.scenarios):
+            raise ValueError(
+                f"{len(paths)} results files: several are pooled only for --scenarios "
+                "(and never written with --write)"
+            )
+        results = [load_results(p) for p in paths]
         if args.write is not None:
-            path = write_published(results, args.write)
+            path = write_published(results[0], args.write)
             print(f"wrote {path}", file=sys.stderr)
-            results = load_results(path)
+            results = [load_results(path)]
+        if len(results) == 1:
+            print(readme_tables(results[0]), end="")
+        if args.scenarios:
+            print(("\n" if len(results) == 1 else "") + scenario_table(pooled_rows(results)))
     except (ValueError, FileNotFoundError) as err:
         print(f"vlaad report: error: {err}", file=sys.stderr)
         return 2
-    print(readme_tables(results), end="")
     return 0

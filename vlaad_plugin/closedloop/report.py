@@ -213,6 +213,15 @@ def results_markdown(results: Mapping[str, Any], *, command: str | None = None) 
             f"- With {n_routes} routes the smallest possible one-sided p is 1/2^{n_routes} = "
             f"{0.5**n_routes:.3f}: this run cannot show significance at 0.05; use --preset full."
         )
+    lines += [
+        "",
+        "## Per scenario",
+        "",
+        "Col/km / DS of each row's episodes in each scenario (shield rows: the intervention rate "
+        "there).",
+        "",
+        tables.scenario_table(results),
+    ]
     lines += _timing_lines(results, rows)
     notes = results.get("config", {}).get("notes")
     if notes:

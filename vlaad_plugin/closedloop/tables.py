@@ -19,6 +19,7 @@ from vlaad_plugin.closedloop.shield_metrics import (
     first_contact_s,
     horizon_ticks,
     intervention_summary,
+    shield_episode,
 )
 from vlaad_plugin.closedloop.stats import compare_rows, ties
 from vlaad_plugin.rates import DEFAULT_RATES
@@ -33,6 +34,7 @@ __all__ = [
     "onset_line",
     "open_loop_line",
     "readme_tables",
+    "scenario_table",
     "shield_summaries",
     "shield_table",
     "ties_line",
@@ -144,6 +146,41 @@ def shield_summaries(results: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         for row in SHIELD_ROWS
         if row in rows
     }
+
+
+def _scenario(record: Mapping[str, Any]) -> str:
+    """``"merge"`` of an episode on ``"merge/v3@9000001"`` (its record's scenario, else route)."""
+    return str(record.get("scenario") or record["route"].split("@")[0]).split("/")[0]
+
+
+def scenario_table(results: Mapping[str, Any]) -> str:
+    """Col/km and DS of every row per scenario (the route configuration's scenario, its variant
+    dropped), recomputed from the records with `metrics.aggregate`; a shield row's cell adds its
+    intervention rate there (interventions / ticks of that scenario's episodes)."""
+    rows = _rows(results)
+    scenarios = sorted({_scenario(rec) for recs in rows.values() for rec in recs})
+    lines = [
+        "| row | " + " | ".join(scenarios) + " |",
+        "|---|" + "---:|" * len(scenarios),
+    ]
+    for row, records in rows.items():
+        cells = []
+        for scenario in scenarios:
+            # [episodes of the row in this scenario]
+            mine = [r for r in records if _scenario(r) == scenario]
+            if not mine:
+                cells.append("–")
+                continue
+            a = aggregate(mine)
+            cell = f"{_fmt(a['col_per_km'], 1)} / {_fmt(a['ds'], 1)}"
+            if row in SHIELD_ROWS:
+                logs = [shield_episode(r) or {"ticks": 0, "interventions": 0} for r in mine]
+                ticks = sum(int(log["ticks"]) for log in logs)
+                overridden = sum(int(log["interventions"]) for log in logs)
+                cell += f" ({_fmt(100 * overridden / ticks if ticks else None, 0)} %)"
+            cells.append(cell)
+        lines.append(f"| {ROW_LABELS.get(row, row)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def shield_table(results: Mapping[str, Any]) -> str | None:

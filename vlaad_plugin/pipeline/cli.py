@@ -86,6 +86,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "controller)",
     )
     parser.add_argument(
+        "--shield-hold",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="the shield rows' minimum hold once engaged (default 0.5 s; at least one tick)",
+    )
+    parser.add_argument(
         "--scorers",
         default="train",
         metavar="{" + ",".join(scorer_sources()) + "} or DIR",
@@ -119,6 +126,8 @@ def run(args: argparse.Namespace) -> int:
             preset = preset.replace(shield_budget=args.shield_budget)
         if args.shield_action is not None:
             preset = preset.replace(shield_action=args.shield_action)
+        if args.shield_hold is not None:
+            preset = preset.replace(shield_hold_s=args.shield_hold)
         run_pipeline(
             preset,
             out,

@@ -140,6 +140,17 @@ class DiagnosisConfig(StrictConfig):
         check_float(self, "shield_budget", minimum=0.0, maximum=1.0)
         check_int(self, "shield_min_hold_ticks", minimum=1)
 
+    @classmethod
+    def from_preset(cls, preset: Any, control_hz: float) -> DiagnosisConfig:
+        """The shield settings of a `PipelinePreset` (its hold in seconds, as ticks at
+        ``control_hz``; at least one)."""
+        return cls(
+            shield_rule=preset.shield_rule,
+            shield_budget=preset.shield_budget,
+            shield_action=preset.shield_action,
+            shield_min_hold_ticks=max(1, round(preset.shield_hold_s * control_hz)),
+        )
+
     def shield(self, threshold: float) -> ShieldConfig:
         """The rows' `ShieldConfig` at ``threshold``."""
         return ShieldConfig(threshold=float(threshold), min_hold_ticks=self.shield_min_hold_ticks)

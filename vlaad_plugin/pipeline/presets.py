@@ -26,7 +26,7 @@ __all__ = ["DIAGNOSIS_FIELDS", "EVALUATION_FIELDS", "PRESETS", "PipelinePreset"]
 # Preset fields that only change the evaluation: a run directory can be re-evaluated with them.
 EVALUATION_FIELDS = ("n_routes", "n_seeds", "route_seconds", "workers")
 # Preset fields that only change the diagnosis rows: the diagnosis stage and the report re-run.
-DIAGNOSIS_FIELDS = ("rows", "shield_rule", "shield_budget", "shield_action")
+DIAGNOSIS_FIELDS = ("rows", "shield_rule", "shield_budget", "shield_action", "shield_hold_s")
 
 
 @dataclass(frozen=True)
@@ -76,6 +76,8 @@ class PipelinePreset(StrictConfig):
             ``"follow"`` (adaptive cruise on a forward sensor: hold the speed, brake for what is
             ahead, steer along the route) or ``"expert"`` (the privileged expert drives the
             engaged ticks: a fallback controller).
+        shield_hold_s: the shield rows' minimum hold in seconds (at least one control tick),
+            in the calibration and in the evaluated rows (0.5 s: 10 ticks at 20 Hz).
         notes: free-form notes.
     """
 
@@ -104,6 +106,7 @@ class PipelinePreset(StrictConfig):
     shield_rule: str = DEFAULT_SHIELD_RULE
     shield_budget: float = DEFAULT_BUDGET
     shield_action: str = "brake"
+    shield_hold_s: float = 0.5
     notes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
@@ -117,6 +120,7 @@ class PipelinePreset(StrictConfig):
         check_choice(self, "shield_rule", THRESHOLD_RULES)
         check_float(self, "shield_budget", minimum=0.0, maximum=1.0)
         check_choice(self, "shield_action", tuple(SAFE_ACTIONS))
+        check_float(self, "shield_hold_s", minimum=0.0, inclusive=False)
         check_float(self, "risk_lr_scale", minimum=0.0, inclusive=False)
         for name in (
             "head_epochs",

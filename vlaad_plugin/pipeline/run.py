@@ -180,11 +180,7 @@ def run_pipeline(
         "evaluate",
         lambda: S.evaluate_stage(ev, eval_path, executor=pool, progress=progress),
     )
-    shield = DiagnosisConfig(
-        shield_rule=preset.shield_rule,
-        shield_budget=preset.shield_budget,
-        shield_action=preset.shield_action,
-    )
+    shield = DiagnosisConfig.from_preset(preset, ev.rollout.control_hz)
     rows, dinfo = run_diagnosis(
         run, recipe, ctx, ev, eval_path, executor=pool, progress=progress, config=shield
     )
