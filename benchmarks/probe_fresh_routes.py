@@ -2,6 +2,7 @@
 
     ./run python benchmarks/probe_fresh_routes.py RUN --seed-base N
         [--rows baseline_oracle_shield,baseline_shield] [--workers 2] [--out F.json]
+    ./run python benchmarks/probe_fresh_routes.py RUN --seed-base N --sweep 0.8,0.9 [--out F.json]
     ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...] [--pool]
 
 RUN is a finished `vlaad demo` run directory (any stack) with shield rows. Its pretrained policy,
@@ -13,10 +14,14 @@ the thresholds come from results.json, so the fresh routes test them as they wer
 row's Col/km and DS, the shields' intervention rates, and route-paired one-sided Wilcoxon tests
 of each shield row against the baseline.
 
+With ``--sweep T1,T2,...`` each shield row is driven at every one of those thresholds instead
+(rows ``ROW@T``): the curve of overrides against collisions that a threshold moves along. A
+sweep characterises; it chooses nothing (the rows' thresholds stay the calibrated ones).
+
 With ``--pool``, the ``--table`` files that share a label are one line per shield row: runs of
 one stack at different pipeline seeds on the same fresh routes, each (pipeline seed, route) its
 own pair as in `vlaad_plugin.closedloop.seeds` (the overrides over the pooled ticks; each run
-keeps the threshold it calibrated, so the line has none).
+keeps the threshold it calibrated, so the line has none, unless all share it, as sweeps do).
 """
 
 from __future__ import annotations
@@ -44,7 +49,12 @@ from vlaad_plugin.shield import ShieldConfig
 
 
 def probe(
-    run: Path, seed_base: int, rows: Sequence[str], workers: int, progress: bool = True
+    run: Path,
+    seed_base: int,
+    rows: Sequence[str],
+    workers: int,
+    progress: bool = True,
+    sweep: Sequence[float] = (),
 ) -> dict[str, Any]:
     results = json.loads((run / "results.json").read_text())
     recipe = recipes.get(results["policy"])
@@ -63,14 +73,17 @@ def probe(
     thresholds = {}
     for row in rows:
         kind = kinds[row]
-        thresholds[row] = float(calibration[kind]["used"])
-        factories[row] = ShieldAgentFactory(
-            base,
-            kind,
-            ShieldConfig(threshold=thresholds[row], min_hold_ticks=hold),
-            scorer_dir=mil if kind == "token" else None,
-            action=action,
-        )
+        # the calibrated threshold, or (a sweep) each given one as its own row "ROW@T"
+        chosen = {f"{row}@{t:g}": float(t) for t in sweep} or {row: calibration[kind]["used"]}
+        for name, threshold in chosen.items():
+            thresholds[name] = float(threshold)
+            factories[name] = ShieldAgentFactory(
+                base,
+                kind,
+                ShieldConfig(threshold=thresholds[name], min_hold_ticks=hold),
+                scorer_dir=mil if kind == "token" else None,
+                action=action,
+            )
     preset = config["preset"]
     routes = make_routes(
         config["held_out_configs"],
@@ -93,7 +106,7 @@ def probe(
         "command": config["command"],
         "versions": results["versions"],
         "git_head": git_head(),
-        **summarize(records, rows, horizon_ticks(rollout.control_hz)),
+        **summarize(records, list(thresholds), horizon_ticks(rollout.control_hz)),
         "records": {
             name: [{k: v for k, v in r.items() if k != "risk"} for r in recs]
             for name, recs in records.items()
@@ -116,7 +129,8 @@ def summarize(
 
 def pool(found: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Probes of one stack at different pipeline seeds, on the same fresh routes and seeds, as
-    one: (pipeline seed, route) pairs (`seeds.pooled_rows`), thresholds left out (None)."""
+    one: (pipeline seed, route) pairs (`seeds.pooled_rows`); the thresholds are left out (None)
+    unless every probe drove the same ones (a ``--sweep``)."""
     first = found[0]
     shields = list(first["thresholds"])
     pipeline_seeds = [f.get("pipeline_seed") for f in found]
@@ -131,9 +145,10 @@ def pool(found: Sequence[dict[str, Any]]) -> dict[str, Any]:
     runs = [{"config": {"seed": f["pipeline_seed"]}, "rows": f["records"]} for f in found]
     horizon = first["interventions"][shields[0]]["horizon_ticks"]
     records = pooled_rows(runs, ["baseline", *shields])
+    same = all(f["thresholds"] == first["thresholds"] for f in found)  # e.g. one --sweep
     return {
         "safe_action": first["safe_action"],
-        "thresholds": dict.fromkeys(shields),
+        "thresholds": dict(first["thresholds"]) if same else dict.fromkeys(shields),
         **summarize(records, shields, horizon),
     }
 
@@ -186,6 +201,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--pool", action="store_true", help="with --table: pool the files that share a label"
     )
+    parser.add_argument(
+        "--sweep",
+        default="",
+        metavar="T1,T2,...",
+        help="drive each shield row at these thresholds instead of its calibrated one (rows "
+        "ROW@T): the trade of overrides against collisions, never a choice of threshold",
+    )
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     if args.table:
@@ -193,7 +215,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.run is None or args.seed_base is None:
         parser.error("a run directory and --seed-base are needed (or --table)")
     rows = [r for r in args.rows.split(",") if r]
-    found = probe(args.run, args.seed_base, rows, args.workers)
+    try:
+        sweep = [float(t) for t in args.sweep.split(",") if t]
+        found = probe(args.run, args.seed_base, rows, args.workers, sweep=sweep)
+    except ValueError as err:
+        parser.error(str(err))
     print(f"{len(found['routes'])} fresh routes from seed {args.seed_base} x {found['seeds']}")
     print(table([(args.run.name, found)]))
     write_probe(args.out, "vlaad-fresh-routes", "benchmarks/probe_fresh_routes.py", argv, found)

@@ -356,6 +356,7 @@ def test_fresh_routes_probe_reproduces_the_run_on_its_own_routes(tfpp_run):
     found = json.loads(json.dumps(fresh))
     other = json.loads(json.dumps(fresh))
     other["pipeline_seed"] = fresh["pipeline_seed"] + 1
+    other["thresholds"][rows[0]] += 0.01  # its own calibration
     for r in other["records"][rows[0]]:
         r["driving_score"] += 1.0
     ((label, both),) = bench.pooled_labelled([("TF++", found), ("TF++", other)])
@@ -365,9 +366,25 @@ def test_fresh_routes_probe_reproduces_the_run_on_its_own_routes(tfpp_run):
     test, alone = both["wilcoxon"][0], fresh["wilcoxon"][0]
     assert test["n"] == 2 * len(fresh["routes"])  # (pipeline seed, route) pairs
     assert test["mean_diff"] == pytest.approx(alone["mean_diff"] + 0.5)
-    assert "| TF++ | oracle (brake) | per seed |" in bench.pooled_table([("TF++", found)])
+    pooled = bench.pooled_table([("TF++", found), ("TF++", other)])
+    assert "| TF++ | oracle (brake) | per seed |" in pooled
     with pytest.raises(ValueError, match="one probe per pipeline seed"):
         bench.pool([found, found])
+    shared = dict(other, thresholds=found["thresholds"])  # the same thresholds (sweeps): kept
+    assert bench.pool([found, shared])["thresholds"] == found["thresholds"]
+    # --sweep: the calibrated threshold among others is the row itself, episode for episode
+    oracle = cal["oracle"]["used"]
+    swept = bench.probe(
+        tfpp_run, ROUTE_SEED_BASE, rows[:1], workers=1, progress=False, sweep=[oracle, 1.0]
+    )
+    names = [f"baseline_oracle_shield@{oracle:g}", "baseline_oracle_shield@1"]
+    assert swept["thresholds"] == dict(zip(names, [oracle, 1.0], strict=True))
+    assert set(swept["rows"]) == {"baseline", *names}
+    assert swept["rows"][names[0]] == same["rows"]["baseline_oracle_shield"]
+    assert [t["a"] for t in swept["wilcoxon"]] == names
+    assert f"| TF++ | oracle (brake) | {oracle:.3f} |" in bench.table([("TF++", swept)])
+    with pytest.raises(ValueError, match="threshold"):
+        bench.probe(tfpp_run, ROUTE_SEED_BASE, rows[:1], workers=1, progress=False, sweep=[1.5])
 
 
 def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_path):

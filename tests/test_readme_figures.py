@@ -146,6 +146,34 @@ FRESH_HOLD = [
 ]
 """The same three seeds with a 0.1 s minimum hold (``--shield-hold 0.1``)."""
 FRESH_HOLD_POOLED = [("TF++ seeds 0-2, hold 0.1 s", stem) for _, stem in FRESH_HOLD]
+SWEEP_TABLE = [(f"TF++ seed {n}", f"tfpp-quick-vehicle-expert-seed{n}") for n in range(3)]
+"""The README's threshold sweeps on the fresh routes (``--sweep``: ``sweep-<results stem>``)."""
+SWEEP_POOLED = [("TF++ seeds 0-2", stem) for _, stem in SWEEP_TABLE]
+SWEEP_FILES = sorted((ROOT / "docs" / "results").glob("sweep-*.json"))
+
+
+@pytest.mark.parametrize("path", SWEEP_FILES, ids=[p.stem for p in SWEEP_FILES])
+def test_sweep_files_recompute_from_their_records(path):
+    """``sweep-<results stem>.json`` drives that run's shields at fixed thresholds (rows
+    ``ROW@T``) on fresh routes; its rows, overrides and tests recompute from its records."""
+    from vlaad_plugin.closedloop.shield_metrics import horizon_ticks, intervention_summary
+    from vlaad_plugin.closedloop.stats import compare_rows
+
+    doc = json.loads(path.read_text())
+    results = load_results(ROOT / "docs" / "results" / f"{path.stem.removeprefix('sweep-')}.json")
+    cal = results["config"]["diagnosis"]["shield_calibration"]
+    assert doc["safe_action"] == cal["config"]["shield_action"]
+    assert not {r["name"] for r in doc["routes"]} & {r["name"] for r in results["routes"]}
+    for row, threshold in doc["thresholds"].items():
+        assert row.split("@")[0] in results["rows"] and row == f"{row.split('@')[0]}@{threshold:g}"
+    horizon = horizon_ticks(results["config"]["rollout"]["control_hz"])
+    for name, recs in doc["records"].items():
+        assert doc["rows"][name] == json.loads(json.dumps(aggregate(recs)))
+        if name != "baseline":
+            found = intervention_summary(recs, doc["records"]["baseline"], horizon)
+            assert doc["interventions"][name] == json.loads(json.dumps(found))
+    pairs = [(row, "baseline") for row in doc["thresholds"]]
+    assert doc["wilcoxon"] == json.loads(json.dumps(compare_rows(doc["records"], pairs=pairs)))
 
 
 @pytest.mark.parametrize("path", FRESH_FILES, ids=[p.stem for p in FRESH_FILES])
@@ -178,8 +206,19 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         ("probe_fresh_routes", "fresh-routes", FRESH_POOLED, "pooled_table"),
         ("probe_fresh_routes", "fresh-routes", FRESH_HOLD, "table"),
         ("probe_fresh_routes", "fresh-routes", FRESH_HOLD_POOLED, "pooled_table"),
+        ("probe_fresh_routes", "sweep", SWEEP_TABLE, "table"),
+        ("probe_fresh_routes", "sweep", SWEEP_POOLED, "pooled_table"),
     ],
-    ids=["timing", "fresh", "fresh-seeds", "fresh-pooled", "fresh-hold", "fresh-hold-pooled"],
+    ids=[
+        "timing",
+        "fresh",
+        "fresh-seeds",
+        "fresh-pooled",
+        "fresh-hold",
+        "fresh-hold-pooled",
+        "sweep",
+        "sweep-pooled",
+    ],
 )
 def test_readme_shows_the_probe_tables(script, prefix, labelled, printer):
     bench = benchmark(script)
