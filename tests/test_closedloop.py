@@ -303,6 +303,8 @@ def test_scenario_table_splits_every_row_by_scenario():
     )
     only_merge = {"rows": {"baseline": base, "baseline_shield": shield[:2]}}
     assert tables.scenario_table(only_merge).splitlines()[3].endswith("| – | 0.0 / 100.0 (10 %) |")
+    with pytest.raises(ValueError, match="no shield log"):
+        tables.scenario_table({"rows": {"baseline": base, "baseline_shield": base}})
 
 
 def test_plots_and_gif_are_written(tmp_path):

@@ -104,17 +104,22 @@ def test_report_command_pools_several_files_per_scenario(tmp_path, capsys):
     one = capsys.readouterr().out
     assert one == T.readme_tables(results) + "\n" + T.scenario_table(results) + "\n"
     assert main(["report", str(a), str(b), "--scenarios"]) == 0
-    pooled = P.pooled_rows([results, results])
-    assert capsys.readouterr().out == T.scenario_table(pooled) + "\n"
-    assert all(len(pooled["rows"][r]) == 2 * len(results["rows"][r]) for r in results["rows"])
+    assert capsys.readouterr().out == T.scenario_table(results, results) + "\n"
     # every rate recomputes from the doubled episodes: the same Col/km and DS per scenario
-    assert T.scenario_table(pooled) == T.scenario_table(results)
+    assert T.scenario_table(results, results) == T.scenario_table(results)
+    # ... and pooling really takes both files' episodes: a crash-free copy halves Col/km
+    clean = json.loads(json.dumps(results))
+    for recs in clean["rows"].values():
+        for rec in recs:
+            rec["infractions"] = []
+    assert "| 0.0 / " in T.scenario_table(clean)
+    assert T.scenario_table(results, clean) != T.scenario_table(results)
     assert main(["report", str(a), str(b)]) == 2  # several files: --scenarios only
     assert "--scenarios" in capsys.readouterr().err
     assert main(["report", str(a), str(b), "--scenarios", "--write", str(tmp_path / "w")]) == 2
     fewer = dict(results, rows={k: v for k, v in results["rows"].items() if k != "finetune_vlaad"})
     with pytest.raises(ValueError, match="same rows"):
-        P.pooled_rows([results, fewer])
+        T.scenario_table(results, fewer)
 
 
 def test_open_loop_line_names_the_split_and_its_collision_events():

@@ -240,10 +240,8 @@ SCENARIO_TABLES = [[f"tfpp-quick-vehicle-expert-seed{n}" for n in range(3)]]
 
 @pytest.mark.parametrize("stems", SCENARIO_TABLES, ids=[s[0] for s in SCENARIO_TABLES])
 def test_readme_shows_the_per_scenario_tables_and_their_command(stems):
-    from vlaad_plugin.closedloop.published import pooled_rows
-
     docs = ROOT / "docs" / "results"
-    table = tables.scenario_table(pooled_rows([load_results(docs / f"{s}.json") for s in stems]))
+    table = tables.scenario_table(*[load_results(docs / f"{s}.json") for s in stems])
     readme = (ROOT / "README.md").read_text()
     assert table in readme, f"README.md does not show the per-scenario table:\n{table}"
     command = " ".join(f"docs/results/{s}.json" for s in stems) + " --scenarios"

@@ -44,7 +44,6 @@ __all__ = [
     "write_probe",
     "publish",
     "published_name",
-    "pooled_rows",
     "run",
     "write_published",
 ]
@@ -203,15 +202,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def pooled_rows(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """A results object whose rows hold the episodes of every one of ``results`` (for the
-    per-scenario table; the rows must be the same in all)."""
-    names = [list(r["rows"]) for r in results]
-    if any(n != names[0] for n in names):
-        raise ValueError(f"results to pool: expected the same rows in every file, got {names}")
-    return {"rows": {row: [rec for r in results for rec in r["rows"][row]] for row in names[0]}}
-
-
 def run(args: argparse.Namespace) -> int:
     paths = list(args.results)
     try:
@@ -228,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
         if len(results) == 1:
             print(readme_tables(results[0]), end="")
         if args.scenarios:
-            print(("\n" if len(results) == 1 else "") + scenario_table(pooled_rows(results)))
+            print(("\n" if len(results) == 1 else "") + scenario_table(*results))
     except (ValueError, FileNotFoundError) as err:
         print(f"vlaad report: error: {err}", file=sys.stderr)
         return 2

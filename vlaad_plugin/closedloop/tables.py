@@ -153,11 +153,15 @@ def _scenario(record: Mapping[str, Any]) -> str:
     return str(record.get("scenario") or record["route"].split("@")[0]).split("/")[0]
 
 
-def scenario_table(results: Mapping[str, Any]) -> str:
+def scenario_table(*results: Mapping[str, Any]) -> str:
     """Col/km and DS of every row per scenario (the route configuration's scenario, its variant
     dropped), recomputed from the records with `metrics.aggregate`; a shield row's cell adds its
-    intervention rate there (interventions / ticks of that scenario's episodes)."""
-    rows = _rows(results)
+    intervention rate there (interventions / ticks of that scenario's episodes). Several results
+    (the same rows in each) are pooled: their episodes together."""
+    names = [list(_rows(r)) for r in results]
+    if not names or any(n != names[0] for n in names):
+        raise ValueError(f"scenario_table: expected results with the same rows, got {names}")
+    rows = {row: [rec for r in results for rec in r["rows"][row]] for row in names[0]}
     scenarios = sorted({_scenario(rec) for recs in rows.values() for rec in recs})
     lines = [
         "| row | " + " | ".join(scenarios) + " |",
@@ -174,7 +178,9 @@ def scenario_table(results: Mapping[str, Any]) -> str:
             a = aggregate(mine)
             cell = f"{_fmt(a['col_per_km'], 1)} / {_fmt(a['ds'], 1)}"
             if row in SHIELD_ROWS:
-                logs = [shield_episode(r) or {"ticks": 0, "interventions": 0} for r in mine]
+                logs = [shield_episode(r) for r in mine]
+                if None in logs:
+                    raise ValueError(f"scenario_table: a {row} episode has no shield log")
                 ticks = sum(int(log["ticks"]) for log in logs)
                 overridden = sum(int(log["interventions"]) for log in logs)
                 cell += f" ({_fmt(100 * overridden / ticks if ticks else None, 0)} %)"
