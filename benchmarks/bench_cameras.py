@@ -18,7 +18,7 @@ Who drives (``--drivers``):
 - ``matched`` (the default): one driver for every episode of a world, so a crash and a
   crash-free episode differ only in how the episode went, never in who drove. The sim: the
   degraded expert on every seed. The stock envs: highway-env's own IDM/MOBIL driving the ego,
-  with lapses (`LAPSE`): after a 3 s grace period, onsets at 0.3 Hz, each 2-6 s long, during
+  with lapses (`LAPSE`, `vlaad_plugin.collect.stock_envs`, the driver of `vlaad collect-stock`): after a 3 s grace period, onsets at 0.3 Hz, each 2-6 s long, during
   which it keeps its lane, ignores the traffic and accelerates at 3 m/s^2. Over 16 probe seeds
   (2000-2015, not the benchmark's) it crashed in 10 highway-fast, 7 merge, 4 roundabout and
   13 intersection episodes; the figures were chosen on crash rates only, before any scorer ran.
@@ -50,14 +50,13 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 import numpy as np  # noqa: E402
 
 from vlaad_plugin import pretrained  # noqa: E402
+from vlaad_plugin.collect.stock_envs import LAPSE, stock_episode  # noqa: E402
 
 STOCK = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0")
 SIM = ("highway", "highway-blocked", "merge", "roundabout", "intersection")
 SIM_SEED = 9_000_000  # far from every collection seed (held out)
 OWN, OWN_STOCK = "vlaad_plugin.sim, own render", "vlaad_plugin.sim, stock camera"
 DRIVERS = ("matched", "split")
-LAPSE = {"grace_s": 3.0, "rate_hz": 0.3, "duration_s": (2.0, 6.0), "acceleration": 3.0}
-"""The lapses of the stock envs' matched driver (``--drivers matched``)."""
 
 
 def _family_stats(manifest: str, cache, max_clips: int = 16):
@@ -101,67 +100,14 @@ def _load_scorer(path: str, cache_dir: str | None):
     return scorer
 
 
-def _lapsing_idm():
-    """highway-env's `IDMVehicle` with a ``lapsing`` switch: while it is on, the car keeps its
-    lane, ignores the traffic and accelerates at ``LAPSE["acceleration"]`` (the stock-env
-    counterpart of the degraded expert's distraction)."""
-    from highway_env.vehicle.behavior import IDMVehicle
-    from highway_env.vehicle.kinematics import Vehicle
-
-    class LapsingIDM(IDMVehicle):
-        lapsing = False
-
-        def act(self, action=None):
-            if not self.lapsing or self.crashed:
-                return super().act(action)
-            self.follow_road()
-            steer = self.steering_control(self.lane_index)
-            steer = float(np.clip(steer, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
-            Vehicle.act(self, {"steering": steer, "acceleration": LAPSE["acceleration"]})
-
-    return LapsingIDM
-
-
 def _stock_episode(env_id: str, seed: int, max_frames: int, drivers: str):
-    """(frames (L, H, W, 3), crash frame or None) of one stock episode. The ego is handed to
-    highway-env's own `IDMVehicle` (IDM + MOBIL along its route, same pose, speed, lane; the IDLE
-    actions sent are then ignored): with lapses on every seed (``matched``), or without lapses on
-    odd seeds and uniformly random meta-actions, no IDM, on even seeds (``split``). (IDLE alone
-    keeps its speed into the car ahead: 15 of 16 highway-fast episodes crashed.)"""
-    import gymnasium as gym
-    import highway_env  # noqa: F401  (registers the envs)
-
-    env = gym.make(env_id, render_mode="rgb_array")
-    env.unwrapped.configure({"policy_frequency": 4, "simulation_frequency": 12})
-    env.reset(seed=seed)
-    randomly = drivers == "split" and seed % 2 == 0
-    lapses = drivers == "matched"
-    if not randomly:
-        u = env.unwrapped
-        idm = _lapsing_idm().create_from(u.vehicle)
-        u.road.vehicles[u.road.vehicles.index(u.vehicle)] = idm
-        u.controlled_vehicles[0] = idm  # u.vehicle: the viewer follows it, `crashed` reads it
-    rng = np.random.default_rng(seed)
-    lapse_rng = np.random.default_rng([seed, 7])
-    dt, lapse_left = 1 / 4, 0
-    frames, crash = [env.render()], None
-    for t in range(max_frames - 1):
-        if lapses:
-            ready = lapse_left == 0 and t * dt >= LAPSE["grace_s"]
-            if ready and lapse_rng.random() < LAPSE["rate_hz"] * dt:
-                lapse_left = int(lapse_rng.uniform(*LAPSE["duration_s"]) / dt)
-            idm.lapsing = lapse_left > 0
-            lapse_left = max(0, lapse_left - 1)
-        action = int(rng.integers(env.action_space.n)) if randomly else 1  # 1: IDLE
-        _, _, terminated, truncated, info = env.step(action)
-        frames.append(env.render())
-        if info.get("crashed"):
-            crash = t + 1
-            break
-        if terminated or truncated:
-            break
-    env.close()
-    return np.stack(frames), crash
+    """(frames (L, H, W, 3), crash frame or None) of one stock episode: highway-env's own
+    `IDMVehicle` drives the ego with lapses on every seed (``matched``), or without lapses on odd
+    seeds and uniformly random meta-actions, no IDM, on even seeds (``split``)
+    (`vlaad_plugin.collect.stock_envs.stock_episode`, the driver of `vlaad collect-stock`)."""
+    driver = "lapsing" if drivers == "matched" else ("random" if seed % 2 == 0 else "idm")
+    ep = stock_episode(env_id, seed, max_frames, driver=driver)
+    return ep.frames, ep.crash
 
 
 def _sim_episode(scenario: str, seed: int, max_frames: int, size: int, drivers: str):
@@ -298,7 +244,7 @@ def _episodes(args, size: int) -> list[tuple[tuple[str, ...], np.ndarray, int | 
                                              args.drivers)  # fmt: skip
             eps.append(((OWN,), own, crash))
             eps.append(((OWN_STOCK, f"{OWN_STOCK} ({scenario})"), stock, crash))
-    for env_id in STOCK:
+    for env_id in args.stock_envs:
         for ep in range(args.stock_episodes or args.episodes):
             frames, crash = _stock_episode(env_id, 1000 + ep, args.max_frames, args.drivers)
             eps.append(((f"{env_id} stock default",), frames, crash))
@@ -328,6 +274,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--episodes", type=int, default=8, help="per sim scenario")
     parser.add_argument("--stock-episodes", type=int, default=None,
                         help="per stock env (default: --episodes)")  # fmt: skip
+    parser.add_argument("--stock-envs", nargs="*", choices=STOCK, default=list(STOCK),
+                        help="stock envs to run (default: all four; none: the sim only)")  # fmt: skip
     parser.add_argument("--drivers", choices=DRIVERS, default="matched",
                         help="one driver for every episode, or failing / careful by seed parity")  # fmt: skip
     parser.add_argument("--max-frames", type=int, default=40, help="frames per episode (4 Hz)")
@@ -356,6 +304,7 @@ def main(argv: list[str] | None = None) -> dict:
         "own_render_size": size,
         "drivers": args.drivers,
         "lapse": LAPSE if args.drivers == "matched" else None,
+        "stock_envs": list(args.stock_envs),
         "seeds": {
             "stock": [1000, 1000 + (args.stock_episodes or args.episodes) - 1],
             "sim": [SIM_SEED, SIM_SEED + args.episodes - 1],

@@ -6,6 +6,9 @@
 
 The files must come from the same episodes (drivers, lapses, seeds, frame counts, horizon, own
 render size); anything else is refused, since the scorers would not be compared on equal terms.
+``--concat`` instead joins the files of one benchmark split across processes by renders
+(``bench_cameras.py --stock-envs ...``, ``--episodes 0`` for the stock envs only): the same
+scorers, disjoint renders, one result file as a single run would have written it.
 Written: every scorer's renders as each file recorded them, the commands and versions of the
 files, and per group and render the mean and sample std over the group's scorers of the
 pre-impact AUC and AP (each scorer once: a group is e.g. one recipe's backbone seeds). Printed: a
@@ -74,12 +77,46 @@ def merge(results: list[dict], groups: dict[str, list[str]]) -> dict:
     }
 
 
+def concat(results: list[dict]) -> dict:
+    """One `bench_cameras.py` result from files holding disjoint renders of the same scorers."""
+    first = results[0]
+    for other in results[1:]:
+        differ = [f for f in ("drivers", "lapse", "horizon_s", "own_render_size")
+                  if other.get(f) != first.get(f)]  # fmt: skip
+        if set(other["scorers"]) != set(first["scorers"]):
+            differ.append("scorers")
+        if differ:
+            raise ValueError(f"--concat: the files differ in {differ}")
+    seeds: dict[str, list] = {}
+    scorers = {name: {**s, "renders": {}} for name, s in first["scorers"].items()}
+    for result in results:
+        renders = next(iter(result["scorers"].values()))["renders"]
+        worlds = {"sim" if r.startswith("vlaad_plugin.sim") else "stock" for r in renders}
+        for world in worlds:
+            if seeds.setdefault(world, result["seeds"][world]) != result["seeds"][world]:
+                raise ValueError(f"--concat: the files ran different {world} seeds")
+        for name, scorer in result["scorers"].items():
+            overlap = set(scorer["renders"]) & set(scorers[name]["renders"])
+            if overlap:
+                raise ValueError(f"--concat: renders {sorted(overlap)} are in more than one file")
+            scorers[name]["renders"].update(scorer["renders"])
+    return {
+        "command": [r["command"] for r in results],
+        **{f: first.get(f) for f in ("horizon_s", "own_render_size", "drivers", "lapse")},
+        "stock_envs": [e for r in results for e in r.get("stock_envs", [])],
+        "seeds": seeds,
+        "versions": first["versions"],
+        "scorers": scorers,
+        "seconds": sum(r["seconds"] for r in results),
+    }
+
+
 def _num(value) -> str:
     return "n/a" if value is None else f"{value:.2f}"
 
 
 def table(merged: dict) -> str:
-    """Markdown: one row per render; AUC / AP per scorer, then mean ± sd AUC per group."""
+    """Markdown: one row per render; AUC [95 % CI] / AP per scorer, then mean ± sd AUC per group."""
     scorers, groups = merged["scorers"], merged["groups"]
     renders = next(iter(scorers.values()))["renders"]
     head = ["render", "episodes", "crashes", *scorers, *(f"{g}: mean ± sd" for g in groups)]
@@ -88,7 +125,9 @@ def table(merged: dict) -> str:
         cells = [render, str(r["episodes"]), str(r["crashes"])]
         for s in scorers.values():
             x = s["renders"][render]
-            cells.append(f"{_num(x['pre_impact_auc'])} / {_num(x['pre_impact_ap'])}")
+            ci = x.get("pre_impact_auc_ci95")
+            ci = f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else ""
+            cells.append(f"{_num(x['pre_impact_auc'])}{ci} / {_num(x['pre_impact_ap'])}")
         for g in groups.values():
             auc = g["renders"][render]["pre_impact_auc"]
             cells.append(f"{_num(auc['mean'])} ± {_num(auc['std'])}")
@@ -101,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("files", nargs="+", type=Path, help="bench_cameras.py --out files")
     parser.add_argument("--group", action="append", default=[], metavar="NAME=S1,S2,...",
                         help="scorers to average (e.g. one recipe's backbone seeds)")  # fmt: skip
+    parser.add_argument("--concat", action="store_true",
+                        help="join one benchmark's files split by renders (same scorers)")  # fmt: skip
     parser.add_argument("--out", type=Path, default=None, help="write the merged record here")
     args = parser.parse_args(argv)
     groups = {}
@@ -109,13 +150,19 @@ def main(argv: list[str] | None = None) -> int:
         if not sep or not members:
             parser.error(f"--group: expected NAME=S1,S2,..., got {item!r}")
         groups[name] = [m.strip() for m in members.split(",") if m.strip()]
+    results = [json.loads(p.read_text()) for p in args.files]
     try:
-        merged = merge([json.loads(p.read_text()) for p in args.files], groups)
+        if args.concat:
+            joined = concat(results)
+            if args.out:
+                atomic_write_json(args.out, joined, indent=2)
+            results = [joined]
+        merged = merge(results, groups)
     except (ValueError, KeyError, StopIteration) as err:
         print(f"summarize_cameras: error: {err}", file=sys.stderr)
         return 2
     print(table(merged))
-    if args.out:
+    if args.out and not args.concat:
         atomic_write_json(args.out, merged, indent=2)
     return 0
 

@@ -246,3 +246,20 @@ def test_readme_shows_the_per_scenario_tables_and_their_command(stems):
     assert table in readme, f"README.md does not show the per-scenario table:\n{table}"
     command = " ".join(f"docs/results/{s}.json" for s in stems) + " --scenarios"
     assert command in " ".join(readme.split()), f"README.md lacks `vlaad report {command}`"
+
+
+CAMERA_TABLES = [("cameras-matched-96", "cameras-stock-heads")]
+"""The README's merged camera-benchmark tables: the result files each merges (same episodes;
+``benchmarks/summarize_cameras.py A.json B.json``)."""
+
+
+@pytest.mark.parametrize("stems", CAMERA_TABLES, ids=[s[-1] for s in CAMERA_TABLES])
+def test_readme_shows_the_merged_camera_tables_and_their_command(stems):
+    summarize = benchmark("summarize_cameras")
+    docs = ROOT / "docs" / "results"
+    merged = summarize.merge([json.loads((docs / f"{s}.json").read_text()) for s in stems], {})
+    table = summarize.table(merged)
+    readme = (ROOT / "README.md").read_text()
+    assert table in readme, f"README.md does not show the merged camera table:\n{table}"
+    command = "summarize_cameras.py " + " ".join(f"docs/results/{s}.json" for s in stems)
+    assert command in " ".join(readme.replace("\\\n", " ").split())

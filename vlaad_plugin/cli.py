@@ -12,6 +12,10 @@ __all__ = ["main", "COMMANDS"]
 # (modules that serve several subcommands define `add_<name>_arguments` / `run_<name>` instead).
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("vlaad_plugin.collect.cli", "collect the highway-Collide clip dataset"),
+    "collect-stock": (
+        "vlaad_plugin.collect.stock_envs",
+        "collect clips from highway-env's own envs (gym.make ids), filmed by their own viewer",
+    ),
     "train": ("vlaad_plugin.training.cli", "train a VLAAD / VLAAD-MIL scorer on a manifest"),
     "evaluate": ("vlaad_plugin.training.cli", "evaluate a trained scorer on a manifest"),
     "train-ddp": (

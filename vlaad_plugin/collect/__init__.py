@@ -11,6 +11,14 @@ Shards (one episode: split, scenario, variant, role, seed) are independent and d
 a process pool or Ray tasks); `run_shards` is the retrying, manifest-writing shard loop over a
 `concurrent.futures.Executor` such as `RayExecutor`. The failing agent is pluggable through
 ``CollectConfig.failing_agent = "module:factory"``.
+
+`collect_stock` (`vlaad collect-stock`) collects highway-env's own registered envs instead of the
+project's worlds, filmed by their own viewer, in the same manifest format:
+
+```python
+from vlaad_plugin.collect import StockCollectConfig, collect_stock
+collect_stock(StockCollectConfig(env_ids=("roundabout-v0",), train_seeds=(3000, 96)), "runs/stock")
+```
 """
 
 from vlaad_plugin.collect.captions import (
@@ -40,6 +48,7 @@ from vlaad_plugin.collect.shards import (
     make_shards,
     run_shard,
 )
+from vlaad_plugin.collect.stock_envs import StockCollectConfig, collect_stock, stock_episode
 
 __all__ = [
     "PRESETS",
@@ -68,4 +77,7 @@ __all__ = [
     "frame_facts",
     "card_table",
     "write_card",
+    "StockCollectConfig",
+    "collect_stock",
+    "stock_episode",
 ]

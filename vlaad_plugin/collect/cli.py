@@ -10,7 +10,7 @@ from vlaad_plugin.collect.runner import collect
 from vlaad_plugin.executors import add_executor_arguments, executor_from_args
 from vlaad_plugin.sim.cameras import CAMERAS
 
-__all__ = ["add_arguments", "config_from_args", "run"]
+__all__ = ["add_arguments", "config_from_args", "parse_set", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -78,6 +78,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_executor_arguments(parser)  # --executor process|ray, --ray-address, --max-retries
 
 
+def parse_set(items: list[str]) -> dict:
+    """``--set KEY=JSON`` items as a dict of config changes (a value that is not JSON: a string)."""
+    changes = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set: expected KEY=JSON, got {item!r}")
+        try:
+            changes[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            changes[key] = raw  # a bare string
+    return changes
+
+
 def config_from_args(args: argparse.Namespace) -> CollectConfig:
     """The `CollectConfig` that parsed `vlaad collect` flags ask for: the preset, then
     ``--seed`` / ``--frame-size`` / ... / ``--camera`` / ``--record-oracle``, then each ``--set``."""
@@ -89,14 +103,7 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
         value = getattr(args, name)
         if value is not None:
             changes[name] = value
-    for item in args.set:
-        key, sep, raw = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--set: expected KEY=JSON, got {item!r}")
-        try:
-            changes[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            changes[key] = raw  # a bare string
+    changes.update(parse_set(args.set))
     if changes:
         config = type(config).from_dict({**config.to_dict(), **changes})
     return config

@@ -19,6 +19,7 @@ from vlaad_plugin.training.cache import CachedEmbeddings, load_manifest
 __all__ = ["training_frame_stats", "describe_source"]
 
 SIM_SOURCE = "highway-env"  # what `vlaad collect` writes as a record's source
+STOCK_ENV_SOURCE = "highway-env-stock-env"  # ... and `vlaad collect-stock` (stock_envs.SOURCE)
 
 
 def describe_source(records) -> str:
@@ -28,6 +29,8 @@ def describe_source(records) -> str:
         return "top-down renders of vlaad_plugin.sim"
     if sources == [SIM_SOURCE + "-stock"]:  # `vlaad collect --set camera=stock` / mixed
         return "stock highway-env renders of vlaad_plugin.sim"
+    if sources == [STOCK_ENV_SOURCE]:  # `vlaad collect-stock`
+        return "stock highway-env renders of highway-env's own envs"
     return "frames from " + ", ".join(sources)
 
 

@@ -1,0 +1,125 @@
+"""`vlaad collect-stock`: clips from highway-env's own envs, one driver for every clip."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+from vlaad_plugin.cli import main  # noqa: E402
+from vlaad_plugin.collect.stock_envs import (  # noqa: E402
+    SOURCE,
+    StockCollectConfig,
+    collect_stock,
+    stock_episode,
+)
+from vlaad_plugin.data import load_clip  # noqa: E402
+from vlaad_plugin.training.cache import load_manifest  # noqa: E402
+from vlaad_plugin.training.episodes import episode_camera, stitch_episodes  # noqa: E402
+from vlaad_plugin.training.frame_stats import describe_source  # noqa: E402
+
+# merge-v0 seed 3000 drives 40 frames without a crash and highway-fast-v0 seed 3031 crashes at
+# frame 37 (measured with highway-env 1.12.1), so the two cover both kinds of clip
+TINY = {"max_frames": 40, "clip_frames": 12, "augment": 1, "normal_clips_per_episode": 1,
+        "normal_stride_frames": 6, "base_range_s": [1.0, 2.0], "normal_margin_s": 1.0}  # fmt: skip
+
+
+def test_config_is_validated_with_clear_messages():
+    with pytest.raises(ValueError, match="env_ids: expected names from"):
+        StockCollectConfig(env_ids=("parking-v0",))
+    with pytest.raises(ValueError, match="the train and val seeds overlap"):
+        StockCollectConfig(train_seeds=(3000, 10), val_seeds=(3005, 2))
+    with pytest.raises(ValueError, match="train_seeds: expected at least one episode"):
+        StockCollectConfig(train_seeds=(3000, 0))
+    with pytest.raises(ValueError, match=r"clip_frames \(40\) exceeds max_frames \(20\)"):
+        StockCollectConfig(max_frames=20)
+    with pytest.raises(ValueError, match="driver: expected one of"):
+        StockCollectConfig(driver="expert")
+    with pytest.raises(ValueError, match="unknown keys"):
+        StockCollectConfig.from_dict({"envs": ["merge-v0"]})
+    cfg = StockCollectConfig(env_ids=("merge-v0",), train_seeds=(3, 2), val_seeds=(9, 1))
+    assert cfg.episodes() == [("train", "merge-v0", 3), ("train", "merge-v0", 4),
+                              ("val", "merge-v0", 9)]  # fmt: skip
+    assert StockCollectConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_an_episode_depends_on_its_env_and_seed_only():
+    """intersection-v0's reset changes IDMVehicle's class constants; they are restored, so an
+    episode driven after an intersection episode is the one driven first."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    before = {k: v for k, v in vars(IDMVehicle).items() if k.isupper()}
+    first = stock_episode("merge-v0", 3001, 12)
+    stock_episode("intersection-v0", 3001, 6)
+    assert {k: v for k, v in vars(IDMVehicle).items() if k.isupper()} == before
+    again = stock_episode("merge-v0", 3001, 12)
+    assert np.array_equal(first.frames, again.frames) and first.crash == again.crash
+    assert first.frames.shape[1:] == (150, 600, 3) and first.frames.dtype == np.uint8
+    assert first.camera["screen_height"] == 150 and first.camera["family"] == "stock"
+    with pytest.raises(ValueError, match="driver expected one of"):
+        stock_episode("merge-v0", 1, 4, driver="expert")
+
+
+def test_collection_writes_a_trainable_manifest_and_resumes_exactly(tmp_path):
+    cfg = StockCollectConfig(env_ids=("highway-fast-v0", "merge-v0"), train_seeds=(3031, 1),
+                             val_seeds=(3000, 1), **TINY)  # fmt: skip
+    full = collect_stock(cfg, tmp_path / "full", progress=False)
+    assert full["crashes"] == {"train": {"highway-fast-v0": [1, 1], "merge-v0": [0, 1]},
+                               "val": {"highway-fast-v0": [0, 1], "merge-v0": [0, 1]}}  # fmt: skip
+    man = load_manifest(tmp_path / "full" / "manifest.jsonl")
+    recs = {r.clip_id: r for r in man.records}
+    crash = [r for r in recs.values() if r.label == "collision"]
+    assert {r.clip_id for r in crash} == {"train-highway-fast-v0-s3031-c0",
+                                          "train-highway-fast-v0-s3031-c0a1"}  # fmt: skip
+    assert all(r.infraction["type"] == "vehicle" and r.source == SOURCE for r in crash)
+    assert describe_source(crash) == "stock highway-env renders of highway-env's own envs"
+    # the normal clip of the crashing episode ends >= normal_margin_s before the crash
+    normal = recs["train-highway-fast-v0-s3031-n0"]
+    assert normal.meta["episode_start_frame"] + 12 <= 37 - 4
+    # frames go on after the crash, so every cut fits: the episode is 38 + 10 frames
+    assert {r.meta["episode_frames"] for r in crash} == {48}
+    for r in recs.values():
+        clip = load_clip(r, man.root)
+        assert clip.shape == (12, *r.meta["frame_size"], 3)
+        assert episode_camera(r) == f"stock {r.meta['frame_size'][0]}x{r.meta['frame_size'][1]}"
+    # the crashing episode's stretches all place the collision at the crash
+    eps = [e for e in stitch_episodes(man.records) if e.collision_frame is not None]
+    assert {(e.start + e.collision_frame, e.scenario) for e in eps} == {(37, "highway-fast-v0")}
+    # killed after the second episode's clip but before its log entry, mid-way through the third
+    # episode's line: the resume re-runs episodes 2-4, skips the clip it has, gives the same bytes
+    part = tmp_path / "part"
+    shutil.copytree(tmp_path / "full", part)
+    log = json.loads((part / "episodes.json").read_text())
+    (part / "episodes.json").write_text(json.dumps(log[:1]))
+    lines = (part / "manifest.jsonl").read_text().splitlines(keepends=True)
+    assert len(lines) == 6  # 3 clips of the crash episode, 1 per crash-free episode
+    (part / "manifest.jsonl").write_text("".join(lines[:4]) + lines[4][:15])  # a torn line
+    again = collect_stock(cfg, part, resume=True, progress=False)
+    assert again["episodes_run"] == 3
+    full_bytes = (tmp_path / "full" / "manifest.jsonl").read_bytes()
+    assert (part / "manifest.jsonl").read_bytes() == full_bytes
+    with pytest.raises(ValueError, match="written by a different config"):
+        collect_stock(cfg.replace(augment=2), part, resume=True, progress=False)
+    before = (part / "collect_config.json").read_bytes()
+    with pytest.raises(FileExistsError):  # a fresh run over a collection, refused untouched
+        collect_stock(cfg.replace(augment=2), part, progress=False)
+    assert (part / "collect_config.json").read_bytes() == before
+
+
+def test_cli(tmp_path, capsys):
+    out = tmp_path / "c"
+    args = ["collect-stock", "--out", str(out), "--env", "merge-v0", "--train-seeds", "3000", "1",
+            "--val-seeds", "4000", "0", "--no-progress",
+            *(f"--set={k}={json.dumps(v)}" for k, v in TINY.items())]  # fmt: skip
+    assert main(args) == 0
+    assert "collected 1 new clips" in capsys.readouterr().out
+    saved = StockCollectConfig.from_dict(json.loads((out / "collect_config.json").read_text()))
+    assert saved.env_ids == ("merge-v0",) and saved.val_seeds == (4000, 0)
+    no_train = [*args[:5], "--train-seeds", "3000", "0", "--out", str(tmp_path / "d")]
+    with pytest.raises(ValueError, match="train_seeds: expected at least one episode"):
+        main(no_train)
