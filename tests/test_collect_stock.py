@@ -123,3 +123,26 @@ def test_cli(tmp_path, capsys):
     no_train = [*args[:5], "--train-seeds", "3000", "0", "--out", str(tmp_path / "d")]
     with pytest.raises(ValueError, match="train_seeds: expected at least one episode"):
         main(no_train)
+
+
+def test_a_process_that_rendered_still_dies_on_sigterm():
+    """SDL's signal handlers swallow SIGTERM and SIGINT once pygame has started; importing
+    vlaad_plugin.sim switches them off, so `kill` and Ctrl-C stop a collection."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, signal, time\n"
+        "import gymnasium as gym\n"
+        "import vlaad_plugin.collect.stock_envs\n"
+        "env = gym.make('merge-v0', render_mode='rgb_array')\n"
+        "env.reset(seed=0)\n"
+        "env.render()\n"  # pygame and SDL are up (until env.close())
+        "os.kill(os.getpid(), signal.SIGTERM)\n"
+        "time.sleep(5)\n"
+        "print('survived SIGTERM')\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "SDL_NO_SIGNAL_HANDLERS"}
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          timeout=120)  # fmt: skip
+    assert done.returncode == -15 and "survived" not in done.stdout, done.stderr[-2000:]

@@ -13,6 +13,9 @@ import os
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # before pygame initialises a display
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+# SDL's own SIGINT/SIGTERM handlers turn both into a quit event nobody reads: once highway-env had
+# rendered a frame, Ctrl-C and `kill` no longer stopped a collection or a demo
+os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
