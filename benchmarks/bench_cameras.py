@@ -18,7 +18,8 @@ Who drives (``--drivers``):
 - ``matched`` (the default): one driver for every episode of a world, so a crash and a
   crash-free episode differ only in how the episode went, never in who drove. The sim: the
   degraded expert on every seed. The stock envs: highway-env's own IDM/MOBIL driving the ego,
-  with lapses (`LAPSE`, `vlaad_plugin.collect.stock_envs`, the driver of `vlaad collect-stock`): after a 3 s grace period, onsets at 0.3 Hz, each 2-6 s long, during
+  with lapses (`LAPSE`; `vlaad_plugin.collect.stock_envs`, also the driver of `vlaad
+  collect-stock`): after a 3 s grace period, onsets at 0.3 Hz, each 2-6 s long, during
   which it keeps its lane, ignores the traffic and accelerates at 3 m/s^2. Over 16 probe seeds
   (2000-2015, not the benchmark's) it crashed in 10 highway-fast, 7 merge, 4 roundabout and
   13 intersection episodes; the figures were chosen on crash rates only, before any scorer ran.
@@ -50,9 +51,9 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 import numpy as np  # noqa: E402
 
 from vlaad_plugin import pretrained  # noqa: E402
-from vlaad_plugin.collect.stock_envs import LAPSE, stock_episode  # noqa: E402
+from vlaad_plugin.collect.stock_envs import LAPSE, ROAD_TYPES, stock_episode  # noqa: E402
 
-STOCK = ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0")
+STOCK = tuple(ROAD_TYPES)  # highway-fast-v0, merge-v0, roundabout-v0, intersection-v0
 SIM = ("highway", "highway-blocked", "merge", "roundabout", "intersection")
 SIM_SEED = 9_000_000  # far from every collection seed (held out)
 OWN, OWN_STOCK = "vlaad_plugin.sim, own render", "vlaad_plugin.sim, stock camera"

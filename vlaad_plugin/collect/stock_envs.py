@@ -141,7 +141,10 @@ def stock_episode(
         post_crash_frames: frames filmed after a crash (the env keeps running; highway-env
             stops a crashed vehicle where it is), so a clip can hold the crash mid-way.
         driver: ``"lapsing"`` (IDM with `LAPSE`), ``"idm"`` (IDM without lapses) or
-            ``"random"`` (uniformly random meta-actions, no IDM).
+            ``"random"`` (uniformly random meta-actions, no IDM). With IDM the ego is handed to
+            highway-env's `IDMVehicle` (same pose, speed and lane; the IDLE actions sent are
+            ignored): IDLE alone keeps its speed into the car ahead (15 of 16 highway-fast
+            episodes crashed).
 
     Returns:
         A `StockEpisode`.
