@@ -69,6 +69,12 @@ def test_collection_writes_a_trainable_manifest_and_resumes_exactly(tmp_path):
     cfg = StockCollectConfig(env_ids=("highway-fast-v0", "merge-v0"), train_seeds=(3031, 1),
                              val_seeds=(3000, 1), **TINY)  # fmt: skip
     full = collect_stock(cfg, tmp_path / "full", progress=False)
+    assert full["cuts_dropped"] == 0  # the crash at 37 leaves room for every cut
+    early = collect_stock(cfg.replace(env_ids=("highway-fast-v0",), val_seeds=(0, 0),
+                                      clip_frames=40, base_range_s=(9.5, 9.75)),
+                          tmp_path / "early", progress=False)  # fmt: skip
+    assert early["cuts_dropped"] == 1  # the base cut needs 38+ frames before the crash at 37
+    assert early["clips_total"] == 1  # the re-cut
     assert full["crashes"] == {"train": {"highway-fast-v0": [1, 1], "merge-v0": [0, 1]},
                                "val": {"highway-fast-v0": [0, 1], "merge-v0": [0, 1]}}  # fmt: skip
     man = load_manifest(tmp_path / "full" / "manifest.jsonl")

@@ -316,8 +316,9 @@ class StockCollectConfig(StrictConfig):
 
 
 def _episode_clips(config: StockCollectConfig, split: str, env_id: str, seed: int,
-                   ep: StockEpisode, captioner: Captioner) -> list[tuple[ClipRecord, int]]:  # fmt: skip
-    """The clips of one episode: (record, first episode frame) pairs, collision clips first."""
+                   ep: StockEpisode, captioner: Captioner) -> tuple[list, int]:  # fmt: skip
+    """The clips of one episode, collision clips first, as (record, first episode frame) pairs,
+    and the number of collision cuts dropped (no room for them inside the episode)."""
     L, fps = config.clip_frames, float(CONTROL_HZ)
     road = ROAD_TYPES[env_id]
     base = f"{split}-{env_id}-s{seed}"
@@ -334,10 +335,10 @@ def _episode_clips(config: StockCollectConfig, split: str, env_id: str, seed: in
         rel = f"clips/{clip_id}{config.frame_format}"
         return ClipRecord(clip_id=clip_id, frames=rel, meta=meta, **common, **fields), start
 
-    out = []
+    out, dropped = [], 0
     usable = len(ep.frames)
     if ep.crash is not None:
-        cuts, _ = collision_cuts(
+        cuts, dropped = collision_cuts(
             ep.crash, len(ep.frames), clip_frames=L, augment=config.augment, rng=rng,
             base_range=position_range(L, *config.base_range_s, in_seconds=True, fps=fps),
             aug_range=position_range(L, *config.aug_range, in_seconds=False, fps=fps),
@@ -356,13 +357,14 @@ def _episode_clips(config: StockCollectConfig, split: str, env_id: str, seed: in
         caption = captioner.normal(ep.facts[cut.start : cut.start + L], road, cap_rng)
         out.append(record(f"{base}-n{cut.index}", cut.start, label="normal", caption=caption,
                           parent_id=f"{base}-n"))  # fmt: skip
-    return out
+    return out, dropped
 
 
 def collect_stock(config: StockCollectConfig, out_dir: str | os.PathLike, *, resume: bool = False,
                   progress: bool = True) -> dict:  # fmt: skip
     """Collect ``config`` into ``out_dir`` (layout in the module docstring); returns a summary
-    (episodes run, clips written, crashes per split and env, seconds)."""
+    (episodes run, clips written, crashes per split and env, collision cuts dropped at the
+    episodes' start, seconds)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path, log_path = out / "collect_config.json", out / "episodes.json"
@@ -384,7 +386,8 @@ def collect_stock(config: StockCollectConfig, out_dir: str | os.PathLike, *, res
         for i, (split, env_id, seed) in enumerate(todo):
             ep = stock_episode(env_id, seed, config.max_frames, driver=config.driver,
                                post_crash_frames=config.post_crash_frames)  # fmt: skip
-            for rec, start in _episode_clips(config, split, env_id, seed, ep, captioner):
+            clips, dropped = _episode_clips(config, split, env_id, seed, ep, captioner)
+            for rec, start in clips:
                 if rec.clip_id in writer:  # written before an interruption
                     continue
                 clip = ep.frames[start : start + config.clip_frames]  # (L, H, W, 3)
@@ -392,7 +395,8 @@ def collect_stock(config: StockCollectConfig, out_dir: str | os.PathLike, *, res
                 writer.append(rec)
                 written += 1
             done.append({"split": split, "env_id": env_id, "seed": seed,
-                         "frames": len(ep.frames), "crash": ep.crash})  # fmt: skip
+                         "frames": len(ep.frames), "crash": ep.crash,
+                         "cuts_dropped": dropped})  # fmt: skip
             atomic_write_json(log_path, done, indent=1)
             if progress:
                 print(f"\rcollect-stock {i + 1}/{len(todo)} episodes, {len(writer)} clips",
@@ -407,7 +411,8 @@ def collect_stock(config: StockCollectConfig, out_dir: str | os.PathLike, *, res
         c[0] += d["crash"] is not None
         c[1] += 1
     return {"episodes_run": len(todo), "clips_written": written, "clips_total": len(writer),
-            "crashes": crashes, "seconds": time.perf_counter() - t0}  # fmt: skip
+            "crashes": crashes, "cuts_dropped": sum(d.get("cuts_dropped", 0) for d in done),
+            "seconds": time.perf_counter() - t0}  # fmt: skip
 
 
 def add_arguments(parser) -> None:
@@ -440,5 +445,6 @@ def run(args) -> int:
                         for split, envs in summary["crashes"].items())  # fmt: skip
     print(f"collected {summary['clips_written']} new clips ({summary['clips_total']} in total) "
           f"from {summary['episodes_run']} episodes in {summary['seconds']:.1f} s; crashes "
-          f"{crashes}; manifest {args.out}/manifest.jsonl")  # fmt: skip
+          f"{crashes}; {summary['cuts_dropped']} collision cuts dropped (a crash too early for "
+          f"them); manifest {args.out}/manifest.jsonl")  # fmt: skip
     return 0
