@@ -248,7 +248,7 @@ def test_readme_shows_the_per_scenario_tables_and_their_command(stems):
     assert command in " ".join(readme.split()), f"README.md lacks `vlaad report {command}`"
 
 
-CAMERA_TABLES = [("cameras-matched-96", "cameras-stock-heads")]
+CAMERA_TABLES = [("cameras-matched-96", "cameras-stock-heads"), ("cameras-stock-heads-full",)]
 """The README's merged camera-benchmark tables: the result files each merges (same episodes;
 ``benchmarks/summarize_cameras.py A.json B.json``)."""
 
@@ -260,6 +260,7 @@ def test_readme_shows_the_merged_camera_tables_and_their_command(stems):
     merged = summarize.merge([json.loads((docs / f"{s}.json").read_text()) for s in stems], {})
     table = summarize.table(merged)
     readme = (ROOT / "README.md").read_text()
-    assert table in readme, f"README.md does not show the merged camera table:\n{table}"
+    indented = "\n".join("  " + line for line in table.splitlines())  # inside a bullet
+    assert table in readme or indented in readme, f"README.md lacks the camera table:\n{table}"
     command = "summarize_cameras.py " + " ".join(f"docs/results/{s}.json" for s in stems)
     assert command in " ".join(readme.replace("\\\n", " ").split())
