@@ -40,6 +40,10 @@ def test_config_is_validated_with_clear_messages():
         StockCollectConfig(max_frames=20)
     with pytest.raises(ValueError, match="driver: expected one of"):
         StockCollectConfig(driver="expert")
+    with pytest.raises(ValueError, match="normal_margin_s: expected"):
+        StockCollectConfig(normal_margin_s=-1.0)
+    with pytest.raises(ValueError, match="frame_format: expected one of"):
+        StockCollectConfig(frame_format=".mp4")
     with pytest.raises(ValueError, match="unknown keys"):
         StockCollectConfig.from_dict({"envs": ["merge-v0"]})
     cfg = StockCollectConfig(env_ids=("merge-v0",), train_seeds=(3, 2), val_seeds=(9, 1))

@@ -33,13 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
+from vlaad_plugin._checks import check_number
 from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.collect.captions import Captioner, frame_facts
 from vlaad_plugin.collect.cli import parse_set
 from vlaad_plugin.collect.clips import collision_cuts, normal_windows, position_range
+from vlaad_plugin.data.manifest import STOCK_ENV_SOURCE as SOURCE
 from vlaad_plugin.data.manifest import ClipRecord, ManifestWriter
 from vlaad_plugin.data.video import write_frames
-from vlaad_plugin.strict import StrictConfig, check_int
+from vlaad_plugin.strict import StrictConfig, check_choice, check_int
 
 __all__ = [
     "CONTROL_HZ",
@@ -66,7 +68,6 @@ LAPSE = {"grace_s": 3.0, "rate_hz": 0.3, "duration_s": (2.0, 6.0), "acceleration
 ``duration_s`` draw, at ``acceleration`` m/s^2. Chosen on crash rates of 16 probe seeds
 (2000-2015: 10 highway-fast, 7 merge, 4 roundabout, 13 intersection crashes in 20 s)."""
 DRIVERS = ("lapsing", "idm", "random")
-SOURCE = "highway-env-stock-env"
 _SPLITS = ("train", "val", "test")
 
 
@@ -280,20 +281,9 @@ class StockCollectConfig(StrictConfig):
                 f"StockCollectConfig: clip_frames ({self.clip_frames}) exceeds max_frames "
                 f"({self.max_frames})"
             )
-        if not (isinstance(self.normal_margin_s, int | float) and self.normal_margin_s >= 0):
-            raise ValueError(
-                f"StockCollectConfig.normal_margin_s: expected a number >= 0, got "
-                f"{self.normal_margin_s!r}"
-            )
-        if self.driver not in DRIVERS:
-            raise ValueError(
-                f"StockCollectConfig.driver: expected one of {DRIVERS}, got {self.driver!r}"
-            )
-        if self.frame_format not in (".avi", ".mkv", ""):
-            raise ValueError(
-                f"StockCollectConfig.frame_format: expected '.avi', '.mkv' or '', got "
-                f"{self.frame_format!r}"
-            )
+        check_number(self, "normal_margin_s", minimum=0.0)
+        check_choice(self, "driver", DRIVERS)
+        check_choice(self, "frame_format", (".avi", ".mkv", ""))  # "": a PNG folder
         # the clip rules fail here, not after the first episode
         position_range(self.clip_frames, *self.base_range_s, in_seconds=True, fps=CONTROL_HZ)
         position_range(self.clip_frames, *self.aug_range, in_seconds=False, fps=CONTROL_HZ)

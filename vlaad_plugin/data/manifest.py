@@ -34,12 +34,15 @@ __all__ = [
     "ClipRecord",
     "read_manifest",
     "ManifestWriter",
+    "STOCK_ENV_SOURCE",
 ]
 
 LABELS = ("collision", "normal")
 SPLITS = ("train", "val", "test")
 INFRACTION_TYPES = ("vehicle", "pedestrian", "layout", "offroad")
 _REQUIRED_INFRACTION_KEYS = ("type", "frame", "message", "scenario")
+STOCK_ENV_SOURCE = "highway-env-stock-env"
+"""The ``source`` of clips from highway-env's own registered envs (`vlaad collect-stock`)."""
 _CLIP_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 
 
