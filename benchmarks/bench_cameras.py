@@ -41,6 +41,7 @@ from its training manifest first (in memory only; one family per source and fram
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import time
 import warnings
@@ -101,13 +102,13 @@ def _load_scorer(path: str, cache_dir: str | None):
     return scorer
 
 
-def _stock_episode(env_id: str, seed: int, max_frames: int, drivers: str):
+def _stock_episode(env_id: str, seed: int, max_frames: int, drivers: str, scaling: float):
     """(frames (L, H, W, 3), crash frame or None) of one stock episode: highway-env's own
     `IDMVehicle` drives the ego with lapses on every seed (``matched``), or without lapses on odd
     seeds and uniformly random meta-actions, no IDM, on even seeds (``split``)
     (`vlaad_plugin.collect.stock_envs.stock_episode`, the driver of `vlaad collect-stock`)."""
     driver = "lapsing" if drivers == "matched" else ("random" if seed % 2 == 0 else "idm")
-    ep = stock_episode(env_id, seed, max_frames, driver=driver)
+    ep = stock_episode(env_id, seed, max_frames, driver=driver, scaling=scaling)
     return ep.frames, ep.crash
 
 
@@ -245,10 +246,14 @@ def _episodes(args, size: int) -> list[tuple[tuple[str, ...], np.ndarray, int | 
                                              args.drivers)  # fmt: skip
             eps.append(((OWN,), own, crash))
             eps.append(((OWN_STOCK, f"{OWN_STOCK} ({scenario})"), stock, crash))
-    for env_id in args.stock_envs:
+    for env_id, scaling in itertools.product(args.stock_envs, args.stock_scaling):
+        render = (
+            f"{env_id} stock default" if scaling == 1 else f"{env_id} stock, scaling ×{scaling:g}"
+        )
         for ep in range(args.stock_episodes or args.episodes):
-            frames, crash = _stock_episode(env_id, 1000 + ep, args.max_frames, args.drivers)
-            eps.append(((f"{env_id} stock default",), frames, crash))
+            frames, crash = _stock_episode(env_id, 1000 + ep, args.max_frames, args.drivers,
+                                           scaling)  # fmt: skip
+            eps.append(((render,), frames, crash))
             if args.squashed:
                 eps.append(((f"{env_id} squashed",), _squash(frames, size), crash))
     return eps
@@ -277,6 +282,9 @@ def main(argv: list[str] | None = None) -> dict:
                         help="per stock env (default: --episodes)")  # fmt: skip
     parser.add_argument("--stock-envs", nargs="*", choices=STOCK, default=list(STOCK),
                         help="stock envs to run (default: all four; none: the sim only)")  # fmt: skip
+    parser.add_argument("--stock-scaling", nargs="+", type=float, default=[1.0], metavar="F",
+                        help="the stock viewer's scaling, as multiples of each env's default "
+                        "(default: 1; the same episodes are filmed at each)")  # fmt: skip
     parser.add_argument("--drivers", choices=DRIVERS, default="matched",
                         help="one driver for every episode, or failing / careful by seed parity")  # fmt: skip
     parser.add_argument("--max-frames", type=int, default=40, help="frames per episode (4 Hz)")
@@ -306,6 +314,7 @@ def main(argv: list[str] | None = None) -> dict:
         "drivers": args.drivers,
         "lapse": LAPSE if args.drivers == "matched" else None,
         "stock_envs": list(args.stock_envs),
+        "stock_scaling": list(args.stock_scaling),
         "seeds": {
             "stock": [1000, 1000 + (args.stock_episodes or args.episodes) - 1],
             "sim": [SIM_SEED, SIM_SEED + args.episodes - 1],

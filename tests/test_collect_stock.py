@@ -69,6 +69,19 @@ def test_an_episode_depends_on_its_env_and_seed_only():
         stock_episode("merge-v0", 1, 4, driver="expert")
 
 
+def test_another_scaling_films_the_same_episode():
+    """The viewer's scaling changes the pixels only: the crash, the scene facts and the frame
+    size stay (highway-fast-v0 seed 3031 crashes at frame 37)."""
+    stock = stock_episode("highway-fast-v0", 3031, 40)
+    near = stock_episode("highway-fast-v0", 3031, 40, scaling=1.25)
+    assert stock.crash == near.crash == 37 and stock.facts == near.facts
+    assert near.frames.shape == stock.frames.shape and not np.array_equal(near.frames, stock.frames)
+    assert near.camera["scaling"] == pytest.approx(1.25 * stock.camera["scaling"])
+    for bad in (0, -1.0, float("inf"), float("nan"), True, "2"):
+        with pytest.raises(ValueError, match="scaling expected a finite number > 0"):
+            stock_episode("merge-v0", 1, 4, scaling=bad)
+
+
 def test_collection_writes_a_trainable_manifest_and_resumes_exactly(tmp_path):
     cfg = StockCollectConfig(env_ids=("highway-fast-v0", "merge-v0"), train_seeds=(3031, 1),
                              val_seeds=(3000, 1), **TINY)  # fmt: skip
@@ -79,6 +92,12 @@ def test_collection_writes_a_trainable_manifest_and_resumes_exactly(tmp_path):
                           tmp_path / "early", progress=False)  # fmt: skip
     assert early["cuts_dropped"] == 1  # the base cut needs 38+ frames before the crash at 37
     assert early["clips_total"] == 1  # the re-cut
+    card = (tmp_path / "early" / "DATASET.md").read_text()  # the dataset card counts the drop
+    assert "collision events: 1; 1 collision cuts dropped" in card
+    assert "- train crashes: highway-fast-v0 1/1 episodes" in card
+    assert "filmed by their own viewer (highway-fast-v0 150x600) at 4 Hz" in card
+    assert "| Training | 1 | 0 | 0 | 1 | 1 | yes | 40 |" in card
+    assert json.loads(card.split("```json")[1].split("```")[0])["base_range_s"] == [9.5, 9.75]
     assert full["crashes"] == {"train": {"highway-fast-v0": [1, 1], "merge-v0": [0, 1]},
                                "val": {"highway-fast-v0": [0, 1], "merge-v0": [0, 1]}}  # fmt: skip
     man = load_manifest(tmp_path / "full" / "manifest.jsonl")
@@ -119,6 +138,37 @@ def test_collection_writes_a_trainable_manifest_and_resumes_exactly(tmp_path):
     with pytest.raises(FileExistsError):  # a fresh run over a collection, refused untouched
         collect_stock(cfg.replace(augment=2), part, progress=False)
     assert (part / "collect_config.json").read_bytes() == before
+
+
+def test_workers_and_a_scaling_range_give_the_same_collection(tmp_path):
+    """Two processes write what one writes, byte for byte; each episode's viewer scaling is
+    drawn from the range by its env and seed alone, and the card says so."""
+    cfg = StockCollectConfig(env_ids=("highway-fast-v0", "merge-v0"), train_seeds=(3031, 1),
+                             val_seeds=(3000, 1), scaling_range=(0.8, 1.25), **TINY)  # fmt: skip
+    one = collect_stock(cfg, tmp_path / "one", progress=False)
+    two = collect_stock(cfg, tmp_path / "two", progress=False, workers=2)
+    assert one["clips_total"] == two["clips_total"] == 6
+    for name in ("manifest.jsonl", "episodes.json", "DATASET.md"):
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes()
+    man = load_manifest(tmp_path / "two" / "manifest.jsonl")
+    stock = {"highway-fast-v0": 5.5, "merge-v0": 5.5}  # px/m, the envs' stock viewers
+    for r in man.records:
+        factor = cfg.episode_scaling(r.scenario, r.seed)
+        assert 0.8 <= factor <= 1.25 and factor != 1.0
+        assert r.meta["camera"]["scaling"] == pytest.approx(stock[r.scenario] * factor)
+        name = f"clips/{r.clip_id}.avi"
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes()
+    assert (
+        "scaling drawn log-uniformly per episode from 0.8-1.25"
+        in (tmp_path / "two" / "DATASET.md").read_text()
+    )
+    assert StockCollectConfig().episode_scaling("merge-v0", 3) == 1.0  # (1, 1): stock exactly
+    for bad in ((0, 1), (1.25, 0.8), (1, float("inf")), (1,)):
+        with pytest.raises(ValueError, match="scaling_range: expected"):
+            StockCollectConfig(scaling_range=bad)
+    with pytest.raises(ValueError, match="workers: expected an int >= 1"):
+        collect_stock(cfg, tmp_path / "bad", progress=False, workers=0)
+    assert not (tmp_path / "bad").exists()
 
 
 def test_cli(tmp_path, capsys):

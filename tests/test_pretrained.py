@@ -1,6 +1,7 @@
 """The scorers that ship with the package (`vlaad_plugin.pretrained`): names, resolution, loading
 by name offline, `vlaad evaluate --run highway-embedded`, `vlaad demo --scorers shipped`, and the
-second one, `highway-cameras`, on highway-env's stock frames; the build's recipes and checks."""
+second and third, `highway-cameras` and `highway-stock`, on highway-env's stock frames; the build's
+recipes and checks."""
 
 from __future__ import annotations
 
@@ -31,7 +32,9 @@ torch.set_num_threads(1)
 
 NAME = "highway-embedded"
 CAMERAS = "highway-cameras"
-SHIPPED = (NAME, CAMERAS)
+STOCK = "highway-stock"
+SHIPPED = (NAME, CAMERAS, STOCK)
+SIM_RENDER = (NAME, CAMERAS)  # the shipped scorers trained on the project's own render
 
 
 @pytest.fixture(scope="module")
@@ -136,6 +139,40 @@ def test_stock_highway_frames_pass_the_camera_scorer_and_warn_on_the_sim_only_on
     assert len(caught) == 1 and caught[0].startswith("frames are 150×600, trained on 128×128")
 
 
+def test_the_stock_scorer_is_new_heads_on_the_camera_scorers_frozen_backbone():
+    document = json.loads((pretrained.resolve(STOCK) / "config.json").read_text())
+    sizes = [(f["frame_height"], f["frame_width"]) for f in document[FRAME_STATS_KEY]["families"]]
+    assert sizes == [(150, 600), (600, 600)]  # the four stock envs' two viewer sizes
+    info = pretrained.shipped_info(STOCK)
+    assert info["train_args"] == list(recipes.RECIPES[STOCK].train_args)
+    assert "--name highway-stock" in info["command"]
+    stock, cameras = VLAADScorer.from_pretrained(STOCK), VLAADScorer.from_pretrained(CAMERAS)
+    torch.testing.assert_close(
+        stock.video_encoder.state_dict(), cameras.video_encoder.state_dict(), rtol=0, atol=0
+    )
+
+
+def test_stock_env_frames_pass_the_stock_scorer_and_the_sim_render_warns(
+    stock_highway_frames, sim_frames
+):
+    """highway-fast-v0 (150 x 600) and roundabout-v0 (600 x 600) renders are what it was
+    trained on (silent); the project's own 128 px render is not (one warning, naming both)."""
+    from vlaad_plugin.collect import stock_episode
+
+    roundabout = stock_episode("roundabout-v0", 7, max_frames=6, driver="idm").frames
+    assert roundabout.shape[1:] == (600, 600, 3)
+    token = RiskToken.from_pretrained(STOCK, frame_stride=1)
+    assert _foreign(token, stock_highway_frames) == []
+    assert np.isfinite(float(token.step(stock_highway_frames[0])))
+    checked = token.frame_check.checks
+    token.reset()  # another frame size: a new stream, checked again
+    assert _foreign(token, roundabout, ticks=12) == []
+    assert token.frame_check.checks >= checked + 8
+    caught = _foreign(RiskToken.from_pretrained(STOCK, frame_stride=1), sim_frames)
+    assert len(caught) == 1 and caught[0].startswith("frames are 128×128, trained on 150×600")
+    assert "600×600" in caught[0]
+
+
 def test_the_camera_scorer_exports_for_the_stock_viewer_and_matches_torch(
     stock_highway_frames, tmp_path
 ):
@@ -159,7 +196,7 @@ def test_noise_still_warns_on_the_camera_scorer():
     assert len(caught) == 1 and "colours differ" in caught[0]
 
 
-@pytest.mark.parametrize("name", SHIPPED)
+@pytest.mark.parametrize("name", SIM_RENDER)
 def test_token_loads_by_name_and_gives_a_finite_risk_without_warning(name, sim_frames):
     token = RiskToken.from_pretrained(name, frame_stride=5)
     assert token.frame_check is not None
@@ -183,14 +220,23 @@ def test_card_quotes_the_shipped_streaming_metrics(name):
     means = stream["variants"][recipe.main_variant]["mean_std"]
     assert f"{means['window_auc']['mean']:.3f}" in card
     assert f"{means['window_ap']['mean']:.3f}" in card
-    collect_command = f"vlaad collect {' '.join(recipe.collect_args)}"
-    for needed in (collect_command, recipe.command, "Known limits", "not supported"):
+    texts = (
+        recipe.collect_command,
+        recipe.command,
+        recipe.frames,
+        recipe.why,
+        recipe.determinism,
+        recipe.frames_limit,
+        "Known limits",
+        "not supported",
+    )
+    for needed in texts:  # the card is current with its recipe
         assert needed in card, needed
     cameras = stream["variants"][recipe.main_variant]["per_seed"][0].get("per_camera") or {}
     for camera, m in cameras.items():  # the per-camera table of a multi-camera scorer
         row = f"| {camera} | {m['n_collision_events']} | {m['n_collision_free']} | "
         assert f"{row}{m['window_auc']:.3f} |" in card, camera
-    assert (name == CAMERAS) == bool(cameras)
+    assert (name in (CAMERAS, STOCK)) == bool(cameras)  # the multi-camera ones
 
 
 def test_evaluate_a_shipped_name_writes_a_copy(tmp_path, capsys):
@@ -321,7 +367,7 @@ def test_build_refuses_another_collection_or_variant_or_a_foreign_out_dir(tmp_pa
 
 
 def test_recipes_collect_what_their_commands_say():
-    embedded, cameras = (recipes.RECIPES[n].collect_config() for n in SHIPPED)
+    embedded, cameras, stock = (recipes.RECIPES[n].collect_config() for n in SHIPPED)
     assert (embedded.name, embedded.seed, embedded.camera) == ("medium", 0, "sim")
     assert (cameras.name, cameras.seed, cameras.camera) == ("large", 0, "mixed")
     assert cameras.camera_scaling_range == (0.8, 1.25) and cameras.camera_centering_jitter == 0.05
@@ -331,6 +377,14 @@ def test_recipes_collect_what_their_commands_say():
         ["name", "camera", "camera_scaling_range", "camera_centering_jitter", "record_oracle",
          "failure_episodes", "val_failure_episodes", "test_failure_episodes"]
     )  # fmt: skip
+    assert stock.env_ids == ("highway-fast-v0", "merge-v0", "roundabout-v0", "intersection-v0")
+    assert (stock.train_seeds, stock.val_seeds, stock.test_seeds) == ((3000, 96), (4000, 24),
+                                                                     (5000, 24))  # fmt: skip
+    assert stock.differing_fields(stock.to_dict()) == []
+    assert stock.differing_fields({**stock.to_dict(), "augment": 3}) == ["augment"]
+    assert recipes.RECIPES[STOCK].collect_command.startswith("vlaad collect-stock --train-seeds")
+    with pytest.raises(ValueError, match="collector must be one of"):
+        dataclasses.replace(recipes.RECIPES[STOCK], collector="collect-dashcam")
 
 
 def test_a_recipe_names_its_main_head_once():

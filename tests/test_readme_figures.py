@@ -248,7 +248,11 @@ def test_readme_shows_the_per_scenario_tables_and_their_command(stems):
     assert command in " ".join(readme.split()), f"README.md lacks `vlaad report {command}`"
 
 
-CAMERA_TABLES = [("cameras-matched-96", "cameras-stock-heads"), ("cameras-stock-heads-full",)]
+CAMERA_TABLES = [
+    ("cameras-matched-96", "cameras-highway-stock", "cameras-stock-range-heads"),
+    ("cameras-highway-stock-scaling", "cameras-stock-range-heads-scaling"),
+    ("cameras-stock-heads-full",),
+]
 """The README's merged camera-benchmark tables: the result files each merges (same episodes;
 ``benchmarks/summarize_cameras.py A.json B.json``)."""
 

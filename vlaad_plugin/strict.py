@@ -147,6 +147,12 @@ class StrictConfig:
         """Every field as plain JSON types (tuples as lists)."""
         return _plain(self)
 
+    def differing_fields(self, recorded: Mapping[str, Any]) -> list[str]:
+        """The keys (sorted) where ``recorded`` (a saved `to_dict`, e.g. a collection's
+        ``collect_config.json``) differs from this config; empty when the two are the same."""
+        mine = self.to_dict()
+        return sorted(k for k in set(mine) | set(recorded) if mine.get(k) != recorded.get(k))
+
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Self:
         """Rebuild from `to_dict`'s output; unknown keys are an error, never ignored.

@@ -11,7 +11,7 @@ from vlaad_plugin._io import atomic_write_text
 from vlaad_plugin.collect.config import CollectConfig
 from vlaad_plugin.data.manifest import read_manifest
 
-__all__ = ["card_table", "write_card"]
+__all__ = ["card_table", "write_card", "write_stock_card"]
 
 
 def card_table(records) -> list[dict]:
@@ -83,33 +83,11 @@ def write_card(out_dir: str | os.PathLike, config: CollectConfig, shard_entries:
         f"{config.control_hz} Hz, physics at {config.simulation_hz} Hz), {config.clip_frames} frames "
         "per clip, stored losslessly.",
         "",
-        "## Collision clips (the paper's Table 1 columns)",
-        "",
-        "| Split | Veh. Coll. | Ped. Coll. | Lay. Coll. | Total Clips | Unique Scenarios | Captions | Frames |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        tick = "yes" if r["captions"] else "no"
-        lines.append(
-            f"| {r['split']} | {r['vehicle']} | {r['pedestrian']} | {r['layout']} | {r['collision_clips']} | "
-            f"{r['unique_scenarios']} | {tick} | {_k(r['frames'])} |"
-        )
-    lines += [
-        "",
-        "Lay. Coll. counts static obstacles (stalled objects, the ramp-end barrier) and leaving the road "
-        "(the roadside stops the car). Each collision event gives one base clip (collision between "
-        f"{config.base_range_s[0]} s and {config.base_range_s[1]} s) and up to {config.augment} re-cuts "
-        f"with the collision at a uniform position in [{config.aug_range[0]}, {config.aug_range[1]}] of the clip.",
-        "",
-        "## Normal clips",
-        "",
-        "| Split | Normal Clips | Frames |",
-        "|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(f"| {r['split']} | {r['normal_clips']} | {_k(r['normal_frames'])} |")
-    lines += [
-        "",
+        *_clip_tables(
+            rows,
+            "Lay. Coll. counts static obstacles (stalled objects, the ramp-end barrier) and "
+            "leaving the road (the roadside stops the car). " + _cuts_text(config),
+        ),
         "## Collection",
         "",
         f"- collision events: {rows[-1]['events']} ({crashed} from {len(fail)} failing-agent "
@@ -129,13 +107,91 @@ def write_card(out_dir: str | os.PathLike, config: CollectConfig, shard_entries:
         ),  # fmt: skip
         "- splits are by scenario configuration and seed, never by clip",
         "",
-        "## Exact collection config",
+    ]
+    return _write(out, lines, config)
+
+
+def write_stock_card(out_dir: str | os.PathLike, config, crashes: dict, cuts_dropped: int) -> Path:
+    """Write ``out_dir/DATASET.md`` of a `vlaad collect-stock` collection (``config``: its
+    `StockCollectConfig`) atomically from its manifest, the crashes per split and env
+    (``{split: {env_id: [crashed, episodes]}}``) and the collision cuts dropped."""
+    out = Path(out_dir)
+    records = read_manifest(out / "manifest.jsonl")
+    rows = card_table(records)
+    sizes: dict[str, set] = {}
+    for r in records:
+        sizes.setdefault(r.scenario, set()).add("x".join(map(str, r.meta["frame_size"])))
+    seeds = {s: getattr(config, f"{s}_seeds") for s in ("train", "val", "test")}
+    lines = [
+        "# Stock highway-env clips (`vlaad collect-stock`)",
         "",
-        "```json",
-        json.dumps(config.to_dict(), indent=2, sort_keys=True),
-        "```",
+        "Collision and normal driving clips from highway-env's own registered envs, as "
+        '`gym.make(env_id, render_mode="rgb_array")` gives them, filmed by their own viewer ('
+        + ", ".join(f"{e} {'/'.join(sorted(v))}" for e, v in sorted(sizes.items()))
+        + f") at 4 Hz{_scaling_text(config)}, {config.clip_frames} frames per clip, stored "
+        "losslessly. Every episode of "
+        f"every split has the same driver (`{config.driver}`), so a collision clip and a normal "
+        "clip differ in how the episode went, never in who drove.",
+        "",
+        *_clip_tables(rows, _cuts_text(config)),
+        "## Collection",
+        "",
+        *(
+            f"- {split} crashes: "
+            + ", ".join(f"{e} {c}/{n} episodes" for e, (c, n) in envs.items())
+            for split, envs in crashes.items()
+        ),
+        f"- collision events: {rows[-1]['events']}; {cuts_dropped} collision cuts dropped (a "
+        "crash too early for them)",
+        "- reset seeds per env: "
+        + ", ".join(f"{s} {a}-{a + n - 1}" for s, (a, n) in seeds.items() if n),
+        "- splits are by seed, never by clip",
         "",
     ]
+    return _write(out, lines, config)
+
+
+def _scaling_text(config) -> str:
+    lo, hi = config.scaling_range
+    if (lo, hi) == (1.0, 1.0):
+        return ""
+    return f", its scaling drawn log-uniformly per episode from {lo:g}-{hi:g} × the stock value"
+
+
+def _cuts_text(config) -> str:
+    lo, hi = config.base_range_s
+    return (
+        f"Each collision event gives one base clip (collision between {lo} s and {hi} s) and up "
+        f"to {config.augment} re-cuts with the collision at a uniform position in "
+        f"[{config.aug_range[0]}, {config.aug_range[1]}] of the clip."
+    )
+
+
+def _clip_tables(rows: list[dict], note: str) -> list[str]:
+    """The collision table (the paper's Table 1 columns), ``note`` under it, the normal table."""
+    lines = [
+        "## Collision clips (the paper's Table 1 columns)",
+        "",
+        "| Split | Veh. Coll. | Ped. Coll. | Lay. Coll. | Total Clips | Unique Scenarios | "
+        "Captions | Frames |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        tick = "yes" if r["captions"] else "no"
+        lines.append(
+            f"| {r['split']} | {r['vehicle']} | {r['pedestrian']} | {r['layout']} | "
+            f"{r['collision_clips']} | {r['unique_scenarios']} | {tick} | {_k(r['frames'])} |"
+        )
+    lines += ["", note, "", "## Normal clips", "", "| Split | Normal Clips | Frames |",
+              "|---|---|---|"]  # fmt: skip
+    lines += [f"| {r['split']} | {r['normal_clips']} | {_k(r['normal_frames'])} |" for r in rows]
+    return [*lines, ""]
+
+
+def _write(out: Path, lines: list[str], config) -> Path:
+    """``lines`` and the exact config, as ``out/DATASET.md`` (atomically)."""
+    lines += ["## Exact collection config", "", "```json",
+              json.dumps(config.to_dict(), indent=2, sort_keys=True), "```", ""]  # fmt: skip
     path = out / "DATASET.md"
     atomic_write_text(path, "\n".join(lines))
     return path

@@ -255,12 +255,6 @@ class CollectConfig(StrictConfig):
                 del d[f.name]
         return d
 
-    def differing_fields(self, recorded: dict[str, Any]) -> list[str]:
-        """The fields (sorted) where ``recorded`` (a ``collect_config.json``) differs from this
-        config; empty when the two would collect the same dataset."""
-        mine = self.to_dict()
-        return sorted(k for k in set(mine) | set(recorded) if mine.get(k) != recorded.get(k))
-
     def _check_clip_timing(self) -> None:
         if self.normal_episode_s * self.frame_hz < self.clip_frames:
             raise ValueError(

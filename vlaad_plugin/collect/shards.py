@@ -20,7 +20,7 @@ import numpy as np
 from vlaad_plugin.collect.captions import Captioner, OllamaClient, frame_facts
 from vlaad_plugin.collect.clips import collision_cuts, normal_windows, position_range
 from vlaad_plugin.collect.config import CollectConfig
-from vlaad_plugin.data.manifest import ClipRecord
+from vlaad_plugin.data.manifest import SIM_SOURCE, ClipRecord
 from vlaad_plugin.data.video import write_frames
 from vlaad_plugin.policies.expert import DegradedExpert, PrivilegedExpert
 from vlaad_plugin.sim import (
@@ -384,7 +384,7 @@ class _ShardClips:
             meta.update({"agent_index": k, "controlled_vehicles": shard.agents})
         if "oracle_risk" in self.ep:
             meta["oracle_risk"] = self.ep["oracle_risk"][k][start : start + L]
-        source = "highway-env" if shard.agents == 1 else "highway-env-multiagent"
+        source = SIM_SOURCE if shard.agents == 1 else f"{SIM_SOURCE}-multiagent"
         if self.camera is not None:
             meta["frame_size"] = [self.camera.screen_height, self.camera.screen_width]
             meta["camera"] = self.camera.to_dict()

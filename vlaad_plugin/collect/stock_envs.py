@@ -12,7 +12,9 @@ during which it keeps its lane, ignores the traffic and accelerates. Every episo
 has the same driver, so a crash and a crash-free clip differ in how the episode went, never in who
 drove. Collision clips are cut around the crash as `vlaad collect` cuts them (a base cut and
 re-cuts); normal clips come from crash-free episodes and from the stretch of a crashing episode
-that ends at least ``normal_margin_s`` before the crash.
+that ends at least ``normal_margin_s`` before the crash. The viewer may zoom per episode
+(``scaling_range``); the episode itself never depends on it. Worker processes film episodes side
+by side; the main process writes the manifest and the log in collection order.
 
 Output folder (resumable; a resume must use the same config)::
 
@@ -20,11 +22,14 @@ Output folder (resumable; a resume must use the same config)::
     clips/<clip_id>.avi   lossless frames
     episodes.json         one entry per finished episode (seed, frames, crash): the resume log
     collect_config.json   the exact StockCollectConfig
+    DATASET.md            the dataset card (clips per split, crashes per split and env)
 """
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 import os
 import sys
 import time
@@ -36,11 +41,14 @@ import numpy as np
 from vlaad_plugin._checks import check_number
 from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.collect.captions import Captioner, frame_facts
+from vlaad_plugin.collect.card import write_stock_card
 from vlaad_plugin.collect.cli import parse_set
 from vlaad_plugin.collect.clips import collision_cuts, normal_windows, position_range
 from vlaad_plugin.data.manifest import STOCK_ENV_SOURCE as SOURCE
 from vlaad_plugin.data.manifest import ClipRecord, ManifestWriter
 from vlaad_plugin.data.video import write_frames
+from vlaad_plugin.executors import LocalExecutor
+from vlaad_plugin.sim.cameras import scaling_factor
 from vlaad_plugin.strict import StrictConfig, check_choice, check_int
 
 __all__ = [
@@ -131,7 +139,13 @@ def _what_was_hit(u, env_id: str, frame: int) -> dict:
 
 
 def stock_episode(
-    env_id: str, seed: int, max_frames: int, *, driver: str = "lapsing", post_crash_frames: int = 0
+    env_id: str,
+    seed: int,
+    max_frames: int,
+    *,
+    driver: str = "lapsing",
+    post_crash_frames: int = 0,
+    scaling: float = 1.0,
 ) -> StockEpisode:
     """Drive one stock episode at 4 Hz and film it with the env's own viewer.
 
@@ -146,6 +160,8 @@ def stock_episode(
             highway-env's `IDMVehicle` (same pose, speed and lane; the IDLE actions sent are
             ignored): IDLE alone keeps its speed into the car ahead (15 of 16 highway-fast
             episodes crashed).
+        scaling: the viewer's pixels per metre as a multiple of the env's stock value (the
+            screen size and centring stay); the episode itself does not depend on it.
 
     Returns:
         A `StockEpisode`.
@@ -156,11 +172,20 @@ def stock_episode(
 
     if driver not in DRIVERS:
         raise ValueError(f"stock_episode: driver expected one of {DRIVERS}, got {driver!r}")
+    if (
+        isinstance(scaling, bool)
+        or not isinstance(scaling, int | float)
+        or not 0 < scaling < math.inf
+    ):
+        raise ValueError(f"stock_episode: scaling expected a finite number > 0, got {scaling!r}")
     # intersection-v0's reset sets IDMVehicle's class constants process-wide: restore them after
     # the episode, so each episode depends on its env id and seed only, never on the one before
     constants = {k: v for k, v in vars(IDMVehicle).items() if k.isupper()}
     env = gym.make(env_id, render_mode="rgb_array")
     try:
+        if scaling != 1.0:
+            u = env.unwrapped
+            u.configure({"scaling": u.config["scaling"] * scaling})
         return _drive(env, env_id, seed, max_frames, driver, post_crash_frames)
     finally:
         env.close()
@@ -227,6 +252,9 @@ class StockCollectConfig(StrictConfig):
             crashing episode that ends ``normal_margin_s`` before the crash.
         driver: who drives (`stock_episode`); ``"lapsing"`` keeps the driver the same for
             collision and normal clips.
+        scaling_range: each episode's viewer scaling is the env's stock scaling times a factor
+            drawn log-uniformly from this range, from the env and seed alone (``(1, 1)``: stock
+            exactly; `episode_scaling`).
         frame_format: ``".avi"`` (lossless PNG-in-AVI), ``".mkv"`` or ``""`` (PNG folder).
     """
 
@@ -243,11 +271,12 @@ class StockCollectConfig(StrictConfig):
     normal_stride_frames: int = 20
     normal_margin_s: float = 2.0
     driver: str = "lapsing"
+    scaling_range: tuple[float, float] = (1.0, 1.0)
     frame_format: str = ".avi"
 
     def __post_init__(self) -> None:
         for name in ("env_ids", "train_seeds", "val_seeds", "test_seeds", "base_range_s",
-                     "aug_range"):  # fmt: skip
+                     "aug_range", "scaling_range"):  # fmt: skip
             if isinstance(getattr(self, name), list):  # from JSON
                 object.__setattr__(self, name, tuple(getattr(self, name)))
         bad = [e for e in self.env_ids if e not in ROAD_TYPES]
@@ -283,6 +312,16 @@ class StockCollectConfig(StrictConfig):
             )
         check_number(self, "normal_margin_s", minimum=0.0)
         check_choice(self, "driver", DRIVERS)
+        lo_hi = self.scaling_range
+        if (
+            len(lo_hi) != 2
+            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in lo_hi)
+            or not 0 < lo_hi[0] <= lo_hi[1] < math.inf
+        ):
+            raise ValueError(
+                "StockCollectConfig.scaling_range: expected (lo, hi) with 0 < lo <= hi, finite, "
+                f"got {lo_hi!r}"
+            )
         check_choice(self, "frame_format", (".avi", ".mkv", ""))  # "": a PNG folder
         # the clip rules fail here, not after the first episode
         position_range(self.clip_frames, *self.base_range_s, in_seconds=True, fps=CONTROL_HZ)
@@ -295,6 +334,12 @@ class StockCollectConfig(StrictConfig):
         lo = position_range(self.clip_frames, *self.aug_range, in_seconds=False, fps=CONTROL_HZ)[0]
         base = position_range(self.clip_frames, *self.base_range_s, in_seconds=True, fps=CONTROL_HZ)
         return self.clip_frames - min(lo, base[0])
+
+    def episode_scaling(self, env_id: str, seed: int) -> float:
+        """The viewer-scaling factor of one episode (`scaling_range`): its env and seed alone
+        decide it, so a resume or another seed range films each episode the same way."""
+        rng = np.random.default_rng([seed, 17, list(ROAD_TYPES).index(env_id)])
+        return scaling_factor(self.scaling_range, rng)
 
     def episodes(self) -> list[tuple[str, str, int]]:
         """Every episode, in collection order: (split, env id, seed)."""
@@ -350,11 +395,30 @@ def _episode_clips(config: StockCollectConfig, split: str, env_id: str, seed: in
     return out, dropped
 
 
+def _film(config: StockCollectConfig, out: Path, written: frozenset,
+          episode: tuple[str, str, int]) -> tuple[list, dict]:  # fmt: skip
+    """Drive and film one episode, write its clips not in ``written``; (records, log entry)."""
+    split, env_id, seed = episode
+    ep = stock_episode(env_id, seed, config.max_frames, driver=config.driver,
+                       post_crash_frames=config.post_crash_frames,
+                       scaling=config.episode_scaling(env_id, seed))  # fmt: skip
+    clips, dropped = _episode_clips(config, split, env_id, seed, ep, Captioner())
+    for rec, start in clips:
+        if rec.clip_id not in written:  # else written before an interruption
+            clip = ep.frames[start : start + config.clip_frames]  # (L, H, W, 3)
+            write_frames(clip, out / rec.frames, fps=float(CONTROL_HZ))
+    entry = {"split": split, "env_id": env_id, "seed": seed, "frames": len(ep.frames),
+             "crash": ep.crash, "cuts_dropped": dropped}  # fmt: skip
+    return [rec for rec, _ in clips], entry
+
+
 def collect_stock(config: StockCollectConfig, out_dir: str | os.PathLike, *, resume: bool = False,
-                  progress: bool = True) -> dict:  # fmt: skip
+                  progress: bool = True, workers: int = 1) -> dict:  # fmt: skip
     """Collect ``config`` into ``out_dir`` (layout in the module docstring); returns a summary
     (episodes run, clips written, crashes per split and env, collision cuts dropped at the
-    episodes' start, seconds)."""
+    episodes' start, seconds). ``workers`` processes film episodes side by side; the manifest
+    and the log are written in collection order, so any ``workers`` gives the same bytes."""
+    executor = LocalExecutor(workers)  # refuses a bad count before anything is touched
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cfg_path, log_path = out / "collect_config.json", out / "episodes.json"
@@ -369,24 +433,16 @@ def collect_stock(config: StockCollectConfig, out_dir: str | os.PathLike, *, res
     atomic_write_json(cfg_path, config.to_dict(), indent=2, sort_keys=True)
     done = json.loads(log_path.read_text()) if resume and log_path.exists() else []
     finished = {(d["split"], d["env_id"], d["seed"]) for d in done}
-    captioner = Captioner()
     todo = [e for e in config.episodes() if e not in finished]
+    film = functools.partial(_film, config, out, writer.clip_ids)
     t0, written = time.perf_counter(), 0
     try:
-        for i, (split, env_id, seed) in enumerate(todo):
-            ep = stock_episode(env_id, seed, config.max_frames, driver=config.driver,
-                               post_crash_frames=config.post_crash_frames)  # fmt: skip
-            clips, dropped = _episode_clips(config, split, env_id, seed, ep, captioner)
-            for rec, start in clips:
-                if rec.clip_id in writer:  # written before an interruption
-                    continue
-                clip = ep.frames[start : start + config.clip_frames]  # (L, H, W, 3)
-                write_frames(clip, out / rec.frames, fps=float(CONTROL_HZ))
-                writer.append(rec)
-                written += 1
-            done.append({"split": split, "env_id": env_id, "seed": seed,
-                         "frames": len(ep.frames), "crash": ep.crash,
-                         "cuts_dropped": dropped})  # fmt: skip
+        for i, (records, entry) in enumerate(executor(film, todo)):
+            for rec in records:
+                if rec.clip_id not in writer:
+                    writer.append(rec)
+                    written += 1
+            done.append(entry)
             atomic_write_json(log_path, done, indent=1)
             if progress:
                 print(f"\rcollect-stock {i + 1}/{len(todo)} episodes, {len(writer)} clips",
@@ -400,8 +456,10 @@ def collect_stock(config: StockCollectConfig, out_dir: str | os.PathLike, *, res
         c = crashes.setdefault(d["split"], {}).setdefault(d["env_id"], [0, 0])
         c[0] += d["crash"] is not None
         c[1] += 1
+    dropped = sum(d.get("cuts_dropped", 0) for d in done)
+    write_stock_card(out, config, crashes, dropped)
     return {"episodes_run": len(todo), "clips_written": written, "clips_total": len(writer),
-            "crashes": crashes, "cuts_dropped": sum(d.get("cuts_dropped", 0) for d in done),
+            "crashes": crashes, "cuts_dropped": dropped,
             "seconds": time.perf_counter() - t0}  # fmt: skip
 
 
@@ -415,22 +473,29 @@ def add_arguments(parser) -> None:
         parser.add_argument(f"--{split}-seeds", type=int, nargs=2, default=[first, count],
                             metavar=("FIRST", "COUNT"),
                             help=f"{split} reset seeds per env (default {first} {count})")  # fmt: skip
+    parser.add_argument("--scaling-range", type=float, nargs=2, metavar=("LO", "HI"),
+                        default=list(defaults.scaling_range),
+                        help="each episode's viewer scaling, as a multiple of the env's stock "
+                        "value drawn log-uniformly from [LO, HI] (default 1 1: stock)")  # fmt: skip
     parser.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                         help="override any StockCollectConfig field, e.g. --set augment=3")  # fmt: skip
     parser.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes filming episodes side by side (default 1; same output)")  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="no progress line")
 
 
 def config_from_args(args) -> StockCollectConfig:
     """The `StockCollectConfig` of parsed `vlaad collect-stock` flags (``--set`` last)."""
     d = {"env_ids": args.env, "train_seeds": args.train_seeds, "val_seeds": args.val_seeds,
-         "test_seeds": args.test_seeds, **parse_set(args.set)}  # fmt: skip
+         "test_seeds": args.test_seeds, "scaling_range": args.scaling_range,
+         **parse_set(args.set)}  # fmt: skip
     return StockCollectConfig.from_dict({**StockCollectConfig().to_dict(), **d})
 
 
 def run(args) -> int:
     summary = collect_stock(config_from_args(args), args.out, resume=args.resume,
-                            progress=not args.no_progress)  # fmt: skip
+                            progress=not args.no_progress, workers=args.workers)  # fmt: skip
     crashes = "; ".join(f"{split}: " + ", ".join(f"{e} {c}/{n}" for e, (c, n) in envs.items())
                         for split, envs in summary["crashes"].items())  # fmt: skip
     print(f"collected {summary['clips_written']} new clips ({summary['clips_total']} in total) "

@@ -34,6 +34,7 @@ __all__ = [
     "ClipRecord",
     "read_manifest",
     "ManifestWriter",
+    "SIM_SOURCE",
     "STOCK_ENV_SOURCE",
 ]
 
@@ -41,6 +42,9 @@ LABELS = ("collision", "normal")
 SPLITS = ("train", "val", "test")
 INFRACTION_TYPES = ("vehicle", "pedestrian", "layout", "offroad")
 _REQUIRED_INFRACTION_KEYS = ("type", "frame", "message", "scenario")
+SIM_SOURCE = "highway-env"
+"""The ``source`` of `vlaad collect`'s single-agent clips of the project's worlds
+(``-multiagent`` and a camera family, ``-stock``, are appended where they apply)."""
 STOCK_ENV_SOURCE = "highway-env-stock-env"
 """The ``source`` of clips from highway-env's own registered envs (`vlaad collect-stock`)."""
 _CLIP_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")

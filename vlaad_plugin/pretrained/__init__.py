@@ -1,6 +1,7 @@
 """Scorers that ship with the package, loadable offline by name: ``highway-embedded`` (the
-default; the project's own render) and ``highway-cameras`` (that render and highway-env's stock
-viewer).
+default; the project's own render), ``highway-cameras`` (that render and highway-env's stock
+viewer) and ``highway-stock`` (highway-env's own envs as a plain ``gym.make(...,
+render_mode="rgb_array")`` agent sees them: new heads on ``highway-cameras``' frozen backbone).
 
 Each shipped scorer is a directory of package data under ``vlaad_plugin/pretrained/<name>/``:
 the scorer itself (``config.json`` + ``model.safetensors``, as `VLAADScorer.save_pretrained`

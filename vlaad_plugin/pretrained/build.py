@@ -7,9 +7,9 @@ python -m vlaad_plugin.pretrained.build [--name highway-embedded] \\
 
 Each shipped scorer has a `Recipe` (`vlaad_plugin.pretrained.recipes.RECIPES`, by name):
 
-1. Data: ``vlaad collect`` with the recipe's `Recipe.collect_args` into ``WORK/data``
-   (resumable), unless ``--manifest`` names a collection made by that same command (its
-   ``collect_config.json`` is checked field by field).
+1. Data: ``vlaad collect`` (or ``vlaad collect-stock``: `Recipe.collector`) with the recipe's
+   `Recipe.collect_args` into ``WORK/data`` (resumable), unless ``--manifest`` names a collection
+   made by that same command (its ``collect_config.json`` is checked field by field).
 2. Training: ``vlaad train`` with `Recipe.train_args` into ``WORK/run``, its embedding cache in
    ``WORK/cache``; or ``--run`` names a finished run, checked to have been trained with those
    flags on such a collection.
@@ -33,7 +33,7 @@ from typing import Any
 from vlaad_plugin import pretrained
 from vlaad_plugin._io import atomic_write_text
 from vlaad_plugin._version import __version__
-from vlaad_plugin.collect import collect
+from vlaad_plugin.collect import collect, collect_stock
 from vlaad_plugin.data.manifest import read_manifest
 from vlaad_plugin.pipeline.stages import split_counts
 from vlaad_plugin.pretrained.recipes import HIGHWAY_EMBEDDED, RECIPES, Recipe
@@ -46,6 +46,8 @@ __all__ = ["check_run", "main", "package", "write_card"]
 SEED = 0
 """The head seed that ships (of the recipe's 3)."""
 COPIED = ("table.md", "streaming.md", "metrics.json")
+_DATA = {"collect": "highway-Collide", "collect-stock": "highway-env's own registered envs"}
+_SPLITS_BY = {"collect": "scenario configuration and seed", "collect-stock": "seed"}
 _RUN_FLAGS = ("manifest", "out", "cache_dir", "quiet")
 """`vlaad train` flags that say where, not how: ignored when a ``--run`` is checked."""
 
@@ -54,14 +56,16 @@ def _check_collection(manifest: Path, recipe: Recipe) -> None:
     """Refuse a manifest not made by the recipe's `vlaad collect` command."""
     path = Path(manifest).parent / "collect_config.json"
     if not path.is_file():
-        raise ValueError(f"{manifest}: no collect_config.json beside it; not a `vlaad collect`")
+        raise ValueError(f"{manifest}: no collect_config.json beside it; not a "
+                         f"`vlaad {recipe.collector}` collection")  # fmt: skip
     recorded = json.loads(path.read_text())
     changed = recipe.collect_config().differing_fields(recorded)
     if changed:
+        made = (f"preset {recorded.get('name')!r} seed {recorded.get('seed')!r}"
+                if "name" in recorded else "another config")  # fmt: skip
         raise ValueError(
-            f"{path}: collected with preset {recorded.get('name')!r} seed "
-            f"{recorded.get('seed')!r} (fields {changed} differ); {recipe.name} is trained on "
-            f"`vlaad collect {' '.join(recipe.collect_args)}`"
+            f"{path}: collected with {made} (fields {changed} differ); {recipe.name} is trained "
+            f"on `vlaad {recipe.collector} {' '.join(recipe.collect_args)}`"
         )
 
 
@@ -69,7 +73,8 @@ def _data(recipe: Recipe, work: Path, manifest: Path | None, workers: int) -> Pa
     if manifest is not None:
         _check_collection(manifest, recipe)
         return manifest
-    collect(recipe.collect_config(), work / "data", resume=True, workers=workers, progress=False)
+    run = collect_stock if recipe.collector == "collect-stock" else collect
+    run(recipe.collect_config(), work / "data", resume=True, workers=workers, progress=False)
     return work / "data" / "manifest.jsonl"
 
 
@@ -228,10 +233,13 @@ def _seed_line(stream: dict[str, Any], main: str) -> str:
     runner = max((v for v in means if v != main), key=means.get)
     std = stream["variants"][main]["mean_std"]["window_auc"]["std"]
     gap = abs(means[main] - means[runner]) / std if std else float("inf")
+    mine, theirs = _means(stream, main), _means(stream, runner)
     standing = (
         f"The margin over the runner-up ({runner}, window AUC {_num(means[runner])}) is about "
-        f"{gap:.1f} seed standard deviations: a weak preference, decided mostly by AP and false "
-        "alarms."
+        f"{gap:.1f} seed standard deviations: a weak preference (AP {_num(mine['window_ap'])} "
+        f"against {_num(theirs['window_ap'])}, false alarms "
+        f"{_num(mine['false_alarms_per_min'], 1)} against "
+        f"{_num(theirs['false_alarms_per_min'], 1)} per minute)."
         if means[main] >= means[runner]
         else f"{runner} ranks higher by window AUC ({_num(means[runner])} against "
         f"{_num(means[main])}, {gap:.1f} seed standard deviations)."
@@ -241,6 +249,13 @@ def _seed_line(stream: dict[str, Any], main: str) -> str:
         f"{_num(one['window_ap'])}, false alarms {_num(one['false_alarms_per_min'], 2)} / min, "
         f"episode AUC {_num(one['episode_auc'])}. {standing}"
     )
+
+
+def _backbone(backbone: dict[str, Any]) -> str:
+    """How the run's backbone came to be, for the card's training paragraph."""
+    if backbone.get("trained", True) is False:
+        return "the backbone loaded frozen, not trained"
+    return f"backbone {backbone.get('steps')} steps"
 
 
 def _per_camera(stream: dict[str, Any], main: str) -> list[str]:
@@ -268,6 +283,15 @@ def _limits(stream: dict[str, Any], recipe: Recipe, confound: dict[str, Any]) ->
     m = _means(stream, recipe.main_variant)
     events = stream["report_collision_events"]
     agent = ", ".join(f"{k} {v['agent_auc']:.2f}" for k, v in confound.items())
+    drivers = sorted({a for v in confound.values() for a in v.get("counts", {})})
+    confounded = (
+        f"- One driver (`{drivers[0]}`) drives every clip, so the driving agent does not "
+        f"predict the label (agent-only clip AUC {agent})."
+        if len(drivers) == 1
+        else "- Driving style predicts the label (collision clips come mostly from the failing "
+        "agent, normal clips mostly from the expert): the agent alone gives a clip AUC of "
+        f"{agent}."
+    )
     episode = (
         "below chance: by its peak before the impact, the token does not yet tell an episode "
         "that ends in a collision from a safe one"
@@ -293,8 +317,7 @@ def _limits(stream: dict[str, Any], recipe: Recipe, confound: dict[str, Any]) ->
         f"- The test split holds {events} collision events: every figure above rests on them, "
         "and thresholds chosen on the (also small) validation split are unstable.",
         mtta,
-        "- Driving style predicts the label (collision clips come mostly from the failing agent, "
-        f"normal clips mostly from the expert): the agent alone gives a clip AUC of {agent}.",
+        confounded,
         f"- {recipe.frames_limit}",
     ]
 
@@ -320,8 +343,8 @@ def write_card(out: Path, run_dir: Path, recipe: Recipe = HIGHWAY_EMBEDDED) -> P
         "",
         "## Data",
         "",
-        f"highway-Collide, `vlaad collect {' '.join(recipe.collect_args)} --workers 2`; splits by "
-        f"scenario configuration and seed, never by clip. {recipe.frames}",
+        f"{_DATA[recipe.collector]}, `{recipe.collect_command}`; splits by "
+        f"{_SPLITS_BY[recipe.collector]}, never by clip. {recipe.frames}",
         "",
         *_split_table(manifest),
         "",
@@ -330,8 +353,8 @@ def write_card(out: Path, run_dir: Path, recipe: Recipe = HIGHWAY_EMBEDDED) -> P
         "",
         f"`{recipe.command}`, which runs `vlaad train --manifest M --out RUN --cache-dir CACHE "
         f"{' '.join(recipe.train_args)}` ({run['timings_s']['total']:.0f} s on the build machine; "
-        f"backbone {run['backbone'].get('steps')} steps). `--manifest M` reuses a collection "
-        "made by the same `vlaad collect` command instead of collecting. "
+        f"{_backbone(run['backbone'])}). `--manifest M` reuses a collection made by the same "
+        f"`vlaad {recipe.collector}` command instead of collecting. "
         f"{recipe.determinism}",
         "",
         _thresholds(metrics, stream, main),

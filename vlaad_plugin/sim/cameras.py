@@ -29,6 +29,7 @@ __all__ = [
     "STOCK_ENV_IDS",
     "PEDESTRIAN_COLOR",
     "StockCamera",
+    "scaling_factor",
     "stock_camera",
     "draw_frame",
     "render_camera",
@@ -101,6 +102,14 @@ def _stock_defaults(env_id: str) -> dict:
     return cls.default_config()
 
 
+def scaling_factor(scaling_range: tuple[float, float], rng: np.random.Generator | None) -> float:
+    """A factor drawn log-uniformly from ``scaling_range`` (exactly 1.0, no draw, for ``(1, 1)``)."""
+    lo, hi = scaling_range
+    if (lo, hi) == (1.0, 1.0):
+        return 1.0
+    return math.exp(rng.uniform(math.log(lo), math.log(hi)))
+
+
 def stock_camera(
     scenario: str,
     *,
@@ -128,9 +137,7 @@ def stock_camera(
     d = _stock_defaults(env_id)
     scaling = float(d["scaling"])
     centre = [float(v) for v in d["centering_position"]]
-    lo, hi = scaling_range
-    if (lo, hi) != (1.0, 1.0):
-        scaling *= math.exp(rng.uniform(math.log(lo), math.log(hi)))
+    scaling *= scaling_factor(scaling_range, rng)
     if centering_jitter:
         centre = [float(np.clip(v + rng.uniform(-1, 1) * centering_jitter, 0.1, 0.9))
                   for v in centre]  # fmt: skip

@@ -13,13 +13,11 @@ import warnings
 import numpy as np
 
 from vlaad_plugin.data import load_clip
-from vlaad_plugin.data.manifest import STOCK_ENV_SOURCE
+from vlaad_plugin.data.manifest import SIM_SOURCE, STOCK_ENV_SOURCE
 from vlaad_plugin.frames import FrameStats
 from vlaad_plugin.training.cache import CachedEmbeddings, load_manifest
 
 __all__ = ["training_frame_stats", "describe_source"]
-
-SIM_SOURCE = "highway-env"  # what `vlaad collect` writes as a record's source
 
 
 def describe_source(records) -> str:
