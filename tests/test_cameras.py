@@ -111,8 +111,9 @@ def test_default_collection_is_byte_identical_to_before_cameras(tmp_path):
 def test_camera_config_validation():
     with pytest.raises(ValueError, match="CollectConfig.camera"):
         CollectConfig(**TINY, camera="fisheye")
-    with pytest.raises(ValueError, match="camera_scaling_range"):
-        CollectConfig(**TINY, camera="stock", camera_scaling_range=(1.2, 0.8))
+    for bad in ((1.2, 0.8), (0.8, float("inf")), (0.8,)):  # one rule with collect-stock's
+        with pytest.raises(ValueError, match="camera_scaling_range: expected"):
+            CollectConfig(**TINY, camera="stock", camera_scaling_range=bad)
     with pytest.raises(ValueError, match="camera_centering_jitter"):
         CollectConfig(**TINY, camera="stock", camera_centering_jitter=0.6)
     cfg = CollectConfig(**TINY, camera="mixed", camera_scaling_range=[0.8, 1.25])

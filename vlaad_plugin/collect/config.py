@@ -7,7 +7,7 @@ from typing import Any
 
 from vlaad_plugin._checks import check_number
 from vlaad_plugin.rates import DEFAULT_RATES, Rates
-from vlaad_plugin.sim.cameras import CAMERAS
+from vlaad_plugin.sim.cameras import CAMERAS, check_scaling_range
 from vlaad_plugin.sim.clocks import check_simulation_hz
 from vlaad_plugin.sim.scenarios import SCENARIOS
 from vlaad_plugin.strict import StrictConfig, check_bool, check_choice, check_int
@@ -239,12 +239,7 @@ class CollectConfig(StrictConfig):
 
     def _check_camera(self) -> None:
         check_choice(self, "camera", CAMERAS)
-        lo, hi = self.camera_scaling_range
-        if not 0 < lo <= hi:
-            raise ValueError(
-                "CollectConfig.camera_scaling_range: expected 0 < lo <= hi, "
-                f"got {self.camera_scaling_range}"
-            )
+        check_scaling_range(self, "camera_scaling_range")
         check_number(self, "camera_centering_jitter", minimum=0.0, maximum=0.4)
 
     def to_dict(self) -> dict[str, Any]:

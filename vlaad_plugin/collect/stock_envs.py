@@ -48,7 +48,7 @@ from vlaad_plugin.data.manifest import STOCK_ENV_SOURCE as SOURCE
 from vlaad_plugin.data.manifest import ClipRecord, ManifestWriter
 from vlaad_plugin.data.video import write_frames
 from vlaad_plugin.executors import LocalExecutor
-from vlaad_plugin.sim.cameras import scaling_factor
+from vlaad_plugin.sim.cameras import check_scaling_range, scaling_factor
 from vlaad_plugin.strict import StrictConfig, check_choice, check_int
 
 __all__ = [
@@ -312,16 +312,7 @@ class StockCollectConfig(StrictConfig):
             )
         check_number(self, "normal_margin_s", minimum=0.0)
         check_choice(self, "driver", DRIVERS)
-        lo_hi = self.scaling_range
-        if (
-            len(lo_hi) != 2
-            or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in lo_hi)
-            or not 0 < lo_hi[0] <= lo_hi[1] < math.inf
-        ):
-            raise ValueError(
-                "StockCollectConfig.scaling_range: expected (lo, hi) with 0 < lo <= hi, finite, "
-                f"got {lo_hi!r}"
-            )
+        check_scaling_range(self, "scaling_range")
         check_choice(self, "frame_format", (".avi", ".mkv", ""))  # "": a PNG folder
         # the clip rules fail here, not after the first episode
         position_range(self.clip_frames, *self.base_range_s, in_seconds=True, fps=CONTROL_HZ)

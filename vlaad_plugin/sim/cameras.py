@@ -29,6 +29,7 @@ __all__ = [
     "STOCK_ENV_IDS",
     "PEDESTRIAN_COLOR",
     "StockCamera",
+    "check_scaling_range",
     "scaling_factor",
     "stock_camera",
     "draw_frame",
@@ -100,6 +101,20 @@ def _stock_defaults(env_id: str) -> dict:
     module, _, name = gym.spec(env_id).entry_point.partition(":")
     cls = getattr(importlib.import_module(module), name)
     return cls.default_config()
+
+
+def check_scaling_range(config, name: str) -> None:
+    """``config.<name>`` is a ``(lo, hi)`` viewer-scaling range: finite numbers, 0 < lo <= hi."""
+    lo_hi = getattr(config, name)
+    if (
+        len(lo_hi) != 2
+        or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in lo_hi)
+        or not 0 < lo_hi[0] <= lo_hi[1] < math.inf
+    ):
+        raise ValueError(
+            f"{type(config).__name__}.{name}: expected (lo, hi) with 0 < lo <= hi, finite, "
+            f"got {lo_hi!r}"
+        )
 
 
 def scaling_factor(scaling_range: tuple[float, float], rng: np.random.Generator | None) -> float:
