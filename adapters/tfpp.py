@@ -25,10 +25,12 @@ The decoder pattern a module must follow (``TFPPStylePolicy`` does):
    layer, or the ``d_model`` argument).
 
 How the risk is passed: the patched module's ``forward`` takes one extra keyword, ``risk`` — a
-float or a ``(B,)`` / ``(B, 1)`` tensor / array of probabilities in ``[0, 1]`` — and is otherwise
-called as before. New parameters live under ``risk_encoder`` (``risk_*``). The patched module's
-class is a generated subclass, so ``isinstance`` checks against the original class still hold;
-``risk_injection_settings`` records the settings for ``save_pretrained``.
+float or a ``(B,)`` / ``(B, 1)`` tensor / array of probabilities in ``[0, 1]`` (with
+``risk_history=H > 1``: ``(B, H)``, the last H token values oldest first,
+`vlaad_plugin.windows.TickHistory`) — and is otherwise called as before. New parameters live
+under ``risk_encoder`` (``risk_*``). The patched module's class is a generated subclass, so
+``isinstance`` checks against the original class still hold; ``risk_injection_settings`` records
+the settings for ``save_pretrained``.
 
 The adapter verbs (see :mod:`vlaad_plugin.adapters`): :func:`inject_risk`, :func:`is_risk_injected`,
 :func:`risk_parameters`, :func:`save_pretrained` and :func:`from_pretrained` — the last is the route
@@ -54,6 +56,7 @@ from vlaad_plugin.policies.tfpp import (
     load_state_dict_allowing_risk,
     read_checkpoint,
 )
+from vlaad_plugin.windows import check_history_length
 
 __all__ = [
     "LOGIT_EPS",
@@ -137,6 +140,7 @@ def inject_risk(
     inplace: bool = False,
     seed: int = 0,
     risk_input: str = "probability",
+    risk_history: int = 1,
 ) -> nn.Module:
     """Return ``policy`` patched to consume the risk token (outputs identical at init).
 
@@ -156,6 +160,10 @@ def inject_risk(
             [-1, 1]) or ``"logit"`` (``log(p / (1 - p))``, ``p`` clipped to [1e-4, 1 - 1e-4]:
             about [-9.2, 9.2]; a lever of issue 15 that spreads the low risks apart). Saved with
             the checkpoint.
+        risk_history: how many token values the risk MLP reads: 1 (the paper: the current
+            risk) or ``H`` (a lever of issue 15: the last H values at the token's frame rate,
+            oldest first, `vlaad_plugin.windows.TickHistory`; ``risk=`` is then ``(B, H)``). Saved
+            with the checkpoint.
 
     Returns:
         The patched module; call it as before plus ``risk=`` (see the module docstring).
@@ -168,6 +176,7 @@ def inject_risk(
         raise ValueError(f"hidden must be an int >= 1, got {hidden!r}")
     if risk_input not in RISK_INPUTS:
         raise ValueError(f"risk_input: expected one of {RISK_INPUTS}, got {risk_input!r}")
+    check_history_length(risk_history, "risk_history")
     try:
         decoder = policy.get_submodule(decoder_attr)
     except AttributeError as err:
@@ -198,7 +207,9 @@ def inject_risk(
         device = torch.device("cpu")
     with torch.random.fork_rng(devices=[]):  # the global RNG state is restored afterwards
         torch.manual_seed(int(seed))
-        risk_encoder = nn.Sequential(nn.Linear(1, hidden), nn.ReLU(), nn.Linear(hidden, d_model))
+        risk_encoder = nn.Sequential(
+            nn.Linear(risk_history, hidden), nn.ReLU(), nn.Linear(hidden, d_model)
+        )
     # Zero only the last connection: Δ = 0 at init, and dL/dW_last = grad * hidden != 0.
     nn.init.zeros_(risk_encoder[2].weight)
     nn.init.zeros_(risk_encoder[2].bias)
@@ -219,6 +230,8 @@ def inject_risk(
         "seed": int(seed),
         "risk_input": risk_input,
     }
+    if risk_history != 1:  # (the paper's checkpoints keep their settings unchanged)
+        policy.risk_injection_settings["risk_history"] = risk_history
     return policy
 
 
@@ -247,26 +260,35 @@ def _infer_batch_first(decoder: nn.Module) -> bool:
     raise ValueError("cannot infer the decoder's memory layout; pass batch_first=")
 
 
-def _risk_tensor(risk: Any, device: torch.device) -> torch.Tensor:
+def _risk_tensor(risk: Any, device: torch.device, history: int = 1) -> torch.Tensor:
+    """``risk=`` as ``(B, history)`` float32 probabilities (validated)."""
     if risk is None:
-        raise TypeError(
-            "this policy has a risk token: call it with risk= (B,) probabilities in [0, 1]"
-        )
+        shape = "(B,)" if history == 1 else f"(B, {history})"
+        raise TypeError(f"this policy has a risk token: call it with risk= {shape} probabilities")
     r = torch.as_tensor(risk, device=device)
     if r.dtype == torch.bool or not (r.dtype.is_floating_point or r.dtype in _INT_DTYPES):
         raise TypeError(f"risk must be float probabilities in [0, 1], got dtype {r.dtype}")
     r = r.to(torch.float32)
-    if r.ndim == 2 and r.shape[1] == 1:
-        r = r[:, 0]
-    if r.ndim > 1:
-        raise ValueError(f"risk must be a scalar, (B,) or (B, 1), got shape {tuple(r.shape)}")
-    r = r.reshape(-1)  # (B,) or (1,)
+    if history == 1:
+        if r.ndim == 2 and r.shape[1] == 1:
+            r = r[:, 0]
+        if r.ndim > 1:
+            raise ValueError(f"risk must be a scalar, (B,) or (B, 1), got shape {tuple(r.shape)}")
+        r = r.reshape(-1, 1)  # (B, 1)
+    else:
+        if r.ndim == 1:
+            r = r[None]  # one sample's history
+        if r.ndim != 2 or r.shape[1] != history:
+            raise ValueError(
+                f"this policy reads a history of {history} risks (oldest first): risk must be "
+                f"({history},) or (B, {history}), got shape {tuple(r.shape)}"
+            )
     if r.numel() and (not torch.isfinite(r).all() or r.min() < 0 or r.max() > 1):
         raise ValueError(
             f"risk must be probabilities in [0, 1], got values in [{float(r.min())}, "
             f"{float(r.max())}] — a logit? apply a sigmoid (RiskToken.step returns probabilities)"
         )
-    return r
+    return r  # (B, history)
 
 
 _INT_DTYPES = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
@@ -274,21 +296,29 @@ _INT_DTYPES = (torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64)
 
 def risk_delta(policy: nn.Module, risk: Any) -> torch.Tensor:
     """``Δ(risk)``, ``(B, D)``: what a risk-injected policy adds to its state token for ``risk``
-    (probabilities in [0, 1], scalar or ``(B,)``), read as the injection's ``risk_input`` says."""
+    (probabilities in [0, 1], scalar or ``(B,)``; ``(B, H)`` for a ``risk_history=H`` policy),
+    read as the injection's ``risk_input`` says."""
     if not is_risk_injected(policy):
         raise ValueError("risk_delta: the policy has no risk input (apply inject_risk first)")
-    r = _risk_tensor(risk, policy.risk_encoder[0].weight.device)  # (B,)
+    history = policy.risk_history_length
+    r = _risk_tensor(risk, policy.risk_encoder[0].weight.device, history)  # (B, H)
     if policy.risk_injection_settings.get("risk_input", "probability") == "logit":
-        x = torch.logit(r, eps=LOGIT_EPS)  # (B,)
+        x = torch.logit(r, eps=LOGIT_EPS)  # (B, H)
     else:
-        x = 2.0 * r - 1.0  # (B,)
-    return policy.risk_encoder(x[:, None])  # (B, D)
+        x = 2.0 * r - 1.0  # (B, H)
+    return policy.risk_encoder(x)  # (B, D)
 
 
 class _RiskPolicyMixin:
     """Forward with ``risk=``: computes Δ(risk) and hands it to the patched decoder."""
 
     reads_risk = True
+
+    @property
+    def risk_history_length(self) -> int:
+        """How many token values it reads per sample: 1 (the paper) or ``inject_risk``'s
+        ``risk_history`` (``risk=`` is then ``(B, H)``, oldest first)."""
+        return int(self.risk_injection_settings.get("risk_history", 1))
 
     def forward(self, *args, risk=None, **kwargs):
         delta = risk_delta(self, risk)  # (B, D)

@@ -25,6 +25,7 @@ import torch
 
 from vlaad_plugin.rates import DEFAULT_RATES
 from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
+from vlaad_plugin.windows import TickHistory
 
 __all__ = ["ControllerConfig", "WindowedPID", "WaypointController", "TFPPAgent"]
 
@@ -194,13 +195,25 @@ class TFPPAgent:
         controller: a :class:`WaypointController` (default gains when omitted).
         token: optional :class:`vlaad_plugin.RiskToken`; stepped with the frame on *every* tick
             (causal: the risk at tick t uses frames up to t) and fed to the policy as ``risk=``.
+            A policy injected with ``risk_history=H`` gets the token's last H values,
+            ``history_stride`` ticks apart (`vlaad_plugin.windows.TickHistory`).
+        history_stride: ticks between the values of a history input (the risk history above, and
+            the frames of a policy with ``config.frame_history > 1``): the ticks between two
+            training rows stored at the frame rate (`DEFAULT_RATES`' frame stride, 5 at 20 Hz),
+            so the closed loop feeds what training fed.
 
     ``reset()`` at every episode start; ``act(frame, speed, command)`` once per tick. ``act_env``
     reads frame and speed from a highway-env env. ``last`` holds the latest waypoints, target
     speed and risk.
     """
 
-    def __init__(self, policy, controller: WaypointController | None = None, token=None) -> None:
+    def __init__(
+        self,
+        policy,
+        controller: WaypointController | None = None,
+        token=None,
+        history_stride: int = DEFAULT_RATES.frame_stride,
+    ) -> None:
         reads_risk = bool(getattr(policy, "reads_risk", False))  # set by adapters.tfpp
         if token is not None and not reads_risk:
             raise ValueError(
@@ -213,12 +226,25 @@ class TFPPAgent:
         self.controller = controller or WaypointController()
         self.token = token
         self.last: dict[str, Any] = {}
+        length = int(getattr(policy, "risk_history_length", 1))  # set by adapters.tfpp
+        self._risk_history = TickHistory(length, history_stride) if length > 1 else None
+        frames = policy.config.frame_history
+        self._frame_history = TickHistory(frames, history_stride) if frames > 1 else None
 
     def reset(self) -> None:
         self.controller.reset()
         if self.token is not None:
             self.token.reset()
         self.last = {}
+        for history in (self._risk_history, self._frame_history):
+            if history is not None:
+                history.reset()
+
+    def _risk_input(self, risk: float) -> torch.Tensor:
+        """The policy's ``risk=`` for this tick: ``(1,)``, or ``(1, H)`` for a history policy."""
+        if self._risk_history is None:
+            return torch.tensor([risk])
+        return torch.from_numpy(self._risk_history.push(np.float32(risk)))[None]  # (1, H)
 
     @torch.no_grad()
     def act(self, frame: np.ndarray, speed: float, command: int = 0, target_point=None):
@@ -230,10 +256,11 @@ class TFPPAgent:
         risk = None
         if self.token is not None:
             risk = float(self.token.step(frame))
-            kwargs["risk"] = torch.tensor([risk])
+            kwargs["risk"] = self._risk_input(risk)
         tp = None if target_point is None else torch.as_tensor(target_point).reshape(1, 2)
+        image = frame if self._frame_history is None else self._frame_history.push(frame)
         out = self.policy(
-            torch.from_numpy(frame)[None],
+            torch.from_numpy(image)[None],  # (1, [F,] S, S, 3)
             torch.tensor([float(speed)]),
             torch.tensor([int(command)]),
             tp,

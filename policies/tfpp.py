@@ -37,6 +37,7 @@ from vlaad_plugin.strict import StrictConfig, check_bool, check_float, check_int
 
 __all__ = [
     "CONFIG_NAME",
+    "MAX_FRAME_HISTORY",
     "WEIGHTS_NAME",
     "TFPPConfig",
     "TFPPOutput",
@@ -48,6 +49,8 @@ __all__ = [
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
+MAX_FRAME_HISTORY = 8
+"""The most frames `TFPPConfig.frame_history` stacks."""
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,10 @@ class TFPPConfig(StrictConfig):
             scale so waypoints ~5 m apart are reached in few optimiser steps).
         waypoint_loss_weight: weight of the L1 waypoint loss.
         speed_loss_weight: weight of the speed CE loss.
+        frame_history: camera frames the policy sees per tick, oldest first, one stored row
+            (a frame period) apart: 1 (TF++: the current frame only) or ``F`` (a lever of issue
+            15, its own cue of motion: ``image`` is then ``(B, F, S, S, 3)``, the frames stacked
+            along the channels of the first convolution).
     """
 
     image_size: int = 128
@@ -97,6 +104,7 @@ class TFPPConfig(StrictConfig):
     waypoint_scale: float = 4.0
     waypoint_loss_weight: float = 1.0
     speed_loss_weight: float = 1.0
+    frame_history: int = 1
 
     def __post_init__(self) -> None:
         # Lists from JSON become tuples so the config stays hashable-ish and immutable.
@@ -166,6 +174,7 @@ class TFPPConfig(StrictConfig):
         check_float(self, "waypoint_loss_weight", minimum=0.0)
         check_float(self, "speed_loss_weight", minimum=0.0)
         check_bool(self, "use_target_point")
+        check_int(self, "frame_history", minimum=1, maximum=MAX_FRAME_HISTORY)
 
     @classmethod
     def tiny(cls, **overrides: Any) -> TFPPConfig:
@@ -233,10 +242,10 @@ def sine_position_encoding(height: int, width: int, dim: int, temperature: float
 
 
 class _ImageEncoder(nn.Module):
-    def __init__(self, channels: tuple[int, ...], d_model: int) -> None:
+    def __init__(self, channels: tuple[int, ...], d_model: int, frames: int = 1) -> None:
         super().__init__()
         layers: list[nn.Module] = []
-        in_ch = 3
+        in_ch = 3 * frames
         for out_ch in channels:
             layers += [
                 nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=2, padding=1, bias=False),
@@ -254,7 +263,8 @@ class _ImageEncoder(nn.Module):
 class TFPPStylePolicy(nn.Module):
     """TF++-style waypoint + target-speed policy (see module docstring).
 
-    Inputs of :meth:`forward`: ``image`` (B, S, S, 3) uint8 RGB; ``speed`` (B,) m/s; ``command``
+    Inputs of :meth:`forward`: ``image`` (B, S, S, 3) uint8 RGB (``(B, F, S, S, 3)``, oldest
+    first, with ``config.frame_history = F > 1``); ``speed`` (B,) m/s; ``command``
     (B,) int in ``[0, num_commands)``; ``target_point`` (B, 2) ego-frame metres when
     ``config.use_target_point``. After :func:`vlaad_plugin.adapters.tfpp.inject_risk` the forward
     also takes ``risk`` (B,) in [0, 1].
@@ -275,7 +285,7 @@ class TFPPStylePolicy(nn.Module):
             torch.manual_seed(seed)
         c = config
         d = c.d_model
-        self.image_encoder = _ImageEncoder(c.encoder_channels, d)
+        self.image_encoder = _ImageEncoder(c.encoder_channels, d, c.frame_history)
         g = c.token_grid
         self.register_buffer(
             "image_pos_encoding", sine_position_encoding(g, g, d)[None], persistent=False
@@ -326,15 +336,18 @@ class TFPPStylePolicy(nn.Module):
     def _check_inputs(self, image, speed, command, target_point):
         c = self.config
         image = torch.as_tensor(image)
+        frames = () if c.frame_history == 1 else (c.frame_history,)  # (F,): a frame history
+        want = (*frames, c.image_size, c.image_size, 3)
+        shape = ", ".join(str(n) for n in ("B", *want))
         if image.dtype != torch.uint8:
             raise TypeError(
-                f"image must be (B, {c.image_size}, {c.image_size}, 3) uint8, got {image.dtype}"
-                " — already normalised? pass the raw frames"
+                f"image must be ({shape}) uint8, got {image.dtype} — already normalised? pass "
+                "the raw frames"
             )
-        if image.ndim != 4 or tuple(image.shape[1:]) != (c.image_size, c.image_size, 3):
+        if image.ndim != 1 + len(want) or tuple(image.shape[1:]) != want:
             raise ValueError(
-                f"image must be (B, {c.image_size}, {c.image_size}, 3) uint8, got "
-                f"{tuple(image.shape)} — channels-first, or a frame size other than the config's?"
+                f"image must be ({shape}) uint8, got {tuple(image.shape)} — channels-first, a "
+                "frame size other than the config's, or another frame_history?"
             )
         b = image.shape[0]
         device = self.queries.device
@@ -367,11 +380,15 @@ class TFPPStylePolicy(nn.Module):
 
     # ---- the decoder pattern ----------------------------------------------------------------------
     def encode_image(self, image: torch.Tensor) -> torch.Tensor:
-        """(B, S, S, 3) uint8 -> image tokens (B, g*g, D) with sine positional encoding."""
+        """(B, S, S, 3) uint8 (or (B, F, S, S, 3), oldest first) -> image tokens (B, g*g, D)
+        with sine positional encoding."""
         # contiguous(): a bare permute of NHWC frames runs the convs channels-last, whose CPU
         # fp32 weight gradients were off by up to 1.8e-2 (relative) from float64 (NOTES.md).
+        if image.ndim == 5:  # (B, F, S, S, 3) -> (B, S, S, F*3): frames side by side in channels
+            b, f, h, w, _ = image.shape
+            image = image.permute(0, 2, 3, 1, 4).reshape(b, h, w, f * 3)
         x = image.permute(0, 3, 1, 2).contiguous().float().div(255.0).sub(0.5).div(0.25)
-        # x: (B, 3, S, S), NCHW-contiguous
+        # x: (B, 3F, S, S), NCHW-contiguous
         fmap = self.image_encoder(x)  # (B, D, g, g)
         tokens = fmap.flatten(2).transpose(1, 2)  # (B, g*g, D)
         return tokens + self.image_pos_encoding

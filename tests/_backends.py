@@ -2,7 +2,7 @@
 
 import numpy as np
 
-__all__ = ["MeanBackend", "tiny_lerobot_policy"]
+__all__ = ["MeanBackend", "tiny_driving_data", "tiny_lerobot_policy"]
 
 
 class MeanBackend:
@@ -56,3 +56,27 @@ def tiny_lerobot_policy(kind: str, n_state: int = 4, image_size: int = 32):
         crop_shape=None, use_group_norm=True, n_groups=4,
     )  # fmt: skip
     return DiffusionPolicy(cfg).eval()
+
+
+def tiny_driving_data(n: int = 12, seed: int = 0, *, episodes: int = 3, shuffle: bool = False):
+    """A tiny TF++ `DrivingDataset` for `TFPPConfig.tiny()` (32 px frames, 4 waypoints): ``n``
+    rows over ``episodes`` episodes, ticks 5 apart; ``shuffle`` mixes the rows' order (an
+    episode's rows need not be contiguous nor in tick order)."""
+    from vlaad_plugin.policies.tfpp import TFPPConfig
+    from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
+
+    rng = np.random.default_rng(seed)
+    speed = rng.uniform(0, 10, n).astype(np.float32)
+    steps = np.arange(1, TFPPConfig.tiny().num_waypoints + 1, dtype=np.float32)
+    order = rng.permutation(n) if shuffle else np.arange(n)
+    return DrivingDataset(
+        {
+            "frames": rng.integers(0, 256, (n, 32, 32, 3), dtype=np.uint8),
+            "speed": speed,
+            "command": rng.integers(0, 4, n),
+            "waypoints": np.stack([speed[:, None] * steps, 0 * steps + np.zeros((n, 1))], -1),
+            "target_speed": rng.uniform(0, 9, n),
+            "episode": np.repeat(np.arange(episodes), n // episodes)[order],
+            "tick": np.tile(np.arange(n // episodes) * 5, episodes)[order],
+        }
+    )

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _backends import tiny_driving_data
 
 from vlaad_plugin.adapters.tfpp import RISK_INPUTS, from_pretrained, inject_risk, risk_parameters
 from vlaad_plugin.cli import main
@@ -59,20 +60,7 @@ def test_logit_input_is_exact_at_init_and_reads_the_logit(tmp_path):
 
 
 def _data(n: int = 12, seed: int = 0) -> DrivingDataset:
-    rng = np.random.default_rng(seed)
-    speed = rng.uniform(0, 10, n).astype(np.float32)
-    steps = np.arange(1, CFG.num_waypoints + 1, dtype=np.float32)
-    return DrivingDataset(
-        {
-            "frames": rng.integers(0, 256, (n, 32, 32, 3), dtype=np.uint8),
-            "speed": speed,
-            "command": rng.integers(0, 4, n),
-            "waypoints": np.stack([speed[:, None] * steps, 0 * steps + np.zeros((n, 1))], -1),
-            "target_speed": rng.uniform(0, 9, n),
-            "episode": np.repeat(np.arange(3), n // 3),
-            "tick": np.tile(np.arange(n // 3) * 5, 3),
-        }
-    )
+    return tiny_driving_data(n, seed)
 
 
 def _one_step(scale: float):
@@ -143,7 +131,10 @@ def test_parse_levers_names_combinations_and_rows():
 @pytest.mark.parametrize(
     ("spec", "match"),
     [
-        ("lr1000", r"unknown 'lr1000'; expected \['lr10', 'lr100', 'logit', 'set4x'\]"),
+        (
+            "lr1000",
+            r"unknown 'lr1000'; expected \['lr10', 'lr100', 'logit', 'hist4', 'frames2', 'set4x', 'dagger8x'\]",
+        ),
         ("lr10+lr100", "sets \\['risk_lr_scale'\\] a second time"),
         ("lr10:pilot", "Lever.rows: expected distinct names"),
         ("lr10:no_token", "only a set lever"),
@@ -198,7 +189,9 @@ def _fake_run(root: Path) -> Path:
     TFPPStylePolicy(CFG, seed=0).save_pretrained(root / "policies" / "pretrained")
     data = _data(n=24)
     data.arrays["oracle_risk"] = np.linspace(0.0, 1.0, 24).astype(np.float32)
+    data = data.with_column("target_point", np.tile([[20.0, 0.0]], (24, 1)))  # (frame levers')
     data.save(root / "policy_data" / "finetune.safetensors")
+    data.save(root / "policy_data" / "demos.safetensors")  # (a frame lever pretrains on it)
     routes = [
         Route("highway", 3, 9_000_000 + i, 18.0).to_dict() for i in range(3)
     ]  # the run's routes
@@ -438,9 +431,74 @@ def test_set_lever_context_scales_only_the_set_and_keeps_the_runs_checkpoint(tmp
     }
     assert small.data_dir == run.root / "policy_data"  # the run's set, read only
     assert large.data_dir == out.root / "data" / "set4x"
+    (dagger,) = L.parse_levers("dagger8x:mil")
+    assert dagger.rows == ("no_token", "mil") and dagger.control() == "dagger8x/finetune_no_token"
+    failing = L._context(run, out, dagger, None, False, [].append)
+    assert {k for k, v in failing.preset.to_dict().items() if p.to_dict()[k] != v} == {
+        "dagger_episodes"
+    }
+    assert failing.preset.dagger_episodes == 8 * p.dagger_episodes
+    assert failing.data_dir == out.root / "data" / "dagger8x"
+    (both,) = L.parse_levers("set4x+dagger8x")
+    assert both.data_name == "set4x+dagger8x"
+    both_ctx = L._context(run, out, both, None, False, [].append)
+    assert both_ctx.preset.dagger_episodes == 32 * p.dagger_episodes
+    assert both_ctx.preset.finetune_demo_episodes == 4 * p.finetune_demo_episodes
     assert small.policy_dirs["baseline"] == large.policy_dirs["baseline"]
     assert small.policy_dirs["baseline"] == run.root / "policies" / "pretrained"
     assert large.policy_dirs["finetune_no_token"] == out.root / "policies" / "set4x" / (
         "finetune_no_token"
     )
     assert small.seed == large.seed == 0
+
+
+def test_frame_lever_pretrains_its_own_checkpoint_on_the_runs_demonstrations(tmp_path, monkeypatch):
+    run = _fake_run(tmp_path / "run")
+    results = json.loads((run / "results.json").read_text())
+    names = [r["name"] for r in results["routes"]]
+    results["rows"]["baseline"] = [_record(n, s, 45.0) for n in names for s in (0, 1)]
+    (run / "results.json").write_text(json.dumps(results))
+    before = _tree(run)
+    seen: dict[str, object] = {}
+
+    def fake_evaluate(factories, routes, seeds, rollout, *, executor, progress):
+        ((name, factory),) = factories.items()
+        seen[name] = factory
+        return {name: [_record(r.name, s, 50.0) for r in routes for s in seeds]}
+
+    monkeypatch.setattr(L, "evaluate", fake_evaluate)
+    lines: list[str] = []
+    (lever,) = L.parse_levers("frames2:oracle")
+    res = L.measure_levers(
+        run,
+        tmp_path / "out",
+        [lever],
+        workers=1,
+        executor=object(),
+        progress=False,
+        log=lines.append,
+    )
+    assert _tree(run) == before
+    own = tmp_path / "out" / "policies" / "frames2"
+    pretrained = TFPPStylePolicy.from_pretrained(own / "baseline")
+    assert pretrained.config.frame_history == 2
+    assert from_pretrained(own / "finetune_oracle").config.frame_history == 2
+    assert seen["frames2/baseline"].policy_dir == str((own / "baseline").resolve())
+    cells = res["cells"]
+    assert list(cells) == [
+        "frames2/baseline",
+        "frames2/finetune_no_token",
+        "frames2/finetune_oracle",
+    ]
+    steps = PRESETS["smoke"].pretrain_epochs * 1  # 24 demo rows in one batch of 32
+    assert cells["frames2/baseline"]["finetune"]["steps"] == steps
+    assert cells["frames2/finetune_oracle"]["control"] == "frames2/finetune_no_token"
+    kinds = {(c["a"], c["b"]) for c in res["comparisons"]}
+    assert ("frames2/baseline", "paper/baseline") in kinds  # the frames' own effect
+    assert ("frames2/finetune_no_token", "paper/finetune_no_token") in kinds
+    assert ("frames2/finetune_oracle", "frames2/finetune_no_token") in kinds
+    assert "[pretrain frames2] running" in lines
+    table = L.lever_table(res)
+    assert "| paper | baseline |" in table
+    line = next(ln for ln in table.splitlines() if ln.startswith("| frames2 | baseline |"))
+    assert "| (its own checkpoint) |" in line and f"| {steps} | — |" in line

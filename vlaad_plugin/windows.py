@@ -6,9 +6,22 @@ run time" and "a snippet of a bag" are the same thing by construction.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
-__all__ = ["causal_window", "snippet_starts", "make_snippets"]
+__all__ = [
+    "MAX_RISK_HISTORY",
+    "TickHistory",
+    "causal_window",
+    "check_history_length",
+    "make_snippets",
+    "history_index",
+    "snippet_starts",
+]
+
+MAX_RISK_HISTORY = 64
+"""The longest history (risks, frames) a policy may read (`TickHistory`)."""
 
 
 def causal_window(frames: np.ndarray, num_frames: int) -> np.ndarray:
@@ -54,3 +67,65 @@ def make_snippets(frames: np.ndarray, num_frames: int, stride: int) -> np.ndarra
     starts = snippet_starts(len(frames), num_frames, stride)
     idx = starts[:, None] + np.arange(num_frames)[None, :]  # (T, K)
     return frames[idx]
+
+
+# ---- histories of a policy input (issue 15's levers) ------------------------------------------
+def check_history_length(value: Any, name: str) -> int:
+    """``value`` if it is an int in [1, `MAX_RISK_HISTORY`], else a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_RISK_HISTORY:
+        raise ValueError(f"{name} must be an int in [1, {MAX_RISK_HISTORY}], got {value!r}")
+    return value
+
+
+class TickHistory:
+    """The last ``length`` values of one stream, ``stride`` ticks apart, oldest first.
+
+    ``push(value)`` once per tick (a risk, a frame: any array-like of a fixed shape) returns
+    ``(length, *value.shape)``: the values of ticks ``t - (length - 1) * stride, ..., t - stride,
+    t``, where a tick before the stream's start reads the first value (`causal_window`'s warm-up
+    rule). Only pushed values are read, so the history is causal. With ``stride`` = the ticks
+    between two rows stored at the frame rate, an agent pushing every tick gets, on each such
+    tick, the history `history_index` gives that row.
+    """
+
+    def __init__(self, length: int, stride: int = 1) -> None:
+        self.length = check_history_length(length, "length")
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"stride must be an int >= 1, got {stride!r}")
+        self.stride = stride
+        self._ticks: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self._ticks = []
+
+    def push(self, value: Any) -> np.ndarray:
+        value = np.array(value)  # a copy: a renderer may reuse its frame buffer
+        span = (self.length - 1) * self.stride + 1  # the ticks a history reaches back over
+        if not self._ticks:
+            self._ticks = [value] * span
+        else:
+            if value.shape != self._ticks[-1].shape:
+                raise ValueError(
+                    f"TickHistory: values must keep one shape, got {value.shape} after "
+                    f"{self._ticks[-1].shape} (reset() between streams)"
+                )
+            self._ticks.append(value)
+            del self._ticks[:-span]
+        return np.stack(self._ticks[:: self.stride])  # (length, *value.shape)
+
+
+def history_index(episode: np.ndarray, tick: np.ndarray, length: int) -> np.ndarray:
+    """Rows of several streams -> ``(N, length)`` row indices: each row's last ``length`` rows of
+    its own stream (``episode``) in ``tick`` order, oldest first, the stream's first row repeated
+    before its start (`causal_window`). Row t's history reads no row of a later tick or of
+    another stream. Rows need not be grouped or sorted."""
+    episode, tick = np.asarray(episode).reshape(-1), np.asarray(tick).reshape(-1)
+    if episode.shape != tick.shape:
+        raise ValueError(f"episode {episode.shape} and tick {tick.shape} must match")
+    check_history_length(length, "length")
+    out = np.empty((len(episode), length), dtype=np.int64)
+    order = np.lexsort((tick, episode))
+    for rows in np.split(order, np.flatnonzero(np.diff(episode[order])) + 1):
+        for t in range(len(rows)):  # rows: one stream's row indices in tick order
+            out[rows[t]] = causal_window(rows[: t + 1], length)
+    return out

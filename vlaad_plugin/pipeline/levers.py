@@ -22,9 +22,22 @@ The levers (`ATOMS`; combine with ``+``, e.g. ``set4x+lr100``; the paper's recip
 ``logit``    the risk MLP reads the logit of the risk instead of ``2 p - 1``
              (`vlaad_plugin.adapters.tfpp.inject_risk`'s ``risk_input``; p clipped to
              [1e-4, 1 - 1e-4], so the oracle's many exact zeros all read -9.2)
+``hist4``    the risk MLP reads the token's last 4 values, a frame (0.25 s) apart, oldest first,
+             instead of the current one (`inject_risk`'s ``risk_history``; the fine-tuning rows
+             from their episode's earlier rows, the closed loop from `windows.TickHistory`):
+             the policy sees one frame per tick, so this gives it the risk's trend
+``frames2``  the policy sees its last 2 frames, a frame (0.25 s) apart, instead of one: its own
+             cue of motion (`TFPPConfig.frame_history`). It needs its own pretrained
+             checkpoint, trained on the run's demonstrations with the run's recipe and seed; the
+             lever's ``baseline`` (that checkpoint) and ``no_token`` rows come with it, and its
+             rows compare with those. The fine-tuning set stays the run's (its DAgger states are
+             the one-frame policy's)
 ``set4x``    a 4 x larger fine-tuning set: 4 x the expert and 4 x the DAgger episodes of the
              preset (the first quarter are the run's own episodes, same seeds); the no-token
              row is fine-tuned on it too, and the lever's rows compare with that one
+``dagger8x`` 8 x the DAgger episodes (the pretrained policy drives, where it fails; the expert
+             labels), the expert episodes unchanged: a set lever of near-collision states,
+             combinable with ``set4x``
 =========== ===========================================================================
 
 A lever's rows (``:oracle+mil``; default `DEFAULT_ROWS`, with ``no_token`` added for a set lever)
@@ -44,7 +57,7 @@ import json
 import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +75,7 @@ from vlaad_plugin.pipeline.presets import PipelinePreset
 from vlaad_plugin.pipeline.report import versions
 from vlaad_plugin.pipeline.rundir import RunDir
 from vlaad_plugin.pipeline.stages import scorer_dirs
+from vlaad_plugin.policies.tfpp import MAX_FRAME_HISTORY
 from vlaad_plugin.recipes.base import RISK_INPUTS, StageContext
 from vlaad_plugin.recipes.diagnosis import (
     PLACEBO_DONOR_ROW,
@@ -69,6 +83,7 @@ from vlaad_plugin.recipes.diagnosis import (
     write_placebo_traces,
 )
 from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
+from vlaad_plugin.windows import MAX_RISK_HISTORY
 
 __all__ = [
     "ATOMS",
@@ -92,10 +107,14 @@ ATOMS: dict[str, dict[str, Any]] = {
     "lr10": {"risk_lr_scale": 10.0},
     "lr100": {"risk_lr_scale": 100.0},
     "logit": {"risk_input": "logit"},
+    "hist4": {"risk_history": 4},
+    "frames2": {"policy_frames": 2},
     "set4x": {"set_scale": 4},
+    "dagger8x": {"dagger_scale": 8},
 }
 """The named levers and the `Lever` fields each sets (see the module docstring)."""
 LEVER_ROWS: dict[str, tuple[str, str | None]] = {
+    "baseline": ("baseline", None),
     "no_token": ("finetune_no_token", None),
     "mil": ("finetune_vlaad_mil", "vlaad_mil"),
     "oracle": ("finetune_oracle", "oracle"),
@@ -104,7 +123,13 @@ LEVER_ROWS: dict[str, tuple[str, str | None]] = {
 """A lever row -> (the run's row of the same kind, the risk source it is fine-tuned with)."""
 DEFAULT_ROWS = ("oracle", "mil")
 # the run's rows the table shows beside the levers' (copied, never re-run)
-_REFERENCE_ROWS = ("finetune_no_token", "finetune_vlaad_mil", "finetune_oracle", "finetune_placebo")
+_REFERENCE_ROWS = (
+    "baseline",
+    "finetune_no_token",
+    "finetune_vlaad_mil",
+    "finetune_oracle",
+    "finetune_placebo",
+)
 
 
 @dataclass(frozen=True)
@@ -115,20 +140,30 @@ class Lever(StrictConfig):
         name: its spelling, atoms joined by ``+`` (``"lr100"``, ``"set4x+lr100"``).
         risk_lr_scale: the ``risk_*`` parameters' lr multiplier (1.0: the paper).
         risk_input: ``"probability"`` (the paper) or ``"logit"``.
+        risk_history: token values the risk MLP reads, a frame apart (1: the paper).
+        policy_frames: frames the policy sees per tick (1: the paper); more needs the lever's own
+            pretrained checkpoint (its ``baseline`` row).
         set_scale: the fine-tuning set's expert and DAgger episodes times this (1: the run's).
+        dagger_scale: its DAgger episodes times this, on top of ``set_scale`` (1: the run's).
         rows: `LEVER_ROWS` keys to fine-tune and evaluate.
     """
 
     name: str
     risk_lr_scale: float = 1.0
     risk_input: str = "probability"
+    risk_history: int = 1
+    policy_frames: int = 1
     set_scale: int = 1
+    dagger_scale: int = 1
     rows: tuple[str, ...] = DEFAULT_ROWS
 
     def __post_init__(self) -> None:
         check_float(self, "risk_lr_scale", minimum=0.0, inclusive=False)
         check_choice(self, "risk_input", RISK_INPUTS)
+        check_int(self, "risk_history", minimum=1, maximum=MAX_RISK_HISTORY)
+        check_int(self, "policy_frames", minimum=1, maximum=MAX_FRAME_HISTORY)
         check_int(self, "set_scale", minimum=1)
+        check_int(self, "dagger_scale", minimum=1)
         rows = tuple(self.rows)
         object.__setattr__(self, "rows", rows)
         unknown = [r for r in rows if r not in LEVER_ROWS]
@@ -136,22 +171,41 @@ class Lever(StrictConfig):
             raise ValueError(
                 f"Lever.rows: expected distinct names of {list(LEVER_ROWS)}, got {list(rows)}"
             )
-        if self.set_scale == 1 and "no_token" in rows:
+        if self.own_set and self.pretrains:
             raise ValueError(
-                f"lever {self.name!r}: its no_token row would be the run's own finetune_no_token "
-                "(only a set lever, e.g. set4x, changes it); leave no_token out"
+                f"lever {self.name!r}: a frame lever pretrains on the run's demonstrations and "
+                "fine-tunes on the run's set; it does not combine with a set lever"
             )
-        if self.set_scale > 1 and "no_token" not in rows:
-            raise ValueError(
-                f"lever {self.name!r}: a set lever needs its own no_token row (its control)"
-            )
-        if self.set_scale == 1 and (self.risk_lr_scale, self.risk_input) == (1.0, "probability"):
+        own = {"no_token": self.own_set or self.pretrains, "baseline": self.pretrains}
+        for row, needed in own.items():
+            if not needed and row in rows:
+                raise ValueError(
+                    f"lever {self.name!r}: its {row} row would be the run's own "
+                    f"{LEVER_ROWS[row][0]} (only a set lever, e.g. set4x, changes finetune_no_token and only a frame "
+                    "lever, e.g. frames2, the baseline); leave it out"
+                )
+            if needed and row not in rows:
+                raise ValueError(f"lever {self.name!r}: it needs its own {row} row (its control)")
+        recipe = (self.risk_lr_scale, self.risk_input, self.risk_history, self.policy_frames)
+        if not self.own_set and recipe == (1.0, "probability", 1, 1):
             raise ValueError(f"lever {self.name!r} changes nothing: it is the run's own recipe")
 
     @property
+    def own_set(self) -> bool:
+        """A set lever: it fine-tunes on a set of its own (and its own ``no_token`` row)."""
+        return self.set_scale > 1 or self.dagger_scale > 1
+
+    @property
+    def pretrains(self) -> bool:
+        """A frame lever: it pretrains its own checkpoint (its ``baseline`` row)."""
+        return self.policy_frames > 1
+
+    @property
     def data_name(self) -> str:
-        """The fine-tuning set it trains on: ``"run"`` or ``"set<k>x"``."""
-        return "run" if self.set_scale == 1 else f"set{self.set_scale}x"
+        """The fine-tuning set it trains on: ``"run"``, ``"set<k>x"``, ``"dagger<k>x"`` or both
+        joined by ``+``."""
+        scales = (("set", self.set_scale), ("dagger", self.dagger_scale))
+        return "+".join(f"{kind}{k}x" for kind, k in scales if k > 1) or "run"
 
     def cell(self, row: str) -> str:
         """A cell's name in the results: ``"<lever>/<the run's row name>"``."""
@@ -159,7 +213,7 @@ class Lever(StrictConfig):
 
     def control(self) -> str:
         """The no-token row its cells are compared with."""
-        if self.set_scale == 1:
+        if not self.own_set and not self.pretrains:
             return f"{PAPER}/finetune_no_token"
         return self.cell("no_token")
 
@@ -168,8 +222,9 @@ def parse_levers(spec: str | Sequence[str]) -> list[Lever]:
     """``"lr100:oracle,logit:mil,set4x"`` (or its items) -> levers, in the order given.
 
     Each item is ``ATOM[+ATOM...][:ROW[+ROW...]]`` (`ATOMS`, `LEVER_ROWS`); without rows a lever
-    gets `DEFAULT_ROWS`; a set lever always gets ``no_token`` (first). Unknown names, one field set
-    twice and repeated cells are errors that list the valid spellings.
+    gets `DEFAULT_ROWS`; a set lever always gets ``no_token`` (first), a frame lever ``baseline``
+    and ``no_token``. Unknown names, one field set twice and repeated cells are errors that list
+    the valid spellings.
     """
     items = [s.strip() for s in spec.split(",")] if isinstance(spec, str) else list(spec)
     items = [s for s in items if s]
@@ -197,8 +252,12 @@ def parse_levers(spec: str | Sequence[str]) -> list[Lever]:
                 raise ValueError(f"lever {name!r}: rows {sorted(repeated)} asked twice")
         asked[name] = (*asked.get(name, ()), *rows)
         rows = asked[name]
-        if fields.get("set_scale", 1) > 1 and "no_token" not in rows:
-            rows = ("no_token", *rows)  # a set lever's control: fine-tuned on its own set
+        frames = fields.get("policy_frames", 1) > 1
+        own_set = fields.get("set_scale", 1) > 1 or fields.get("dagger_scale", 1) > 1
+        if (own_set or frames) and "no_token" not in rows:
+            rows = ("no_token", *rows)  # its control: fine-tuned on its own set / checkpoint
+        if frames and "baseline" not in rows:
+            rows = ("baseline", *rows)  # a frame lever's own pretrained checkpoint
         levers[name] = Lever(name=name, rows=rows, **fields)
     return list(levers.values())
 
@@ -268,16 +327,19 @@ def _context(run: _Run, out: RunDir, lever: Lever, executor: Any, progress: bool
     preset = p.replace(
         risk_lr_scale=lever.risk_lr_scale,
         risk_input=lever.risk_input,
+        risk_history=lever.risk_history,
+        policy_frames=lever.policy_frames,
         finetune_demo_episodes=p.finetune_demo_episodes * lever.set_scale,
-        dagger_episodes=p.dagger_episodes * lever.set_scale,
+        dagger_episodes=p.dagger_episodes * lever.set_scale * lever.dagger_scale,
         rows=(),
     )
     suffix = run.recipe.dir_suffix
     data_dir = run.root / f"policy_data{suffix}"
-    if lever.set_scale > 1:
+    if lever.own_set:
         data_dir = out.root / "data" / lever.data_name
     policy_dirs = {row: out.root / "policies" / lever.name / row for row, _ in LEVER_ROWS.values()}
-    policy_dirs["baseline"] = run.root / f"policies{suffix}" / "pretrained"
+    if not lever.pretrains:  # (a frame lever's own checkpoint: policies/<lever>/baseline)
+        policy_dirs["baseline"] = run.root / f"policies{suffix}" / "pretrained"
     config = run.results["config"]
     return StageContext(
         root=out.root,
@@ -321,11 +383,15 @@ def _run_cell(
 ) -> None:
     """Fine-tune and evaluate one cell (each a cached stage of ``out``)."""
     ctx = _context(run, out, lever, pool, progress, log)
-    if lever.set_scale > 1:
+    if lever.own_set:
         out.stage(f"data {lever.data_name}", lambda: run.recipe.finetune_data(ctx))
+    if lever.pretrains:  # the run's demonstrations, recipe and seed; its own policy config
+        pretrain_ctx = replace(ctx, data_dir=run.root / f"policy_data{run.recipe.dir_suffix}")
+        out.stage(f"pretrain {lever.name}", lambda: run.recipe.pretrain(pretrain_ctx))
     run_row, source = LEVER_ROWS[row]
     cell = lever.cell(row)
-    out.stage(f"finetune {cell}", lambda: run.recipe.finetune_rows(ctx, [(run_row, source)]))
+    if row != "baseline":
+        out.stage(f"finetune {cell}", lambda: run.recipe.finetune_rows(ctx, [(run_row, source)]))
     path = out.root / "eval" / _file_name(cell)
 
     def evaluate_cell() -> dict[str, Any]:
@@ -416,9 +482,15 @@ def _open_out(run: _Run, out_dir: str | os.PathLike, levers: Sequence[Lever], lo
     if state.get("_run", str(run.root.resolve())) != str(run.root.resolve()):
         raise ValueError(f"--out {out_root} holds levers of another run ({state['_run']})")
     held = _merged([Lever.from_dict(d) for d in state.get("_levers", [])], levers)
-    names = [f"{kind} {lv.cell(r)}" for lv, r in _cells(held) for kind in ("finetune", "evaluate")]
-    data = sorted({f"data {lv.data_name}" for lv in held if lv.set_scale > 1})
-    out = RunDir(out_root, run.preset, [*data, *names], None, log)
+    names = [
+        f"{kind} {lv.cell(r)}"
+        for lv, r in _cells(held)
+        for kind in ("finetune", "evaluate")
+        if (kind, r) != ("finetune", "baseline")  # a checkpoint of its own: pretrained
+    ]
+    data = sorted({f"data {lv.data_name}" for lv in held if lv.own_set})
+    pretrained = [f"pretrain {lv.name}" for lv in held if lv.pretrains]
+    out = RunDir(out_root, run.preset, [*data, *pretrained, *names], None, log)
     out.state.update(_run=str(run.root.resolve()), _levers=[lv.to_dict() for lv in held])
     out.save()
     return out, held
@@ -426,13 +498,18 @@ def _open_out(run: _Run, out_dir: str | os.PathLike, levers: Sequence[Lever], lo
 
 def _cell_meta(out: RunDir, lever: Lever, row: str) -> dict[str, Any]:
     cell = lever.cell(row)
+    trained = (
+        out.info(f"pretrain {lever.name}")
+        if row == "baseline"
+        else out.info(f"finetune {cell}")[LEVER_ROWS[row][0]]
+    )
     return {
         "lever": lever.name,
         "row": row,
-        "control": lever.control() if row != "no_token" else cell,
-        "paper_row": f"{PAPER}/{LEVER_ROWS[row][0]}",  # a set lever: its whole effect
-        "finetune": out.info(f"finetune {cell}")[LEVER_ROWS[row][0]],
-        "data": out.info(f"data {lever.data_name}") if lever.set_scale > 1 else "run",
+        "control": lever.control() if row not in ("no_token", "baseline") else cell,
+        "paper_row": f"{PAPER}/{LEVER_ROWS[row][0]}",  # a set or frame lever: its whole effect
+        "finetune": trained,
+        "data": out.info(f"data {lever.data_name}") if lever.own_set else "run",
     }
 
 
@@ -518,7 +595,7 @@ def lever_table(results: Mapping[str, Any]) -> str:
         )
     for cell, meta in cells.items():
         s = aggregate(rows[cell])
-        vs = "(its own control)"
+        vs = "(its own checkpoint)" if meta["row"] == "baseline" else "(its own control)"
         p = ""
         if meta["control"] != cell:
             t = _compare(rows, cell, meta["control"])

@@ -11,6 +11,7 @@ from vlaad_plugin.closedloop.shield_metrics import (
     DEFAULT_SHIELD_RULE,
     THRESHOLD_RULES,
 )
+from vlaad_plugin.policies.tfpp import MAX_FRAME_HISTORY
 from vlaad_plugin.recipes.base import RISK_INPUTS
 from vlaad_plugin.recipes.diagnosis import parse_rows
 from vlaad_plugin.strict import (
@@ -20,6 +21,7 @@ from vlaad_plugin.strict import (
     check_int,
     check_optional_float,
 )
+from vlaad_plugin.windows import MAX_RISK_HISTORY
 
 __all__ = ["DIAGNOSIS_FIELDS", "EVALUATION_FIELDS", "PRESETS", "PipelinePreset"]
 
@@ -60,6 +62,12 @@ class PipelinePreset(StrictConfig):
             (1.0: the paper; a lever of issue 15, TF++ recipe only).
         risk_input: what the token rows' risk encoder reads: ``"probability"`` (the paper) or
             ``"logit"`` (a lever of issue 15, TF++ recipe only).
+        risk_history: how many token values the token rows' risk encoder reads, a frame apart
+            (1: the paper, the current risk; ``H``: the last H, a lever of issue 15, TF++ recipe
+            only; `vlaad_plugin.windows.TickHistory`).
+        policy_frames: camera frames the TF++ policy sees per tick, a frame apart, oldest first
+            (1: TF++, the current frame; ``F``: a lever of issue 15 that needs its own pretrained
+            checkpoint; `vlaad_plugin.policies.tfpp.TFPPConfig.frame_history`).
         rows: the optional diagnosis rows to run (`vlaad_plugin.recipes.diagnosis.DIAGNOSIS_ROWS`:
             ``finetune_oracle``, ``finetune_placebo``, ``baseline_shield``,
             ``baseline_oracle_shield``); none by default (``vlaad demo --rows all`` adds them).
@@ -102,6 +110,8 @@ class PipelinePreset(StrictConfig):
     workers: int = 2
     risk_lr_scale: float = 1.0
     risk_input: str = "probability"
+    risk_history: int = 1
+    policy_frames: int = 1
     rows: tuple[str, ...] = ()
     shield_rule: str = DEFAULT_SHIELD_RULE
     shield_budget: float = DEFAULT_BUDGET
@@ -122,6 +132,8 @@ class PipelinePreset(StrictConfig):
         check_choice(self, "shield_action", tuple(SAFE_ACTIONS))
         check_float(self, "shield_hold_s", minimum=0.0, inclusive=False)
         check_float(self, "risk_lr_scale", minimum=0.0, inclusive=False)
+        check_int(self, "risk_history", minimum=1, maximum=MAX_RISK_HISTORY)
+        check_int(self, "policy_frames", minimum=1, maximum=MAX_FRAME_HISTORY)
         for name in (
             "head_epochs",
             "demo_episodes",

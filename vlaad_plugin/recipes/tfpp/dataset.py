@@ -20,12 +20,14 @@ from safetensors.numpy import load_file, save_file
 
 from vlaad_plugin._io import atomic_write
 from vlaad_plugin.rates import DEFAULT_RATES, Rates
+from vlaad_plugin.windows import history_index
 
 __all__ = [
     "SOURCE_EXPERT",
     "SOURCE_POLICY",
     "DrivingDataset",
     "compute_risk",
+    "history_rows",
     "stored_every",
 ]
 
@@ -201,3 +203,14 @@ def compute_risk(
                 if t < len(g):
                     risk[g[t]] = probs[i]
     return risk
+
+
+def history_rows(data: DrivingDataset, risk: np.ndarray, length: int) -> np.ndarray:
+    """``(N,)`` risk per row -> ``(N, length)``: each row's last ``length`` risks of its own
+    episode in tick order, oldest first (`vlaad_plugin.windows.history_index`; before the
+    episode's first row, its first value). Causal: row t reads rows of its episode at ticks <= t.
+    """
+    risk = np.asarray(risk, dtype=np.float32).reshape(-1)
+    if risk.shape != (len(data),):
+        raise ValueError(f"risk must be (N,) = ({len(data)},), got {risk.shape}")
+    return risk[history_index(data["episode"], data["tick"], length)]  # (N, length)

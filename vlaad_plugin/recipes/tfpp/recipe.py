@@ -48,23 +48,25 @@ __all__ = ["TFPPRecipe", "policy_config"]
 
 
 def policy_config(preset: Any, frame_size: int) -> TFPPConfig:
-    """The TF++-style policy of a preset (``preset.policy``: tiny, small or default)."""
+    """The TF++-style policy of a preset (``preset.policy``: tiny, small or default; it sees
+    ``preset.policy_frames`` frames per tick, 1 unless a lever says otherwise)."""
     # use_target_point: the route's target point 20 m ahead (sim.navigation.route_target_point)
     # sets the GRU's h0, as TF++'s target point; highway-env frames are world-aligned, so the
     # route's direction is hard to read from pixels alone.
+    common = {"image_size": frame_size, "use_target_point": True}
+    common["frame_history"] = preset.policy_frames
     if preset.policy == "tiny":
-        return TFPPConfig.tiny(image_size=frame_size, use_target_point=True)
+        return TFPPConfig.tiny(**common)
     if preset.policy == "small":
         return TFPPConfig.default(
-            image_size=frame_size,
-            use_target_point=True,
+            **common,
             encoder_channels=(16, 32, 48, 64),
             d_model=64,
             num_heads=4,
             num_layers=2,
             dim_feedforward=128,
         )
-    return TFPPConfig.default(image_size=frame_size, use_target_point=True)
+    return TFPPConfig.default(**common)
 
 
 def _demo_task(ctx: StageContext, ep: Episode) -> DemoTask:
@@ -99,9 +101,10 @@ def _finetune_row(
         epochs=ctx.preset.finetune_epochs,
         lr=ctx.preset.finetune_lr,
         log=ctx.epoch_log,
-        # the issue-15 levers (paper defaults: 1.0, "probability")
+        # the issue-15 levers (paper defaults: 1.0, "probability", 1)
         risk_lr_scale=ctx.preset.risk_lr_scale,
         risk_input=ctx.preset.risk_input,
+        risk_history=ctx.preset.risk_history,
         **risk,
     )
     policy.save_pretrained(row_dir(ctx, row))

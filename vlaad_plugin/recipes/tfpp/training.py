@@ -33,10 +33,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from vlaad_plugin.adapters.tfpp import inject_risk, is_risk_injected, risk_delta, risk_parameters
+from vlaad_plugin.adapters.tfpp import (
+    inject_risk,
+    is_risk_injected,
+    risk_delta,
+    risk_parameters,
+)
 from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
-from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset, compute_risk
+from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset, compute_risk, history_rows
 from vlaad_plugin.strict import StrictConfig, check_bool, check_float, check_int
+from vlaad_plugin.windows import history_index
 
 __all__ = [
     "BCConfig",
@@ -124,9 +130,15 @@ def _checked_risk(policy, data: DrivingDataset, epochs: int, risk) -> np.ndarray
     if risk is not None:
         if not injected:
             raise ValueError("risk given but the policy has no risk input: apply inject_risk first")
-        risk = np.asarray(risk, dtype=np.float32).reshape(-1)
-        if risk.shape != (n,):
-            raise ValueError(f"risk must be (N,) = ({n},), got {risk.shape}")
+        history = policy.risk_history_length
+        risk = np.asarray(risk, dtype=np.float32)
+        risk = risk.reshape(-1) if history == 1 else risk
+        want = (n,) if history == 1 else (n, history)
+        if risk.shape != want:
+            raise ValueError(
+                f"risk must be {want} (the policy reads {history} risk value(s) per row; "
+                f"finetune builds the history from (N,)), got {risk.shape}"
+            )
     if pc.use_target_point and "target_point" not in data:
         raise ValueError(
             "policy.config.use_target_point is True but the dataset has no target_point"
@@ -168,7 +180,8 @@ def train_bc(
         data: the samples; waypoint count must match ``policy.config.num_waypoints``.
         epochs: full passes over ``data`` (>= 1); every one is run, and counted.
         config: hyperparameters (default ``BCConfig()``); ``lr`` overrides ``config.lr``.
-        risk: (N,) risk per row for a risk-injected policy.
+        risk: (N,) risk per row for a risk-injected policy; (N, H) for one injected with
+            ``risk_history=H`` (`dataset.history_rows`).
         log: called with one line per epoch (None: silent).
         parallel: optional data-parallel hooks (None: one process, unchanged behaviour), e.g.
             ``vlaad_plugin.distributed.ddp_policy.RowShardedDDP``: ``setup(policy)`` returns the
@@ -200,6 +213,13 @@ def train_bc(
     gen = np.random.default_rng(config.seed)
     torch.manual_seed(config.seed)  # every run starts from the same dropout stream
     cls_targets = policy.speed_to_class(torch.from_numpy(data["target_speed"])).cpu()
+    frames = data["frames"]  # (N, S, S, 3)
+    # A frame-history policy reads each row's last F frames of its episode, oldest first.
+    frame_rows = (
+        history_index(data["episode"], data["tick"], pc.frame_history)  # (N, F)
+        if pc.frame_history > 1
+        else np.arange(n)  # (N,)
+    )
     model = parallel.setup(policy) if parallel is not None else policy
     policy.train()
     for epoch in range(epochs):
@@ -210,7 +230,7 @@ def train_bc(
         for b in range(batches_per_epoch):
             idx = np.sort(order[b * config.batch_size : (b + 1) * config.batch_size])
             rows = parallel.rows(idx) if parallel is not None else idx  # this process's rows
-            image = torch.from_numpy(data["frames"][rows]).to(device)
+            image = torch.from_numpy(frames[frame_rows[rows]]).to(device)  # (b, [F,] S, S, 3)
             speed = torch.from_numpy(data["speed"][rows]).to(device)
             command = torch.from_numpy(data["command"][rows]).to(device)
             tp = (
@@ -317,6 +337,7 @@ def finetune(
     on_step: Callable[[float], None] | None = None,
     risk_lr_scale: float | None = None,
     risk_input: str = "probability",
+    risk_history: int = 1,
 ):
     """Fine-tune a pretrained policy for ``epochs`` (5) at ``lr`` (1e-4), other settings unchanged.
 
@@ -338,6 +359,9 @@ def finetune(
         risk_lr_scale: overrides ``config.risk_lr_scale`` (None: keep it; 1.0 is the paper).
         risk_input: ``inject_risk``'s ``risk_input`` when this call patches the policy
             (``"probability"``: the paper; ``"logit"``: a lever).
+        risk_history: ``inject_risk``'s ``risk_history`` when this call patches the policy (1:
+            the paper; ``H``: a lever): each row then reads its episode's last H risks
+            (`dataset.history_rows`, from the (N,) risk).
 
     Every row trains from the same seeded state with the same dropout masks
     (`same_dropout_masks`; see the module docstring).
@@ -356,7 +380,7 @@ def finetune(
         policy = copy.deepcopy(policy)
     with_risk = token is not None or risk is not None
     if with_risk and not is_risk_injected(policy):
-        policy = inject_risk(policy, inplace=True, risk_input=risk_input)
+        policy = inject_risk(policy, inplace=True, risk_input=risk_input, risk_history=risk_history)
     if not with_risk and is_risk_injected(policy):
         raise ValueError(
             "the policy is risk-injected but no token/risk was given; the w/o-VLAAD control "
@@ -367,6 +391,9 @@ def finetune(
         risk = compute_risk(data, token)
         if log is not None:
             log(f"risk computed causally for {len(data)} rows in {time.perf_counter() - t0:.2f}s")
+    history = policy.risk_history_length if with_risk else 1
+    if history > 1 and np.ndim(risk) == 1:
+        risk = history_rows(data, risk, history)  # (N,) -> (N, H), causal within each episode
     same_dropout_masks(policy)
     result = train_bc(
         policy,
@@ -390,6 +417,8 @@ def finetune(
     }
     if config.risk_lr_scale != 1.0:  # a lever of issue 15 (the paper: one learning rate)
         meta["finetune"]["risk_lr_scale"] = config.risk_lr_scale
+    if history > 1:  # a lever of issue 15 (the paper: the current risk only)
+        meta["finetune"]["risk_history"] = history
     policy.metadata = meta
     return policy, result
 
@@ -413,6 +442,7 @@ def risk_movement(policy) -> dict[str, float]:
         max_abs = max(float((now[k].cpu() - start[k]).abs().max()) for k in now)
         last = [v for k, v in now.items() if k.startswith("risk_encoder.2.")]
         out_norm = float(torch.sqrt(sum((v.double() ** 2).sum() for v in last)))
-        ends = risk_delta(policy, torch.tensor([0.0, 1.0]))  # (2, D)
+        history = policy.risk_history_length
+        ends = risk_delta(policy, torch.tensor([[0.0], [1.0]]).expand(2, history))  # (2, D)
         spread = float((ends[1] - ends[0]).norm())
     return {"max_abs": max_abs, "out_norm": out_norm, "spread": spread}
