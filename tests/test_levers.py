@@ -17,7 +17,7 @@ from vlaad_plugin.cli import main
 from vlaad_plugin.closedloop.rollout import RolloutConfig
 from vlaad_plugin.closedloop.routes import Route
 from vlaad_plugin.closedloop.stats import route_means, wilcoxon_greater
-from vlaad_plugin.pipeline import PRESETS
+from vlaad_plugin.pipeline import PRESETS, lever_seeds
 from vlaad_plugin.pipeline import levers as L
 from vlaad_plugin.pipeline.rundir import RunDir
 from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
@@ -502,3 +502,53 @@ def test_frame_lever_pretrains_its_own_checkpoint_on_the_runs_demonstrations(tmp
     assert "| paper | baseline |" in table
     line = next(ln for ln in table.splitlines() if ln.startswith("| frames2 | baseline |"))
     assert "| (its own checkpoint) |" in line and f"| {steps} | — |" in line
+
+
+def _lever_file(seed: int, shift: float) -> dict:
+    """A lever file of one pipeline seed: the paper's no-token row and one frames2 cell."""
+    rows = _rows({"paper/finetune_no_token": 0.0, "frames2/finetune_vlaad_mil": shift})
+    cells = {
+        "frames2/finetune_vlaad_mil": {
+            "lever": "frames2",
+            "row": "mil",
+            "control": "paper/finetune_no_token",
+            "paper_row": "paper/finetune_vlaad_mil",
+            "finetune": {"steps": 55},
+        }
+    }
+    routes = [{"name": f"r{r}"} for r in range(4)]
+    return {
+        "format": L.FORMAT,
+        "policy": "tfpp",
+        "preset": "quick",
+        "seed": seed,
+        "seeds": [0, 1],
+        "routes": routes,
+        "rows": rows,
+        "cells": cells,
+    }
+
+
+def test_pooled_levers_pair_within_a_seed_and_never_across():
+    runs = [_lever_file(0, 1.0), _lever_file(1, -1.0)]
+    pooled = lever_seeds.pool(runs)
+    assert pooled["pipeline_seeds"] == [0, 1] and len(pooled["routes"]) == 8
+    mil = pooled["rows"]["frames2/finetune_vlaad_mil"]
+    assert {r["route"] for r in mil} == {f"s{s}:r{r}" for s in (0, 1) for r in range(4)}
+    # seed 0 gains (r + 1), seed 1 loses (r + 1): paired within seeds, the mean is 0
+    test = L._compare(pooled["rows"], "frames2/finetune_vlaad_mil", "paper/finetune_no_token")
+    assert test["n"] == 8 and test["mean_diff"] == pytest.approx(0.0)
+    table = L.lever_table(pooled)
+    assert "Pipeline seeds 0, 1 pooled: 8 (pipeline seed, route) pairs x 2 seeds" in table
+    assert "| frames2 | mil |" in table
+    with pytest.raises(ValueError, match="two pipeline seeds or more"):
+        lever_seeds.pool(runs[:1])
+    with pytest.raises(ValueError, match="its own pipeline seed"):
+        lever_seeds.pool([runs[0], _lever_file(0, 2.0)])
+    other = {**runs[1], "seeds": [0]}
+    with pytest.raises(ValueError, match="episode seeds"):
+        lever_seeds.pool([runs[0], other])
+    with pytest.raises(ValueError, match="share no lever cell"):
+        lever_seeds.pool([runs[0], {**runs[1], "cells": {}}])
+    with pytest.raises(ValueError, match="not 'vlaad-lever-results' files"):
+        lever_seeds.pool([runs[0], {**runs[1], "format": "x"}])

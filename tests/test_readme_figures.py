@@ -18,7 +18,7 @@ from vlaad_plugin.closedloop import seeds, tables
 from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.published import load_results
 from vlaad_plugin.closedloop.report import FORMAT as RESULTS_FORMAT
-from vlaad_plugin.pipeline import levers
+from vlaad_plugin.pipeline import lever_seeds, levers
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,6 +30,12 @@ def _is_closedloop(path: Path) -> bool:
 
 
 RESULT_FILES = [p for p in sorted((ROOT / "docs" / "results").glob("*.json")) if _is_closedloop(p)]
+
+
+def _results_files(fmt: str) -> list[Path]:
+    """The committed results files of one format (``"format"`` key)."""
+    paths = sorted((ROOT / "docs" / "results").glob("*.json"))
+    return [p for p in paths if json.loads(p.read_text()).get("format") == fmt]
 
 
 def test_results_files_are_committed():
@@ -54,11 +60,7 @@ def test_readme_shows_the_tables_its_results_file_regenerates(path):
         )
 
 
-LEVER_FILES = [
-    p
-    for p in sorted((ROOT / "docs" / "results").glob("*.json"))
-    if json.loads(p.read_text()).get("format") == levers.FORMAT
-]
+LEVER_FILES = _results_files(levers.FORMAT)
 
 
 @pytest.mark.parametrize("path", LEVER_FILES, ids=[p.stem for p in LEVER_FILES])
@@ -71,11 +73,23 @@ def test_readme_shows_the_lever_table_its_results_file_regenerates(path):
     )
 
 
-SEED_FILES = [
-    p
-    for p in sorted((ROOT / "docs" / "results").glob("*.json"))
-    if json.loads(p.read_text()).get("format") == seeds.FORMAT
-]
+LEVER_SEED_FILES = _results_files(lever_seeds.FORMAT)
+
+
+@pytest.mark.parametrize("path", LEVER_SEED_FILES, ids=[p.stem for p in LEVER_SEED_FILES])
+def test_readme_shows_the_pooled_lever_table_its_sources_regenerate(path):
+    doc = json.loads(path.read_text())
+    assert all(s.startswith("docs/results/") for s in doc["sources"]), "pool the published files"
+    runs = [json.loads((ROOT / s).read_text()) for s in doc["sources"]]
+    table = levers.lever_table(lever_seeds.pool(runs))
+    assert table == doc["table"]
+    assert table in (ROOT / "README.md").read_text(), (
+        f"README.md does not show the pooled lever table {path.relative_to(ROOT)} regenerates:\n"
+        f"{table}"
+    )
+
+
+SEED_FILES = _results_files(seeds.FORMAT)
 
 
 @pytest.mark.parametrize("path", SEED_FILES, ids=[p.stem for p in SEED_FILES])

@@ -612,6 +612,15 @@ def lever_table(results: Mapping[str, Any]) -> str:
         )
     n = len(results["routes"]) * len(results["seeds"])
     lines.append("")
+    pipeline = results.get("pipeline_seeds")  # a pooled table (`lever_seeds.pool`)
+    if pipeline:
+        lines.append(
+            f"Pipeline seeds {', '.join(map(str, pipeline))} pooled: {len(results['routes'])} "
+            f"(pipeline seed, route) pairs x {len(results['seeds'])} seeds = {n} episodes per "
+            "row; tests are paired per (pipeline seed, route) (mean DS over seeds), one-sided "
+            "Wilcoxon, bootstrap ci95 over the pairs; steps and risk movement: the per-seed files."
+        )
+        return "\n".join(lines)
     lines.append(
         f"{len(results['routes'])} routes x {len(results['seeds'])} seeds = {n} episodes per row; "
         "tests are route-paired (mean DS over seeds), one-sided Wilcoxon, bootstrap ci95 over "

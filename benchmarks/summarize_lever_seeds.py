@@ -1,0 +1,54 @@
+"""Pool `vlaad levers` files of runs that differ only in their pipeline seed into one table.
+
+    ./run python benchmarks/summarize_lever_seeds.py docs/results/A.json docs/results/B.json \
+        docs/results/C.json --what "what the runs are" --out docs/results/NAME.json
+
+Each input is a ``vlaad levers --publish`` file; `vlaad_plugin.pipeline.lever_seeds` says what
+is pooled and how. Writes the sources and the pooled table (format `lever_seeds.FORMAT`; the
+README shows the table verbatim for a file under docs/results/, recomputed there from the
+sources) and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from vlaad_plugin._io import atomic_write_json
+from vlaad_plugin.pipeline import lever_seeds, levers
+from vlaad_plugin.pipeline.report import git_head
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("results", nargs="+", type=Path, help="one lever file per pipeline seed")
+    parser.add_argument("--what", required=True, help="what the runs are (recorded)")
+    parser.add_argument("--machine", default="", help="the machine and its load (recorded)")
+    parser.add_argument("--out", type=Path, default=None, help="write the JSON here")
+    args = parser.parse_args(argv)
+    try:
+        runs = [json.loads(p.read_text()) for p in args.results]
+        table = levers.lever_table(lever_seeds.pool(runs))
+    except (ValueError, FileNotFoundError, json.JSONDecodeError) as err:
+        parser.error(str(err))
+    doc = {
+        "format": lever_seeds.FORMAT,
+        "version": 1,
+        "what": args.what,
+        "machine": args.machine,
+        "git_head": git_head(),
+        "command": ["benchmarks/summarize_lever_seeds.py", *(argv or sys.argv[1:])],
+        "sources": [str(p) for p in args.results],
+        "pipeline_seeds": [r["seed"] for r in runs],
+        "table": table,
+    }
+    if args.out is not None:
+        atomic_write_json(args.out, doc, indent=2)
+    print(table)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
