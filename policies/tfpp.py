@@ -338,16 +338,16 @@ class TFPPStylePolicy(nn.Module):
         image = torch.as_tensor(image)
         frames = () if c.frame_history == 1 else (c.frame_history,)  # (F,): a frame history
         want = (*frames, c.image_size, c.image_size, 3)
-        shape = ", ".join(str(n) for n in ("B", *want))
         if image.dtype != torch.uint8:
             raise TypeError(
-                f"image must be ({shape}) uint8, got {image.dtype} — already normalised? pass "
-                "the raw frames"
+                f"image must be (B, {', '.join(map(str, want))}) uint8, got {image.dtype} — "
+                "already normalised? pass the raw frames"
             )
         if image.ndim != 1 + len(want) or tuple(image.shape[1:]) != want:
             raise ValueError(
-                f"image must be ({shape}) uint8, got {tuple(image.shape)} — channels-first, a "
-                "frame size other than the config's, or another frame_history?"
+                f"image must be (B, {', '.join(map(str, want))}) uint8, got "
+                f"{tuple(image.shape)} — channels-first, a frame size other than the config's, or "
+                "another frame_history?"
             )
         b = image.shape[0]
         device = self.queries.device

@@ -30,7 +30,7 @@ risks = st.floats(0.0, 1.0, allow_nan=False, width=32)
 def risk_history(values, length):
     """One stream's values in time order -> (T, length) histories (`history_index`)."""
     values = np.asarray(values, dtype=np.float32)
-    return values[history_index(np.zeros(len(values), int), np.arange(len(values)), length)]
+    return values[history_index([np.arange(len(values))], length)]
 
 
 @settings(max_examples=60, deadline=None)
@@ -84,8 +84,8 @@ def test_risk_history_refuses_bad_lengths_and_strides():
     hist.push(np.zeros((4, 4, 3), np.uint8))
     with pytest.raises(ValueError, match="one shape"):
         hist.push(np.zeros((4, 5, 3), np.uint8))
-    with pytest.raises(ValueError, match="must match"):
-        history_index(np.zeros(3, int), np.arange(2), 2)
+    with pytest.raises(ValueError, match="cover rows 0 .. 2 once each"):
+        history_index([np.arange(2), np.array([1])], 2)
     with pytest.raises(ValueError, match="risk_history must be an int"):
         inject_risk(TFPPStylePolicy(CFG, seed=0), risk_history=0)
 
@@ -270,7 +270,7 @@ def test_frame_history_policy_trains_on_each_rows_earlier_frames(monkeypatch):
     train_bc(policy, data, epochs=1, log=None)
     samples = torch.cat(seen).numpy()  # (N, 2, S, S, 3): every row once, in shuffled order
     assert len(samples) == len(data)
-    index = history_index(data["episode"], data["tick"], 2)  # (N, 2)
+    index = history_index(data.episodes(), 2)  # (N, 2)
     frames = data["frames"].reshape(len(data), -1)
     for sample in samples:  # (earlier frame, own frame): the own frame names the row
         (row,) = np.flatnonzero((frames == sample[1].reshape(-1)).all(axis=1))

@@ -6,6 +6,7 @@ run time" and "a snippet of a bag" are the same thing by construction.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -114,18 +115,19 @@ class TickHistory:
         return np.stack(self._ticks[:: self.stride])  # (length, *value.shape)
 
 
-def history_index(episode: np.ndarray, tick: np.ndarray, length: int) -> np.ndarray:
-    """Rows of several streams -> ``(N, length)`` row indices: each row's last ``length`` rows of
-    its own stream (``episode``) in ``tick`` order, oldest first, the stream's first row repeated
-    before its start (`causal_window`). Row t's history reads no row of a later tick or of
-    another stream. Rows need not be grouped or sorted."""
-    episode, tick = np.asarray(episode).reshape(-1), np.asarray(tick).reshape(-1)
-    if episode.shape != tick.shape:
-        raise ValueError(f"episode {episode.shape} and tick {tick.shape} must match")
+def history_index(streams: Sequence[np.ndarray], length: int) -> np.ndarray:
+    """Row indices of several streams, each in time order (as `DrivingDataset.episodes` gives
+    them), -> ``(N, length)`` row indices: each row's last ``length`` rows of its own stream,
+    oldest first, the stream's first row repeated before its start (`causal_window`). Row t's
+    history reads no later row of its stream and no row of another. The streams must cover
+    rows ``0 .. N-1`` once each."""
     check_history_length(length, "length")
-    out = np.empty((len(episode), length), dtype=np.int64)
-    order = np.lexsort((tick, episode))
-    for rows in np.split(order, np.flatnonzero(np.diff(episode[order])) + 1):
-        for t in range(len(rows)):  # rows: one stream's row indices in tick order
+    streams = [np.asarray(rows, dtype=np.int64).reshape(-1) for rows in streams]
+    n = sum(len(rows) for rows in streams)
+    if n and not np.array_equal(np.sort(np.concatenate(streams)), np.arange(n)):
+        raise ValueError(f"history_index: the streams must cover rows 0 .. {n - 1} once each")
+    out = np.empty((n, length), dtype=np.int64)
+    for rows in streams:
+        for t in range(len(rows)):
             out[rows[t]] = causal_window(rows[: t + 1], length)
     return out

@@ -22,6 +22,8 @@ from vlaad_plugin.pipeline import levers
 __all__ = ["FORMAT", "pool"]
 
 FORMAT = "vlaad-lever-seeds"
+# what a cell must be, the same in every run, to be pooled (training details stay per seed)
+_CELL_KEYS = ("lever", "row", "control", "paper_row")
 
 
 def _check(runs: Sequence[Mapping[str, Any]]) -> None:
@@ -49,20 +51,18 @@ def pool(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     file has (the same lever, the same control), with the reference rows they are compared with;
     `levers.lever_table` prints it."""
     _check(runs)
-    shared = [
-        cell
+    cells = {
+        cell: {k: meta[k] for k in _CELL_KEYS}
         for cell, meta in runs[0]["cells"].items()
         if all(
-            cell in run["cells"]
-            and {k: run["cells"][cell][k] for k in ("lever", "row", "control", "paper_row")}
-            == {k: meta[k] for k in ("lever", "row", "control", "paper_row")}
+            cell in run["cells"] and all(run["cells"][cell][k] == meta[k] for k in _CELL_KEYS)
             for run in runs
         )
-    ]
-    if not shared:
+    }
+    if not cells:
         raise ValueError("the runs share no lever cell")
     reference = [n for n in runs[0]["rows"] if n.startswith(f"{levers.PAPER}/")]
-    names = [n for n in (*reference, *shared) if all(n in run["rows"] for run in runs)]
+    names = [n for n in (*reference, *cells) if all(n in run["rows"] for run in runs)]
     rows: dict[str, list[dict[str, Any]]] = {name: [] for name in names}
     routes: list[dict[str, Any]] = []
     for run in runs:
@@ -70,10 +70,6 @@ def pool(runs: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         for name in names:
             rows[name].extend({**r, "route": tag + str(r["route"])} for r in run["rows"][name])
         routes.extend({**r, "name": tag + str(r["name"])} for r in run["routes"])
-    cells = {
-        cell: {k: runs[0]["cells"][cell][k] for k in ("lever", "row", "control", "paper_row")}
-        for cell in shared
-    }
     return {
         "rows": rows,
         "cells": cells,

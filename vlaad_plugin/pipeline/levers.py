@@ -132,6 +132,16 @@ _REFERENCE_ROWS = (
 )
 
 
+def _own_set(fields: Mapping[str, Any]) -> bool:
+    """Do a lever's fields (`ATOMS`' values) give it a fine-tuning set of its own?"""
+    return fields.get("set_scale", 1) > 1 or fields.get("dagger_scale", 1) > 1
+
+
+def _pretrains(fields: Mapping[str, Any]) -> bool:
+    """Do a lever's fields give it a policy of its own to pretrain (more frames per tick)?"""
+    return fields.get("policy_frames", 1) > 1
+
+
 @dataclass(frozen=True)
 class Lever(StrictConfig):
     """One named change of the fine-tuning recipe, and the rows it is measured on.
@@ -193,12 +203,12 @@ class Lever(StrictConfig):
     @property
     def own_set(self) -> bool:
         """A set lever: it fine-tunes on a set of its own (and its own ``no_token`` row)."""
-        return self.set_scale > 1 or self.dagger_scale > 1
+        return _own_set(vars(self))
 
     @property
     def pretrains(self) -> bool:
         """A frame lever: it pretrains its own checkpoint (its ``baseline`` row)."""
-        return self.policy_frames > 1
+        return _pretrains(vars(self))
 
     @property
     def data_name(self) -> str:
@@ -252,9 +262,8 @@ def parse_levers(spec: str | Sequence[str]) -> list[Lever]:
                 raise ValueError(f"lever {name!r}: rows {sorted(repeated)} asked twice")
         asked[name] = (*asked.get(name, ()), *rows)
         rows = asked[name]
-        frames = fields.get("policy_frames", 1) > 1
-        own_set = fields.get("set_scale", 1) > 1 or fields.get("dagger_scale", 1) > 1
-        if (own_set or frames) and "no_token" not in rows:
+        frames = _pretrains(fields)
+        if (_own_set(fields) or frames) and "no_token" not in rows:
             rows = ("no_token", *rows)  # its control: fine-tuned on its own set / checkpoint
         if frames and "baseline" not in rows:
             rows = ("baseline", *rows)  # a frame lever's own pretrained checkpoint

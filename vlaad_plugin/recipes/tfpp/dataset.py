@@ -213,4 +213,4 @@ def history_rows(data: DrivingDataset, risk: np.ndarray, length: int) -> np.ndar
     risk = np.asarray(risk, dtype=np.float32).reshape(-1)
     if risk.shape != (len(data),):
         raise ValueError(f"risk must be (N,) = ({len(data)},), got {risk.shape}")
-    return risk[history_index(data["episode"], data["tick"], length)]  # (N, length)
+    return risk[history_index(data.episodes(), length)]  # (N, length)

@@ -216,7 +216,7 @@ def train_bc(
     frames = data["frames"]  # (N, S, S, 3)
     # A frame-history policy reads each row's last F frames of its episode, oldest first.
     frame_rows = (
-        history_index(data["episode"], data["tick"], pc.frame_history)  # (N, F)
+        history_index(data.episodes(), pc.frame_history)  # (N, F)
         if pc.frame_history > 1
         else np.arange(n)  # (N,)
     )
