@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from vlaad_plugin._io import atomic_write_json
-from vlaad_plugin.pipeline import lever_seeds, levers
+from vlaad_plugin.pipeline import lever_results, lever_seeds
 from vlaad_plugin.pipeline.report import git_head
 
 
@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         runs = [json.loads(p.read_text()) for p in args.results]
-        table = levers.lever_table(lever_seeds.pool(runs))
+        table = lever_results.lever_table(lever_seeds.pool(runs))
     except (ValueError, FileNotFoundError, json.JSONDecodeError) as err:
         parser.error(str(err))
     doc = {

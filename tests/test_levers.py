@@ -15,9 +15,11 @@ from _backends import tiny_driving_data
 from vlaad_plugin.adapters.tfpp import RISK_INPUTS, from_pretrained, inject_risk, risk_parameters
 from vlaad_plugin.cli import main
 from vlaad_plugin.closedloop.rollout import RolloutConfig
-from vlaad_plugin.closedloop.routes import Route
+from vlaad_plugin.closedloop.routes import Route, make_routes
 from vlaad_plugin.closedloop.stats import route_means, wilcoxon_greater
 from vlaad_plugin.pipeline import PRESETS, lever_seeds
+from vlaad_plugin.pipeline import lever_results as R
+from vlaad_plugin.pipeline import lever_spec as S
 from vlaad_plugin.pipeline import levers as L
 from vlaad_plugin.pipeline.rundir import RunDir
 from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
@@ -26,6 +28,7 @@ from vlaad_plugin.recipes.diagnosis import SwappedTokenAgentFactory
 from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
 from vlaad_plugin.recipes.tfpp.recipe import TFPPRecipe
 from vlaad_plugin.recipes.tfpp.training import BCConfig, risk_movement, train_bc
+from vlaad_plugin.scorer import ScorerConfig, VLAADScorer
 
 CFG = TFPPConfig.tiny()
 
@@ -105,12 +108,12 @@ def test_levers_are_named_preset_options_refused_where_not_implemented():
 
 
 def test_parse_levers_names_combinations_and_rows():
-    levers = L.parse_levers("lr100:oracle, lr10 ,logit:mil,set4x+lr100:mil,lr100:mil")
+    levers = S.parse_levers("lr100:oracle, lr10 ,logit:mil,set4x+lr100:mil,lr100:mil")
     by_name = {lv.name: lv for lv in levers}
     assert [lv.name for lv in levers] == ["lr100", "lr10", "logit", "set4x+lr100"]
     assert by_name["lr100"].rows == ("oracle", "mil")  # two items, one lever, in order given
     assert by_name["lr100"].risk_lr_scale == 100.0
-    assert by_name["lr10"].rows == L.DEFAULT_ROWS
+    assert by_name["lr10"].rows == S.DEFAULT_ROWS
     assert (by_name["logit"].risk_input, by_name["logit"].rows) == ("logit", ("mil",))
     combo = by_name["set4x+lr100"]
     assert (combo.set_scale, combo.risk_lr_scale, combo.risk_input) == (4, 100.0, "probability")
@@ -118,14 +121,14 @@ def test_parse_levers_names_combinations_and_rows():
     assert combo.control() == "set4x+lr100/finetune_no_token"
     assert by_name["lr10"].control() == "paper/finetune_no_token"
     assert by_name["lr10"].cell("oracle") == "lr10/finetune_oracle"
-    assert L.parse_levers("set4x")[0].rows == ("no_token", "oracle", "mil")
-    assert L.parse_levers("set4x:oracle,set4x:mil")[0].rows == ("no_token", "oracle", "mil")
-    assert L.parse_levers("set4x:no_token+oracle,set4x:mil")[0].rows == (
+    assert S.parse_levers("set4x")[0].rows == ("no_token", "oracle", "mil")
+    assert S.parse_levers("set4x:oracle,set4x:mil")[0].rows == ("no_token", "oracle", "mil")
+    assert S.parse_levers("set4x:no_token+oracle,set4x:mil")[0].rows == (
         "no_token",
         "oracle",
         "mil",
     )
-    assert L.Lever.from_dict(combo.to_dict()) == combo
+    assert S.Lever.from_dict(combo.to_dict()) == combo
 
 
 @pytest.mark.parametrize(
@@ -133,29 +136,29 @@ def test_parse_levers_names_combinations_and_rows():
     [
         (
             "lr1000",
-            r"unknown 'lr1000'; expected \['lr10', 'lr100', 'logit', 'hist4', 'frames2', 'set4x', 'dagger8x'\]",
+            r"unknown 'lr1000'; expected \['lr10', 'lr100', 'logit', 'hist4', 'frames2', 'set4x', 'dagger8x', 'ep4x'\]",
         ),
         ("lr10+lr100", "sets \\['risk_lr_scale'\\] a second time"),
         ("lr10:pilot", "Lever.rows: expected distinct names"),
-        ("lr10:no_token", "only a set lever"),
+        ("lr10:no_token", "only a set, frame or epoch lever"),
         ("lr10:mil,lr10:mil", "asked twice"),
         ("", "at least one"),
     ],
 )
 def test_parse_levers_refuses_with_clear_errors(spec, match):
     with pytest.raises(ValueError, match=match):
-        L.parse_levers(spec)
+        S.parse_levers(spec)
 
 
 def test_lever_validation():
     with pytest.raises(ValueError, match="changes nothing"):
-        L.Lever(name="paper")
+        S.Lever(name="paper")
     with pytest.raises(ValueError, match="its own no_token row"):
-        L.Lever(name="set4x", set_scale=4, rows=("mil",))
+        S.Lever(name="set4x", set_scale=4, rows=("mil",))
     with pytest.raises(ValueError, match="risk_input"):
-        L.Lever(name="x", risk_input="odds")
+        S.Lever(name="x", risk_input="odds")
     with pytest.raises(ValueError, match="unknown"):
-        L.Lever.from_dict({"name": "lr10", "risk_lr_scale": 10.0, "colour": 1})
+        S.Lever.from_dict({"name": "lr10", "risk_lr_scale": 10.0, "colour": 1})
 
 
 def _record(route: str, seed: int, ds: float, collisions: int = 0) -> dict:
@@ -184,9 +187,10 @@ def _rows(shift: dict[str, float], routes=4, seeds=2) -> dict[str, list[dict]]:
 
 
 def _fake_run(root: Path) -> Path:
-    """A finished TF++ run dir, as `measure_levers` reads it: a tiny pretrained checkpoint, a
-    tiny fine-tuning set with its oracle risk, results.json and stages.json."""
+    """A finished TF++ run dir, as `measure_levers` reads it: a tiny pretrained checkpoint and
+    VLAAD-MIL scorer, a tiny fine-tuning set with its oracle risk, results.json and stages.json."""
     TFPPStylePolicy(CFG, seed=0).save_pretrained(root / "policies" / "pretrained")
+    VLAADScorer(ScorerConfig.tiny(), seed=0).save_pretrained(root / "scorers" / "vlaad_mil")
     data = _data(n=24)
     data.arrays["oracle_risk"] = np.linspace(0.0, 1.0, 24).astype(np.float32)
     data = data.with_column("target_point", np.tile([[20.0, 0.0]], (24, 1)))  # (frame levers')
@@ -209,6 +213,7 @@ def _fake_run(root: Path) -> Path:
         "seeds": [0, 1],
         "config": {
             "train_configs": ["highway/v0"],
+            "held_out_configs": ["highway/v3"],
             "frame_size": 32,
             "seed": 0,
             "rollout": RolloutConfig(frame_size=32).to_dict(),
@@ -255,7 +260,7 @@ def test_measure_levers_changes_only_what_the_lever_names(tmp_path, monkeypatch)
     out = tmp_path / "out"
 
     def measure(spec, where=out):
-        levers = L.parse_levers(spec) if isinstance(spec, str) else spec
+        levers = S.parse_levers(spec) if isinstance(spec, str) else spec
         return L.measure_levers(
             run, where, levers, workers=1, executor=object(), progress=False, log=lines.append
         )
@@ -291,8 +296,8 @@ def test_measure_levers_changes_only_what_the_lever_names(tmp_path, monkeypatch)
         "logit/finetune_oracle",
     }
     saved = json.loads((out / "levers.json").read_text())
-    assert saved["format"] == L.FORMAT and saved["seed"] == 0 and saved["versions"]
-    assert (out / "levers.md").read_text().strip() == L.lever_table(saved)
+    assert saved["format"] == R.FORMAT and saved["seed"] == 0 and saved["versions"]
+    assert (out / "levers.md").read_text().strip() == R.lever_table(saved)
     # resumable: a second call runs nothing again and adds its new cells after the old ones
     lines.clear()
     again = measure("lr10:oracle")
@@ -316,14 +321,24 @@ def test_measure_levers_changes_only_what_the_lever_names(tmp_path, monkeypatch)
     assert list(third["cells"]) == ["lr100/finetune_oracle", "lr10/finetune_oracle"]
     assert not [ln for ln in lines if ln.endswith("running")]
     with pytest.raises(ValueError, match="recorded as"):
-        measure([L.Lever(name="lr10", risk_lr_scale=5.0)])
+        measure([S.Lever(name="lr10", risk_lr_scale=5.0)])
     with pytest.raises(ValueError, match="must not be the --run"):
         measure("lr10:oracle", where=run)
-    published = L.publish_levers(
+    published = R.publish_levers(
         {**saved, "rows": {k: [{**r, "risk": [0.1]} for r in v] for k, v in saved["rows"].items()}},
         tmp_path / "pub.json",
     )
     assert "risk" not in json.loads(published.read_text())["rows"]["lr100/finetune_oracle"][0]
+    # an epoch lever: the same states, order and seed, 4 x the steps, its own no-token control
+    epochs = measure("ep4x:oracle", where=tmp_path / "out_ep")
+    assert _tree(run) == before
+    for row in ("no_token", "oracle"):
+        meta = epochs["cells"][f"ep4x/{S.LEVER_ROWS[row][0]}"]
+        ft = meta["finetune"]
+        assert (ft["rows"], ft["steps"], ft["expected_steps"], ft["epochs"]) == (24, 20, 20, 20)
+        assert meta["data"] == "run"
+    assert epochs["cells"]["ep4x/finetune_oracle"]["control"] == "ep4x/finetune_no_token"
+    assert (tmp_path / "out_ep" / "policies" / "ep4x" / "finetune_no_token").is_dir()
 
 
 def test_lever_table_comes_from_the_paired_records():
@@ -341,7 +356,7 @@ def test_lever_table_comes_from_the_paired_records():
         }
     }
     results = {"rows": rows, "cells": cells, "routes": [{}] * 4, "seeds": [0, 1]}
-    table = L.lever_table(results)
+    table = R.lever_table(results)
     # by hand: route r differs by 2 * (r + 1) -> mean +5.00; all 4 positive -> exact p = 1/16
     ma = route_means(rows["lr100/finetune_oracle"])
     mb = route_means(rows["paper/finetune_no_token"])
@@ -355,8 +370,8 @@ def test_lever_table_comes_from_the_paired_records():
     assert "| 0.625 |" in line  # Col/km: 1 collision over 8 episodes x 0.2 km
     # pairing is by route, not by record order
     shuffled = {**results, "rows": {k: v[::-1] for k, v in rows.items()}}
-    assert L.lever_table(shuffled) == table
-    comps = L._comparisons(rows, cells)
+    assert R.lever_table(shuffled) == table
+    comps = R.comparisons(rows, cells)
     assert [(c["a"], c["b"], c["kind"]) for c in comps] == [
         ("lr100/finetune_oracle", "paper/finetune_no_token", "vs no-token"),
         ("lr100/finetune_oracle", "paper/finetune_oracle", "vs paper recipe"),
@@ -395,29 +410,123 @@ def test_risk_movement_is_zero_at_injection_and_reads_the_risk_input(tmp_path):
         risk_movement(TFPPStylePolicy(CFG, seed=0))
 
 
-def test_placebo_cell_replays_the_runs_mil_traces_deranged(tmp_path):
+def _traced_evaluate(seen: dict, base: float = 50.0):
+    """A fake `evaluate`: records every row's factory and routes; each episode gets its own
+    reset seed and risk trace (the placebo's donors)."""
+
+    def fake(factories, routes, seeds, rollout, *, executor, progress):
+        ((name, factory),) = factories.items()
+        seen[name] = (factory, [r.name for r in routes])
+        return {
+            name: [
+                {
+                    **_record(r.name, s, base + i),
+                    "episode_seed": 10 * r.seed + s,
+                    "risk": [round(base / 100 + 0.01 * i + 0.001 * s, 6)] * 3,
+                }
+                for i, r in enumerate(routes)
+                for s in seeds
+            ]
+        }
+
+    return fake
+
+
+def _placebo_traces(factory) -> dict:
+    assert isinstance(factory, SwappedTokenAgentFactory) and factory.source == "placebo"
+    return json.loads(Path(factory.traces).read_text())
+
+
+def _deranged(traces: dict, donors: list[dict]) -> bool:
+    own = {str(r["episode_seed"]): r["risk"] for r in donors}
+    return set(traces) == set(own) and all(traces[k] != own[k] for k in own)
+
+
+def test_placebo_cell_replays_the_runs_mil_traces_deranged(tmp_path, monkeypatch):
     run_dir = _fake_run(tmp_path / "run")
     results = json.loads((run_dir / "results.json").read_text())
     for i, rec in enumerate(results["rows"]["finetune_vlaad_mil"]):
         rec.update(episode_seed=100 + i, risk=[0.01 * i] * 3)
     (run_dir / "results.json").write_text(json.dumps(results))
-    run = L._Run.load(run_dir)
-    lever = L.parse_levers("lr100:placebo")[0]
-    out = RunDir(tmp_path / "out", run.preset, [], None, [].append)
-    ctx = L._context(run, out, lever, None, False, [].append)
-    factory = L._factory(run, ctx, "placebo")
-    assert isinstance(factory, SwappedTokenAgentFactory) and factory.source == "placebo"
-    traces = json.loads(Path(factory.traces).read_text())
-    own = {str(r["episode_seed"]): r["risk"] for r in results["rows"]["finetune_vlaad_mil"]}
-    assert set(traces) == set(own) and all(traces[k] != own[k] for k in own)
-    assert lever.cell("placebo") == "lr100/finetune_placebo"
+    seen: dict = {}
+    monkeypatch.setattr(L, "evaluate", _traced_evaluate(seen))
+    (lever,) = S.parse_levers("lr100:placebo")
+    L.measure_levers(
+        run_dir, tmp_path / "out", [lever], executor=object(), progress=False, log=[].append
+    )
+    assert list(seen) == ["lr100/finetune_placebo"]  # the run's rows are not evaluated again
+    factory, routes = seen["lr100/finetune_placebo"]
+    assert routes == [r["name"] for r in results["routes"]]
+    assert _deranged(_placebo_traces(factory), results["rows"]["finetune_vlaad_mil"])
+
+
+def test_fresh_routes_evaluate_the_reference_rows_there_first(tmp_path, monkeypatch):
+    run_dir = _fake_run(tmp_path / "run")
+    run_results = json.loads((run_dir / "results.json").read_text())
+    seen: dict = {}
+    monkeypatch.setattr(L, "evaluate", _traced_evaluate(seen))
+    out = tmp_path / "fresh"
+
+    def measure(spec, fresh, where=out):
+        return L.measure_levers(
+            run_dir,
+            where,
+            S.parse_levers(spec),
+            executor=object(),
+            progress=False,
+            log=[].append,
+            fresh_routes=fresh,
+        )
+
+    res = measure("lr100:placebo+mil", 7_000_000)
+    fresh = make_routes(["highway/v3"], PRESETS["smoke"].n_routes, seed_base=7_000_000)
+    names = [r.name for r in fresh]
+    assert not set(names) & {r["name"] for r in run_results["routes"]}
+    assert [r["name"] for r in res["routes"]] == names and res["fresh_routes"] == 7_000_000
+    # the run's rows first (its VLAAD-MIL row first: the placebo's donor), then the cells
+    assert list(seen) == [
+        "paper/finetune_vlaad_mil",
+        "paper/finetune_no_token",
+        "paper/finetune_oracle",
+        "lr100/finetune_placebo",
+        "lr100/finetune_vlaad_mil",
+    ]
+    assert all(routes == names for _, routes in seen.values())
+    assert seen["paper/finetune_no_token"][0].policy_dir == str(
+        (run_dir / "policies" / "finetune_no_token").resolve()
+    )
+    assert seen["paper/finetune_oracle"][0].source == "oracle"
+    donors = res["rows"]["paper/finetune_vlaad_mil"]  # the fresh routes' MIL records
+    assert {r["route"] for r in donors} == set(names)
+    assert _deranged(_placebo_traces(seen["lr100/finetune_placebo"][0]), donors)
+    assert {c["b"] for c in res["comparisons"]} >= {"paper/finetune_no_token"}
+    assert "Fresh routes, seeded from 7000000" in R.lever_table(res)
+    assert "Fresh routes" not in R.lever_table({**res, "fresh_routes": None})
+    # resumable, and the routes are part of the directory: other routes need another --out
+    seen.clear()
+    again = measure("lr100:placebo", 7_000_000)
+    assert not seen and again["rows"] == res["rows"]
+    with pytest.raises(ValueError, match="other routes"):
+        measure("lr100:placebo", 8_000_000)
+    with pytest.raises(ValueError, match="other routes"):
+        measure("lr100:placebo", None)
+    with pytest.raises(ValueError, match="fresh_routes"):
+        measure("lr100:placebo", -1, where=tmp_path / "bad")
+    # a lever directory of the run's routes (from before fresh routes existed) is not reused
+    old = tmp_path / "old"
+    measure("lr100:mil", None, where=old)
+    state = json.loads((old / "stages.json").read_text())
+    del state["_fresh_routes"]
+    (old / "stages.json").write_text(json.dumps(state))
+    with pytest.raises(ValueError, match="other routes"):
+        measure("lr100:mil", 7_000_000, where=old)
 
 
 def test_set_lever_context_scales_only_the_set_and_keeps_the_runs_checkpoint(tmp_path):
     run = L._Run.load(_fake_run(tmp_path / "run"))
     out = RunDir(tmp_path / "out", run.preset, [], None, [].append)
-    (lr,) = L.parse_levers("lr10:mil")
-    (big,) = L.parse_levers("set4x")
+    (lr,) = S.parse_levers("lr10:mil")
+    (big,) = S.parse_levers("set4x")
     small, large = (L._context(run, out, lv, None, False, [].append) for lv in (lr, big))
     p = run.preset
     assert (large.preset.finetune_demo_episodes, large.preset.dagger_episodes) == (
@@ -431,7 +540,7 @@ def test_set_lever_context_scales_only_the_set_and_keeps_the_runs_checkpoint(tmp
     }
     assert small.data_dir == run.root / "policy_data"  # the run's set, read only
     assert large.data_dir == out.root / "data" / "set4x"
-    (dagger,) = L.parse_levers("dagger8x:mil")
+    (dagger,) = S.parse_levers("dagger8x:mil")
     assert dagger.rows == ("no_token", "mil") and dagger.control() == "dagger8x/finetune_no_token"
     failing = L._context(run, out, dagger, None, False, [].append)
     assert {k for k, v in failing.preset.to_dict().items() if p.to_dict()[k] != v} == {
@@ -439,7 +548,7 @@ def test_set_lever_context_scales_only_the_set_and_keeps_the_runs_checkpoint(tmp
     }
     assert failing.preset.dagger_episodes == 8 * p.dagger_episodes
     assert failing.data_dir == out.root / "data" / "dagger8x"
-    (both,) = L.parse_levers("set4x+dagger8x")
+    (both,) = S.parse_levers("set4x+dagger8x")
     assert both.data_name == "set4x+dagger8x"
     both_ctx = L._context(run, out, both, None, False, [].append)
     assert both_ctx.preset.dagger_episodes == 32 * p.dagger_episodes
@@ -450,6 +559,27 @@ def test_set_lever_context_scales_only_the_set_and_keeps_the_runs_checkpoint(tmp
         "finetune_no_token"
     )
     assert small.seed == large.seed == 0
+
+
+def test_epoch_lever_scales_only_the_epochs_and_brings_its_own_control(tmp_path):
+    run = L._Run.load(_fake_run(tmp_path / "run"))
+    out = RunDir(tmp_path / "out", run.preset, [], None, [].append)
+    (ep,) = S.parse_levers("ep4x:mil")
+    assert ep.rows == ("no_token", "mil") and ep.control() == "ep4x/finetune_no_token"
+    assert ep.own_control and not ep.own_set and not ep.pretrains and ep.data_name == "run"
+    ctx = L._context(run, out, ep, None, False, [].append)
+    p = run.preset
+    assert {k for k, v in ctx.preset.to_dict().items() if p.to_dict()[k] != v} == {
+        "finetune_epochs"
+    }
+    assert ctx.preset.finetune_epochs == 4 * p.finetune_epochs
+    assert ctx.data_dir == run.root / "policy_data"  # the run's set, read only
+    assert ctx.policy_dirs["baseline"] == run.root / "policies" / "pretrained"
+    (both,) = S.parse_levers("set4x+ep4x")
+    both_ctx = L._context(run, out, both, None, False, [].append)
+    assert (both_ctx.preset.finetune_epochs, both.data_name) == (4 * p.finetune_epochs, "set4x")
+    with pytest.raises(ValueError, match="its own no_token row"):
+        S.Lever(name="ep4x", epoch_scale=4, rows=("mil",))
 
 
 def test_frame_lever_pretrains_its_own_checkpoint_on_the_runs_demonstrations(tmp_path, monkeypatch):
@@ -468,7 +598,7 @@ def test_frame_lever_pretrains_its_own_checkpoint_on_the_runs_demonstrations(tmp
 
     monkeypatch.setattr(L, "evaluate", fake_evaluate)
     lines: list[str] = []
-    (lever,) = L.parse_levers("frames2:oracle")
+    (lever,) = S.parse_levers("frames2:oracle")
     res = L.measure_levers(
         run,
         tmp_path / "out",
@@ -498,7 +628,7 @@ def test_frame_lever_pretrains_its_own_checkpoint_on_the_runs_demonstrations(tmp
     assert ("frames2/finetune_no_token", "paper/finetune_no_token") in kinds
     assert ("frames2/finetune_oracle", "frames2/finetune_no_token") in kinds
     assert "[pretrain frames2] running" in lines
-    table = L.lever_table(res)
+    table = R.lever_table(res)
     assert "| paper | baseline |" in table
     line = next(ln for ln in table.splitlines() if ln.startswith("| frames2 | baseline |"))
     assert "| (its own checkpoint) |" in line and f"| {steps} | — |" in line
@@ -518,7 +648,7 @@ def _lever_file(seed: int, shift: float) -> dict:
     }
     routes = [{"name": f"r{r}"} for r in range(4)]
     return {
-        "format": L.FORMAT,
+        "format": R.FORMAT,
         "policy": "tfpp",
         "preset": "quick",
         "seed": seed,
@@ -536,18 +666,21 @@ def test_pooled_levers_pair_within_a_seed_and_never_across():
     mil = pooled["rows"]["frames2/finetune_vlaad_mil"]
     assert {r["route"] for r in mil} == {f"s{s}:r{r}" for s in (0, 1) for r in range(4)}
     # seed 0 gains (r + 1), seed 1 loses (r + 1): paired within seeds, the mean is 0
-    test = L._compare(pooled["rows"], "frames2/finetune_vlaad_mil", "paper/finetune_no_token")
+    test = R.compare(pooled["rows"], "frames2/finetune_vlaad_mil", "paper/finetune_no_token")
     assert test["n"] == 8 and test["mean_diff"] == pytest.approx(0.0)
-    table = L.lever_table(pooled)
+    table = R.lever_table(pooled)
     assert "Pipeline seeds 0, 1 pooled: 8 (pipeline seed, route) pairs x 2 seeds" in table
     assert "| frames2 | mil |" in table
-    with pytest.raises(ValueError, match="two pipeline seeds or more"):
+    with pytest.raises(ValueError, match="at least two pipeline seeds"):
         lever_seeds.pool(runs[:1])
-    with pytest.raises(ValueError, match="its own pipeline seed"):
+    with pytest.raises(ValueError, match="one run per pipeline seed"):
         lever_seeds.pool([runs[0], _lever_file(0, 2.0)])
     other = {**runs[1], "seeds": [0]}
-    with pytest.raises(ValueError, match="episode seeds"):
+    with pytest.raises(ValueError, match=r"seeds \[0\] differs"):
         lever_seeds.pool([runs[0], other])
+    moved = {**runs[1], "routes": [{**r, "name": "x" + r["name"]} for r in runs[1]["routes"]]}
+    with pytest.raises(ValueError, match="evaluation routes differ"):
+        lever_seeds.pool([runs[0], moved])
     with pytest.raises(ValueError, match="share no lever cell"):
         lever_seeds.pool([runs[0], {**runs[1], "cells": {}}])
     with pytest.raises(ValueError, match="not 'vlaad-lever-results' files"):

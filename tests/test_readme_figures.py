@@ -18,7 +18,7 @@ from vlaad_plugin.closedloop import seeds, tables
 from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.published import load_results
 from vlaad_plugin.closedloop.report import FORMAT as RESULTS_FORMAT
-from vlaad_plugin.pipeline import lever_seeds, levers
+from vlaad_plugin.pipeline import lever_results, lever_seeds
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,13 +60,13 @@ def test_readme_shows_the_tables_its_results_file_regenerates(path):
         )
 
 
-LEVER_FILES = _results_files(levers.FORMAT)
+LEVER_FILES = _results_files(lever_results.FORMAT)
 
 
 @pytest.mark.parametrize("path", LEVER_FILES, ids=[p.stem for p in LEVER_FILES])
 def test_readme_shows_the_lever_table_its_results_file_regenerates(path):
     readme = (ROOT / "README.md").read_text()
-    table = levers.lever_table(json.loads(path.read_text()))
+    table = lever_results.lever_table(json.loads(path.read_text()))
     assert table in readme, (
         f"README.md does not show the lever table that {path.relative_to(ROOT)} regenerates:\n"
         f"{table}"
@@ -81,7 +81,7 @@ def test_readme_shows_the_pooled_lever_table_its_sources_regenerate(path):
     doc = json.loads(path.read_text())
     assert all(s.startswith("docs/results/") for s in doc["sources"]), "pool the published files"
     runs = [json.loads((ROOT / s).read_text()) for s in doc["sources"]]
-    table = levers.lever_table(lever_seeds.pool(runs))
+    table = lever_results.lever_table(lever_seeds.pool(runs))
     assert table == doc["table"]
     assert table in (ROOT / "README.md").read_text(), (
         f"README.md does not show the pooled lever table {path.relative_to(ROOT)} regenerates:\n"

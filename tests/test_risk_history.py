@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from vlaad_plugin.adapters.tfpp import from_pretrained, inject_risk, risk_delta
 from vlaad_plugin.pipeline import PRESETS
-from vlaad_plugin.pipeline import levers as L
+from vlaad_plugin.pipeline import lever_spec as S
 from vlaad_plugin.policies.controller import TFPPAgent
 from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
 from vlaad_plugin.rates import DEFAULT_RATES
@@ -281,26 +281,26 @@ def test_frame_history_policy_trains_on_each_rows_earlier_frames(monkeypatch):
 
 
 def test_hist4_and_frames2_are_named_levers_refused_where_not_implemented():
-    (lever,) = L.parse_levers("hist4:oracle+mil+placebo")
+    (lever,) = S.parse_levers("hist4:oracle+mil+placebo")
     assert (lever.risk_history, lever.rows) == (4, ("oracle", "mil", "placebo"))
-    assert L.Lever.from_dict(lever.to_dict()) == lever
-    (frames,) = L.parse_levers("frames2+hist4:mil")
+    assert S.Lever.from_dict(lever.to_dict()) == lever
+    (frames,) = S.parse_levers("frames2+hist4:mil")
     assert (frames.policy_frames, frames.risk_history) == (2, 4)
     assert frames.rows == ("baseline", "no_token", "mil")  # its own checkpoint and control
     assert frames.control() == "frames2+hist4/finetune_no_token"
     assert frames.cell("baseline") == "frames2+hist4/baseline"
     with pytest.raises(ValueError, match="does not combine with a set lever"):
-        L.parse_levers("frames2+set4x")
+        S.parse_levers("frames2+set4x")
     with pytest.raises(ValueError, match="its own baseline row"):
-        L.Lever(name="frames2", policy_frames=2, rows=("no_token", "mil"))
+        S.Lever(name="frames2", policy_frames=2, rows=("no_token", "mil"))
     with pytest.raises(ValueError, match="its baseline row would be the run's own"):
-        L.Lever(name="hist4", risk_history=4, rows=("baseline", "mil"))
+        S.Lever(name="hist4", risk_history=4, rows=("baseline", "mil"))
     with pytest.raises(ValueError, match="policy_frames=2"):
         check_paper_levers(PRESETS["smoke"].replace(policy_frames=2), "sb3")
     assert PRESETS["smoke"].risk_history == 1
     with pytest.raises(ValueError, match="risk_history=4"):
         check_paper_levers(PRESETS["smoke"].replace(risk_history=4), "lerobot")
     with pytest.raises(ValueError, match="risk_history"):
-        L.Lever(name="x", risk_history=MAX_RISK_HISTORY + 1)
+        S.Lever(name="x", risk_history=MAX_RISK_HISTORY + 1)
     with pytest.raises(ValueError, match="risk_history"):
         PRESETS["smoke"].replace(risk_history=0)

@@ -30,7 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("vlaad_plugin.pipeline.cli", "the main job: the closed-loop comparison end to end"),
     "levers": (
         "vlaad_plugin.pipeline.levers",
-        "fine-tune and evaluate recipe levers (risk lr, logit or history input, frames, sets) on a run",
+        "fine-tune and evaluate recipe levers (risk lr, logit or history input, frames, sets, epochs) on a run",
     ),
     "report": (
         "vlaad_plugin.closedloop.published",

@@ -1,0 +1,139 @@
+"""The results of `vlaad levers`: the paired tests, the table and the published file.
+
+A lever results object (format `FORMAT`, written by `levers.measure_levers`) holds every row's
+per-episode records, the reference rows of the run (named ``paper/<row>``) and, per lever cell,
+its control and its paper-recipe row. Everything printed comes back from those records alone:
+`lever_table` recomputes each route-paired test (`compare`), so a published file
+(`publish_levers`, per-tick traces dropped) reproduces its table, and `lever_seeds.pool` can
+pool several of them.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from vlaad_plugin._io import atomic_write_json
+from vlaad_plugin.closedloop.metrics import aggregate
+from vlaad_plugin.closedloop.published import DROPPED_RECORD_KEYS
+from vlaad_plugin.closedloop.stats import route_means, wilcoxon_greater
+from vlaad_plugin.closedloop.tables import format_p
+
+__all__ = ["FORMAT", "PAPER", "compare", "comparisons", "lever_table", "publish_levers"]
+
+FORMAT = "vlaad-lever-results"
+PAPER = "paper"
+"""The reference rows' lever name: the run's own rows (the paper's recipe), not re-run."""
+
+
+def compare(rows: Mapping[str, Sequence[Mapping[str, Any]]], a: str, b: str) -> dict[str, Any]:
+    """Route-paired ``a > b`` on DS (routes both rows have)."""
+    ma, mb = route_means(rows[a]), route_means(rows[b])
+    shared = sorted(set(ma) & set(mb))
+    if not shared:
+        raise ValueError(f"rows {a!r} and {b!r} share no route")
+    res = wilcoxon_greater([ma[r] for r in shared], [mb[r] for r in shared])
+    return {"a": a, "b": b, "alternative": f"{a} > {b}", **res}
+
+
+def comparisons(rows: Mapping[str, Any], cells: Mapping[str, Mapping[str, Any]]) -> list[dict]:
+    """Every cell's tests (`compare`): vs its no-token control, vs the paper recipe's row of its
+    kind and, for a MIL cell, vs its own lever's placebo cell."""
+    out = []
+    for cell, meta in cells.items():
+        if meta["control"] != cell:  # (a lever's own no-token row is its own control)
+            out.append({**compare(rows, cell, meta["control"]), "kind": "vs no-token"})
+        if meta["paper_row"] != cell and meta["paper_row"] in rows:
+            out.append({**compare(rows, cell, meta["paper_row"]), "kind": "vs paper recipe"})
+        placebo = f"{meta['lever']}/finetune_placebo"
+        if meta["row"] == "mil" and placebo in cells:  # information, not one more input
+            out.append({**compare(rows, cell, placebo), "kind": "vs placebo, same lever"})
+    return out
+
+
+def publish_levers(results: Mapping[str, Any], path: str | os.PathLike) -> Path:
+    """Write ``results`` without the bulky per-episode keys (`DROPPED_RECORD_KEYS`) and with the
+    per-epoch histories kept, compact, to ``path``."""
+    if results.get("format") != FORMAT:
+        raise ValueError(f"format: expected {FORMAT!r}, got {results.get('format')!r}")
+    data = dict(results)
+    data["rows"] = {
+        name: [{k: v for k, v in rec.items() if k not in DROPPED_RECORD_KEYS} for rec in recs]
+        for name, recs in results["rows"].items()
+    }
+    path = Path(path)
+    atomic_write_json(path, data, separators=(",", ":"), allow_nan=False)
+    return path
+
+
+def _movement(meta: Mapping[str, Any]) -> str:
+    m = meta.get("finetune", {}).get("risk_movement")
+    if not m:
+        return "—"
+    return f"{m['max_abs']:.3g} / {m['spread']:.3g}"
+
+
+def lever_table(results: Mapping[str, Any]) -> str:
+    """The lever table, recomputed from the per-episode records of ``results`` alone (on the
+    routes they were driven on: the run's, or fresh ones, `levers.measure_levers`): DS,
+    Col/km, ΔDS vs the matching no-token row [ci95] and its one-sided Wilcoxon p, the same vs the
+    paper recipe's row of that kind, and the risk weights' movement."""
+    rows, cells = results["rows"], results["cells"]
+    lines = [
+        "| lever | row | DS | Col/km | ΔDS vs w/o [95 % CI] | p (> w/o) | ΔDS vs paper row (p) "
+        "| steps | risk max Δw / spread |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    reference = results.get("reference", {})
+    for name in (n for n in rows if n.startswith(f"{PAPER}/")):
+        s = aggregate(rows[name])
+        lines.append(
+            f"| {PAPER} | {name.split('/', 1)[1]} | {s['ds']:.2f} | {s['col_per_km']:.3f} "
+            f"| (the run's row) | | | | {_movement(reference.get(name, {}))} |"
+        )
+    for cell, meta in cells.items():
+        s = aggregate(rows[cell])
+        vs = "(its own checkpoint)" if meta["row"] == "baseline" else "(its own control)"
+        p = ""
+        if meta["control"] != cell:
+            t = compare(rows, cell, meta["control"])
+            vs = f"{t['mean_diff']:+.2f} [{t['ci95'][0]:+.2f}, {t['ci95'][1]:+.2f}]"
+            p = format_p(t["p"])
+        paper = ""
+        if meta["paper_row"] != cell and meta["paper_row"] in rows:
+            t = compare(rows, cell, meta["paper_row"])
+            paper = f"{t['mean_diff']:+.2f} ({format_p(t['p'])})"
+        steps = meta.get("finetune", {}).get("steps", "")
+        lines.append(
+            f"| {meta['lever']} | {meta['row']} | {s['ds']:.2f} | {s['col_per_km']:.3f} | {vs} "
+            f"| {p} | {paper} | {steps} | {_movement(meta)} |"
+        )
+    n = len(results["routes"]) * len(results["seeds"])
+    lines.append("")
+    pipeline = results.get("pipeline_seeds")  # a pooled table (`lever_seeds.pool`)
+    if pipeline:
+        lines.append(
+            f"Pipeline seeds {', '.join(map(str, pipeline))} pooled: {len(results['routes'])} "
+            f"(pipeline seed, route) pairs x {len(results['seeds'])} seeds = {n} episodes per "
+            "row; tests are paired per (pipeline seed, route) (mean DS over seeds), one-sided "
+            "Wilcoxon, bootstrap ci95 over the pairs; steps and risk movement: the per-seed files."
+        )
+        return "\n".join(lines)
+    fresh = results.get("fresh_routes")
+    where = (
+        ""
+        if fresh is None
+        else (
+            f"Fresh routes, seeded from {fresh} over the run's held-out configurations (the run's "
+            "rows evaluated there from its checkpoints): "
+        )
+    )
+    lines.append(
+        f"{where}{len(results['routes'])} routes x {len(results['seeds'])} seeds = {n} episodes "
+        "per row; tests are route-paired (mean DS over seeds), one-sided Wilcoxon, bootstrap "
+        "ci95 over routes. risk max Δw: the largest absolute change of any risk parameter; spread: "
+        "the norm of Δ(1) - Δ(0), how far apart the token puts risk 0 and 1."
+    )
+    return "\n".join(lines)
