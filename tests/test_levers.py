@@ -288,6 +288,11 @@ def test_measure_levers_changes_only_what_the_lever_names(tmp_path, monkeypatch)
     factory = seen["lr100/finetune_oracle"]
     assert isinstance(factory, SwappedTokenAgentFactory) and factory.source == "oracle"
     assert factory.policy_dir == str((out / "policies" / "lr100" / "finetune_oracle").resolve())
+    assert [n for n in res["rows"] if n.startswith("paper/")] == [  # the table's order
+        "paper/finetune_no_token",
+        "paper/finetune_vlaad_mil",
+        "paper/finetune_oracle",
+    ]
     assert set(res["rows"]) == {
         "paper/finetune_no_token",
         "paper/finetune_vlaad_mil",
@@ -497,6 +502,11 @@ def test_fresh_routes_evaluate_the_reference_rows_there_first(tmp_path, monkeypa
     )
     assert seen["paper/finetune_oracle"][0].source == "oracle"
     donors = res["rows"]["paper/finetune_vlaad_mil"]  # the fresh routes' MIL records
+    assert [n for n in res["rows"] if n.startswith("paper/")] == [  # the table's order
+        "paper/finetune_no_token",
+        "paper/finetune_vlaad_mil",
+        "paper/finetune_oracle",
+    ]
     assert {r["route"] for r in donors} == set(names)
     assert _deranged(_placebo_traces(seen["lr100/finetune_placebo"][0]), donors)
     assert {c["b"] for c in res["comparisons"]} >= {"paper/finetune_no_token"}

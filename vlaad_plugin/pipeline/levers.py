@@ -197,10 +197,8 @@ def _run_cell(
 
 
 def _reference_rows(run: _Run) -> list[str]:
-    """The run's rows the table shows beside the levers', the VLAAD-MIL row first (the
-    placebo's donor)."""
-    rows = [r for r in _REFERENCE_ROWS if r in run.results["rows"]]
-    return sorted(rows, key=lambda r: r != PLACEBO_DONOR_ROW)
+    """The run's rows the table shows beside the levers' (`_REFERENCE_ROWS` it has)."""
+    return [r for r in _REFERENCE_ROWS if r in run.results["rows"]]
 
 
 def _evaluate_stage(out: RunDir, name: str, factory: Callable[[], Any], ev, pool, progress):
@@ -226,8 +224,8 @@ def _evaluate_stage(out: RunDir, name: str, factory: Callable[[], Any], ev, pool
 
 def _reference_records(run: _Run, out: RunDir, ev: dict[str, Any], pool, progress) -> dict:
     """``paper/<row>`` -> its records: the run's own or, on fresh routes, evaluated there from
-    the run's checkpoints (each a cached stage of ``out``; the VLAAD-MIL row first, as the
-    placebo's donor)."""
+    the run's checkpoints (each a cached stage of ``out``; the VLAAD-MIL row evaluated first, as
+    the placebo's donor), in `_REFERENCE_ROWS`' order."""
     rows = _reference_rows(run)
     if ev["fresh"] is None:
         return {f"{PAPER}/{r}": run.records(r) for r in rows}
@@ -235,13 +233,13 @@ def _reference_records(run: _Run, out: RunDir, ev: dict[str, Any], pool, progres
     policies = run.root / f"policies{run.recipe.dir_suffix}"
     records: dict[str, list[dict[str, Any]]] = {}
     ev["donor"] = lambda: records[f"{PAPER}/{PLACEBO_DONOR_ROW}"]
-    for row in rows:
+    for row in sorted(rows, key=lambda r: r != PLACEBO_DONOR_ROW):  # the donor first
         policy = policies / ("pretrained" if row == "baseline" else row)
         name = f"{PAPER}/{row}"
         factory = partial(_row_factory, run, policy, sources[row], ev)
         path = _evaluate_stage(out, name, factory, ev, pool, progress)
         records[name] = json.loads(path.read_text())
-    return records
+    return {f"{PAPER}/{r}": records[f"{PAPER}/{r}"] for r in rows}
 
 
 def _reference(run: _Run) -> dict[str, dict[str, Any]]:
