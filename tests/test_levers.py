@@ -102,6 +102,10 @@ def test_levers_are_named_preset_options_refused_where_not_implemented():
         check_paper_levers(lever, "sb3")
     with pytest.raises(ValueError, match="risk_input"):
         smoke.replace(risk_input="odds")
+    with pytest.raises(ValueError, match="finetune_seed_offset=1"):
+        check_paper_levers(smoke.replace(finetune_seed_offset=1), "lerobot")
+    with pytest.raises(ValueError, match="finetune_seed_offset"):
+        smoke.replace(finetune_seed_offset=-1)
 
 
 # ---- `vlaad levers` (vlaad_plugin.pipeline.levers) ---------------------------------------------
@@ -136,11 +140,11 @@ def test_parse_levers_names_combinations_and_rows():
     [
         (
             "lr1000",
-            r"unknown 'lr1000'; expected \['lr10', 'lr100', 'logit', 'hist4', 'frames2', 'set4x', 'dagger8x', 'ep4x'\]",
+            r"unknown 'lr1000'; expected \['lr10', 'lr100', 'logit', 'hist4', 'frames2', 'set4x', 'dagger8x', 'ep4x', 'reseed1', 'reseed2'\]",
         ),
         ("lr10+lr100", "sets \\['risk_lr_scale'\\] a second time"),
         ("lr10:pilot", "Lever.rows: expected distinct names"),
-        ("lr10:no_token", "only a set, frame or epoch lever"),
+        ("lr10:no_token", "only a set, frame, epoch or reseed lever"),
         ("lr10:mil,lr10:mil", "asked twice"),
         ("", "at least one"),
     ],
@@ -344,6 +348,12 @@ def test_measure_levers_changes_only_what_the_lever_names(tmp_path, monkeypatch)
         assert meta["data"] == "run"
     assert epochs["cells"]["ep4x/finetune_oracle"]["control"] == "ep4x/finetune_no_token"
     assert (tmp_path / "out_ep" / "policies" / "ep4x" / "finetune_no_token").is_dir()
+    # a reseed lever: the same states and steps, another order (its train config's seed)
+    drawn = measure("reseed1:oracle", where=tmp_path / "out_reseed")
+    for row in ("finetune_no_token", "finetune_oracle"):
+        ft = drawn["cells"][f"reseed1/{row}"]["finetune"]
+        assert (ft["rows"], ft["steps"], ft["train_config"]["seed"]) == (24, 5, 1)
+    assert lr["finetune"]["train_config"]["seed"] == 0
 
 
 def test_lever_table_comes_from_the_paired_records():
@@ -590,6 +600,13 @@ def test_epoch_lever_scales_only_the_epochs_and_brings_its_own_control(tmp_path)
     assert (both_ctx.preset.finetune_epochs, both.data_name) == (4 * p.finetune_epochs, "set4x")
     with pytest.raises(ValueError, match="its own no_token row"):
         S.Lever(name="ep4x", epoch_scale=4, rows=("mil",))
+    (reseed,) = S.parse_levers("reseed1:mil")
+    assert reseed.rows == ("no_token", "mil") and reseed.control() == "reseed1/finetune_no_token"
+    reseed_ctx = L._context(run, out, reseed, None, False, [].append)
+    assert {k for k, v in reseed_ctx.preset.to_dict().items() if p.to_dict()[k] != v} == {
+        "finetune_seed_offset"
+    }
+    assert reseed_ctx.data_dir == run.root / "policy_data" and reseed_ctx.seed == 0
 
 
 def test_frame_lever_pretrains_its_own_checkpoint_on_the_runs_demonstrations(tmp_path, monkeypatch):

@@ -28,6 +28,9 @@
 ``ep4x``     4 x the fine-tuning epochs (20 instead of the paper's 5, so 4 x the optimiser
              steps) on the same set, order and seed; like a set lever, it fine-tunes its own
              no-token row (the paper's has 5 epochs) and its rows compare with that one
+``reseed1``  the paper's recipe with another fine-tuning order: the shuffling and dropout seed
+             plus 1 (``reseed2``: plus 2), its own no-token row included. Nothing but the draw
+             changes, so its rows measure how far a fine-tuned checkpoint moves by chance
 =========== ===========================================================================
 
 A lever's rows (``:oracle+mil``; default `DEFAULT_ROWS`, with ``no_token`` added for a set lever)
@@ -35,8 +38,8 @@ are ``oracle`` (the diagnosis row's privileged risk, `vlaad_plugin.recipes.diagn
 (the run's VLAAD-MIL token), ``placebo`` (the VLAAD-MIL risk of other episodes, as the diagnosis
 row: fine-tuned on the set's deranged MIL risk, driven with the run's ``finetune_vlaad_mil``
 evaluation traces, deranged; it tells information from "one more input") and ``no_token`` (only
-with a lever that changes the no-token recipe too, a set, frame or epoch lever: otherwise it is
-the run's own row, which no risk lever changes). Every cell is compared, route-paired (one-sided
+with a lever that changes the no-token recipe too, a set, frame, epoch or reseed lever:
+otherwise it is the run's own row, which no risk lever changes). Every cell is compared, route-paired (one-sided
 Wilcoxon and a bootstrap ci95 over routes, `vlaad_plugin.closedloop.stats`), with the matching
 no-token row: the run's ``finetune_no_token``, or the lever's own.
 """
@@ -64,6 +67,8 @@ ATOMS: dict[str, dict[str, Any]] = {
     "set4x": {"set_scale": 4},
     "dagger8x": {"dagger_scale": 8},
     "ep4x": {"epoch_scale": 4},
+    "reseed1": {"seed_offset": 1},
+    "reseed2": {"seed_offset": 2},
 }
 """The named levers and the `Lever` fields each sets (see the module docstring)."""
 LEVER_ROWS: dict[str, tuple[str, str | None]] = {
@@ -88,9 +93,14 @@ def _pretrains(fields: Mapping[str, Any]) -> bool:
 
 
 def _own_control(fields: Mapping[str, Any]) -> bool:
-    """Do a lever's fields change the no-token row's recipe too (its set, its checkpoint or its
-    epochs), so that it needs a no-token row of its own as its control?"""
-    return _own_set(fields) or _pretrains(fields) or fields.get("epoch_scale", 1) > 1
+    """Do a lever's fields change the no-token row's recipe too (its set, its checkpoint, its
+    epochs or its seed), so that it needs a no-token row of its own as its control?"""
+    return (
+        _own_set(fields)
+        or _pretrains(fields)
+        or fields.get("epoch_scale", 1) > 1
+        or fields.get("seed_offset", 0) > 0
+    )
 
 
 @dataclass(frozen=True)
@@ -107,6 +117,7 @@ class Lever(StrictConfig):
         set_scale: the fine-tuning set's expert and DAgger episodes times this (1: the run's).
         dagger_scale: its DAgger episodes times this, on top of ``set_scale`` (1: the run's).
         epoch_scale: the fine-tuning epochs times this (1: the paper's 5).
+        seed_offset: added to the fine-tune's shuffling and dropout seed (0: the run's).
         rows: `LEVER_ROWS` keys to fine-tune and evaluate.
     """
 
@@ -118,6 +129,7 @@ class Lever(StrictConfig):
     set_scale: int = 1
     dagger_scale: int = 1
     epoch_scale: int = 1
+    seed_offset: int = 0
     rows: tuple[str, ...] = DEFAULT_ROWS
 
     def __post_init__(self) -> None:
@@ -128,6 +140,7 @@ class Lever(StrictConfig):
         check_int(self, "set_scale", minimum=1)
         check_int(self, "dagger_scale", minimum=1)
         check_int(self, "epoch_scale", minimum=1)
+        check_int(self, "seed_offset", minimum=0)
         rows = tuple(self.rows)
         object.__setattr__(self, "rows", rows)
         unknown = [r for r in rows if r not in LEVER_ROWS]
@@ -145,7 +158,7 @@ class Lever(StrictConfig):
             if not needed and row in rows:
                 raise ValueError(
                     f"lever {self.name!r}: its {row} row would be the run's own "
-                    f"{LEVER_ROWS[row][0]} (only a set, frame or epoch lever, e.g. set4x, "
+                    f"{LEVER_ROWS[row][0]} (only a set, frame, epoch or reseed lever, e.g. set4x, "
                     "changes finetune_no_token and only a frame lever, e.g. frames2, the "
                     "baseline); leave it out"
                 )
@@ -162,7 +175,7 @@ class Lever(StrictConfig):
 
     @property
     def own_control(self) -> bool:
-        """It fine-tunes its own ``no_token`` row (a set, frame or epoch lever), its control."""
+        """It fine-tunes its own ``no_token`` row (a set, frame, epoch or reseed lever), its control."""
         return _own_control(vars(self))
 
     @property

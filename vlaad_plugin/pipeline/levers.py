@@ -127,6 +127,7 @@ def _context(run: _Run, out: RunDir, lever: Lever, executor: Any, progress: bool
         finetune_demo_episodes=p.finetune_demo_episodes * lever.set_scale,
         dagger_episodes=p.dagger_episodes * lever.set_scale * lever.dagger_scale,
         finetune_epochs=p.finetune_epochs * lever.epoch_scale,
+        finetune_seed_offset=p.finetune_seed_offset + lever.seed_offset,
         rows=(),
     )
     suffix = run.recipe.dir_suffix

@@ -68,6 +68,9 @@ class PipelinePreset(StrictConfig):
         policy_frames: camera frames the TF++ policy sees per tick, a frame apart, oldest first
             (1: TF++, the current frame; ``F``: a lever of issue 15 that needs its own pretrained
             checkpoint; `vlaad_plugin.policies.tfpp.TFPPConfig.frame_history`).
+        finetune_seed_offset: added to the fine-tune's shuffling and dropout seed (0: the
+            pretrained checkpoint's recorded seed, which every fine-tuned row shares; ``k``: a
+            lever of issue 15 that draws another order, TF++ recipe only).
         rows: the optional diagnosis rows to run (`vlaad_plugin.recipes.diagnosis.DIAGNOSIS_ROWS`:
             ``finetune_oracle``, ``finetune_placebo``, ``baseline_shield``,
             ``baseline_oracle_shield``); none by default (``vlaad demo --rows all`` adds them).
@@ -112,6 +115,7 @@ class PipelinePreset(StrictConfig):
     risk_input: str = "probability"
     risk_history: int = 1
     policy_frames: int = 1
+    finetune_seed_offset: int = 0
     rows: tuple[str, ...] = ()
     shield_rule: str = DEFAULT_SHIELD_RULE
     shield_budget: float = DEFAULT_BUDGET
@@ -134,6 +138,7 @@ class PipelinePreset(StrictConfig):
         check_float(self, "risk_lr_scale", minimum=0.0, inclusive=False)
         check_int(self, "risk_history", minimum=1, maximum=MAX_RISK_HISTORY)
         check_int(self, "policy_frames", minimum=1, maximum=MAX_FRAME_HISTORY)
+        check_int(self, "finetune_seed_offset", minimum=0)
         for name in (
             "head_epochs",
             "demo_episodes",

@@ -101,10 +101,11 @@ def _finetune_row(
         epochs=ctx.preset.finetune_epochs,
         lr=ctx.preset.finetune_lr,
         log=ctx.epoch_log,
-        # the issue-15 levers (paper defaults: 1.0, "probability", 1)
+        # the issue-15 levers (paper defaults: 1.0, "probability", 1, 0)
         risk_lr_scale=ctx.preset.risk_lr_scale,
         risk_input=ctx.preset.risk_input,
         risk_history=ctx.preset.risk_history,
+        seed_offset=ctx.preset.finetune_seed_offset,
         **risk,
     )
     policy.save_pretrained(row_dir(ctx, row))

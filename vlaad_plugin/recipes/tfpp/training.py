@@ -338,6 +338,7 @@ def finetune(
     risk_lr_scale: float | None = None,
     risk_input: str = "probability",
     risk_history: int = 1,
+    seed_offset: int = 0,
 ):
     """Fine-tune a pretrained policy for ``epochs`` (5) at ``lr`` (1e-4), other settings unchanged.
 
@@ -362,6 +363,8 @@ def finetune(
         risk_history: ``inject_risk``'s ``risk_history`` when this call patches the policy (1:
             the paper; ``H``: a lever): each row then reads its episode's last H risks
             (`dataset.history_rows`, from the (N,) risk).
+        seed_offset: added to ``config.seed`` (0: the recorded seed, which every row of a
+            comparison shares; ``k``: another shuffling order and dropout stream, a lever).
 
     Every row trains from the same seeded state with the same dropout masks
     (`same_dropout_masks`; see the module docstring).
@@ -376,6 +379,9 @@ def finetune(
         config = BCConfig.from_dict(recorded) if recorded else BCConfig()
     if risk_lr_scale is not None:
         config = config.replace(risk_lr_scale=risk_lr_scale)
+    if isinstance(seed_offset, bool) or not isinstance(seed_offset, int) or seed_offset < 0:
+        raise ValueError(f"seed_offset: expected an int >= 0, got {seed_offset!r}")
+    config = config.replace(seed=config.seed + seed_offset)
     if copy_policy:
         policy = copy.deepcopy(policy)
     with_risk = token is not None or risk is not None
