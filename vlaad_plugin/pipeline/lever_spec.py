@@ -39,9 +39,9 @@ are ``oracle`` (the diagnosis row's privileged risk, `vlaad_plugin.recipes.diagn
 row: fine-tuned on the set's deranged MIL risk, driven with the run's ``finetune_vlaad_mil``
 evaluation traces, deranged; it tells information from "one more input") and ``no_token`` (only
 with a lever that changes the no-token recipe too, a set, frame, epoch or reseed lever:
-otherwise it is the run's own row, which no risk lever changes). Every cell is compared, route-paired (one-sided
-Wilcoxon and a bootstrap ci95 over routes, `vlaad_plugin.closedloop.stats`), with the matching
-no-token row: the run's ``finetune_no_token``, or the lever's own.
+otherwise it is the run's own row, which no risk lever changes). Every cell is compared,
+route-paired (one-sided Wilcoxon and a bootstrap ci95 over routes, `vlaad_plugin.closedloop.stats`),
+with the matching no-token row: the run's ``finetune_no_token``, or the lever's own.
 """
 
 from __future__ import annotations
@@ -175,7 +175,8 @@ class Lever(StrictConfig):
 
     @property
     def own_control(self) -> bool:
-        """It fine-tunes its own ``no_token`` row (a set, frame, epoch or reseed lever), its control."""
+        """It fine-tunes its own ``no_token`` row, its control (a set, frame, epoch or reseed
+        lever)."""
         return _own_control(vars(self))
 
     @property
