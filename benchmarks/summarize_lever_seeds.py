@@ -1,10 +1,12 @@
 """Pool `vlaad levers` files of runs that differ only in their pipeline seed into one table.
 
     ./run python benchmarks/summarize_lever_seeds.py docs/results/A.json docs/results/B.json \
-        docs/results/C.json --what "what the runs are" --out docs/results/NAME.json
+        docs/results/C.json --what "what the runs are" --out docs/results/NAME.json \
+        [--orders reseed1,reseed2]
 
 Each input is a ``vlaad levers --publish`` file; `vlaad_plugin.pipeline.lever_seeds` says what
-is pooled and how. Writes the sources and the pooled table (format `lever_seeds.FORMAT`; the
+is pooled and how; with ``--orders`` the paper recipe's rows and those reseed levers' rows are
+pooled once more, as draws of one recipe (`lever_seeds.orders`). Writes the sources and the pooled table (format `lever_seeds.FORMAT`; the
 README shows the table verbatim for a file under docs/results/, recomputed there from the
 sources) and prints the table.
 """
@@ -27,10 +29,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--what", required=True, help="what the runs are (recorded)")
     parser.add_argument("--machine", default="", help="the machine and its load (recorded)")
     parser.add_argument("--out", type=Path, default=None, help="write the JSON here")
+    parser.add_argument(
+        "--orders",
+        default="",
+        help="reseed levers to pool with the paper's rows as draws of one recipe (reseed1,reseed2)",
+    )
     args = parser.parse_args(argv)
+    orders = [name for name in args.orders.split(",") if name]
     try:
         runs = [json.loads(p.read_text()) for p in args.results]
-        table = lever_results.lever_table(lever_seeds.pool(runs))
+        table = lever_results.lever_table(lever_seeds.recompute(runs, orders))
     except (ValueError, FileNotFoundError, json.JSONDecodeError) as err:
         parser.error(str(err))
     doc = {
@@ -42,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": ["benchmarks/summarize_lever_seeds.py", *(argv or sys.argv[1:])],
         "sources": [str(p) for p in args.results],
         "pipeline_seeds": [r["seed"] for r in runs],
+        "orders": orders,
         "table": table,
     }
     if args.out is not None:

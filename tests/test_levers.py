@@ -712,3 +712,92 @@ def test_pooled_levers_pair_within_a_seed_and_never_across():
         lever_seeds.pool([runs[0], {**runs[1], "cells": {}}])
     with pytest.raises(ValueError, match="not 'vlaad-lever-results' files"):
         lever_seeds.pool([runs[0], {**runs[1], "format": "x"}])
+    with pytest.raises(ValueError, match=r"other route sets \(--fresh-routes \[None, 9\]\)"):
+        lever_seeds.pool([runs[0], {**runs[1], "fresh_routes": 9}])
+    fresh = lever_seeds.pool([{**run, "fresh_routes": 9} for run in runs])
+    assert R.lever_table(fresh).splitlines()[-1].startswith("Fresh routes, seeded from 9 over")
+
+
+def _reseed_file(seed: int, mil: dict[str, float]) -> dict:
+    """A lever file of one pipeline seed with the paper's no-token, MIL and placebo rows and a
+    reseed1 lever's; ``mil``: the MIL rows' shift per draw (the placebo's is 0)."""
+    names = {"paper": "paper", "reseed1": "reseed1"}
+    shifts = {}
+    for draw in names:
+        shifts |= {
+            f"{draw}/finetune_no_token": 0.0,
+            f"{draw}/finetune_vlaad_mil": mil[draw],
+            f"{draw}/finetune_placebo": 0.0,
+        }
+    cells = {
+        f"reseed1/{row}": {
+            "lever": "reseed1",
+            "row": kind,
+            "control": "reseed1/finetune_no_token",
+            "paper_row": f"paper/{row}",
+        }
+        for kind, row in (
+            ("no_token", "finetune_no_token"),
+            ("mil", "finetune_vlaad_mil"),
+            ("placebo", "finetune_placebo"),
+        )
+    }
+    return {**_lever_file(seed, 0.0), "rows": _rows(shifts), "cells": cells}
+
+
+def test_orders_pool_the_paper_recipe_over_its_reseeds_and_pair_within_a_draw():
+    runs = [
+        _reseed_file(0, {"paper": 1.0, "reseed1": -1.0}),
+        _reseed_file(1, {"paper": 3.0, "reseed1": 1.0}),
+    ]
+    drawn = lever_seeds.recompute(runs, ["reseed1"])
+    assert list(drawn["cells"]) == [
+        "orders/finetune_no_token",
+        "orders/finetune_vlaad_mil",
+        "orders/finetune_placebo",
+    ]
+    mil = drawn["rows"]["orders/finetune_vlaad_mil"]
+    units = {f"o{o}:s{s}:r{r}" for o in (0, 1) for s in (0, 1) for r in range(4)}
+    assert {r["route"] for r in mil} == units and drawn["orders"] == [0, 1]
+    # within each draw MIL gains shift * (route + 1): mean over draws (1 - 1 + 3 + 1) / 4 * 2.5
+    test = R.compare(drawn["rows"], "orders/finetune_vlaad_mil", "orders/finetune_no_token")
+    assert test["n"] == 16 and test["mean_diff"] == pytest.approx(2.5)
+    table = R.lever_table(drawn)
+    assert "| orders | mil |" in table and "| paper |" not in table
+    assert "orders 0, 1 (seed offsets) x pipeline seeds 0, 1, 4 draws of the fine-tune: 16" in table
+    assert "finetune_vlaad_mil > finetune_placebo: ΔDS +2.50" in table
+    per_draw = "o0:s0 +2.50, o0:s1 +7.50, o1:s0 -2.50, o1:s1 +2.50 (SD 4.08)"
+    assert f"finetune_vlaad_mil - finetune_no_token per draw: {per_draw}" in table
+    assert lever_seeds.recompute(runs) == lever_seeds.pool(runs)  # no orders: the pooled cells
+    with pytest.raises(ValueError, match="'set4x' is not a reseed lever"):
+        lever_seeds.orders(drawn, ["set4x"])
+    with pytest.raises(ValueError, match="at least one reseed lever"):
+        lever_seeds.orders(drawn, [])
+    with pytest.raises(ValueError, match=r"no finetune_no_token row for \['reseed2'\]"):
+        lever_seeds.orders(lever_seeds.pool(runs), ["reseed1", "reseed2"])
+
+
+def test_a_lever_dir_keeps_its_cells_when_only_the_runs_diagnosis_rows_change(tmp_path):
+    """`vlaad demo --rows ...` on the run after its levers: the cells stay cached; another route
+    count forgets their evaluations (not their checkpoints)."""
+    from vlaad_plugin.pipeline.rundir import RunDir
+
+    preset = PRESETS["smoke"]
+    stages = [
+        "evaluate paper/baseline",
+        "finetune x/finetune_no_token",
+        "evaluate x/finetune_no_token",
+    ]
+    out = RunDir(tmp_path, preset, stages, None, lambda line: None)
+    for stage in stages:
+        out.stage(stage, dict)
+    logs: list[str] = []
+    rows = preset.replace(rows=("finetune_oracle", "finetune_placebo"))
+    again = RunDir(tmp_path, rows, stages, None, logs.append)
+    assert all(again.done(s) for s in stages)
+    assert logs == [
+        "evaluation settings changed (['rows']): re-running nothing (no stage reads them)"
+    ]
+    moved = RunDir(tmp_path, rows.replace(n_routes=preset.n_routes + 1), stages, None, logs.append)
+    assert [s for s in stages if moved.done(s)] == ["finetune x/finetune_no_token"]
+    assert logs[-1] == "evaluation settings changed (['n_routes']): re-running every evaluation"

@@ -81,7 +81,7 @@ def test_readme_shows_the_pooled_lever_table_its_sources_regenerate(path):
     doc = json.loads(path.read_text())
     assert all(s.startswith("docs/results/") for s in doc["sources"]), "pool the published files"
     runs = [json.loads((ROOT / s).read_text()) for s in doc["sources"]]
-    table = lever_results.lever_table(lever_seeds.pool(runs))
+    table = lever_results.lever_table(lever_seeds.recompute(runs, doc.get("orders", ())))
     assert table == doc["table"]
     assert table in (ROOT / "README.md").read_text(), (
         f"README.md does not show the pooled lever table {path.relative_to(ROOT)} regenerates:\n"

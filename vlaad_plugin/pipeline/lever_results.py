@@ -15,6 +15,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from vlaad_plugin._io import atomic_write_json
 from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.published import DROPPED_RECORD_KEYS
@@ -26,6 +28,7 @@ __all__ = ["FORMAT", "PAPER", "compare", "comparisons", "lever_table", "publish_
 FORMAT = "vlaad-lever-results"
 PAPER = "paper"
 """The reference rows' lever name: the run's own rows (the paper's recipe), not re-run."""
+_VS_NO_TOKEN, _VS_PLACEBO = "vs no-token", "vs placebo, same lever"
 
 
 def compare(rows: Mapping[str, Sequence[Mapping[str, Any]]], a: str, b: str) -> dict[str, Any]:
@@ -44,12 +47,12 @@ def comparisons(rows: Mapping[str, Any], cells: Mapping[str, Mapping[str, Any]])
     out = []
     for cell, meta in cells.items():
         if meta["control"] != cell:  # (a lever's own no-token row is its own control)
-            out.append({**compare(rows, cell, meta["control"]), "kind": "vs no-token"})
+            out.append({**compare(rows, cell, meta["control"]), "kind": _VS_NO_TOKEN})
         if meta["paper_row"] != cell and meta["paper_row"] in rows:
             out.append({**compare(rows, cell, meta["paper_row"]), "kind": "vs paper recipe"})
         placebo = f"{meta['lever']}/finetune_placebo"
         if meta["row"] == "mil" and placebo in cells:  # information, not one more input
-            out.append({**compare(rows, cell, placebo), "kind": "vs placebo, same lever"})
+            out.append({**compare(rows, cell, placebo), "kind": _VS_PLACEBO})
     return out
 
 
@@ -111,16 +114,6 @@ def lever_table(results: Mapping[str, Any]) -> str:
             f"| {p} | {paper} | {steps} | {_movement(meta)} |"
         )
     n = len(results["routes"]) * len(results["seeds"])
-    lines.append("")
-    pipeline = results.get("pipeline_seeds")  # a pooled table (`lever_seeds.pool`)
-    if pipeline:
-        lines.append(
-            f"Pipeline seeds {', '.join(map(str, pipeline))} pooled: {len(results['routes'])} "
-            f"(pipeline seed, route) pairs x {len(results['seeds'])} seeds = {n} episodes per "
-            "row; tests are paired per (pipeline seed, route) (mean DS over seeds), one-sided "
-            "Wilcoxon, bootstrap ci95 over the pairs; steps and risk movement: the per-seed files."
-        )
-        return "\n".join(lines)
     fresh = results.get("fresh_routes")
     where = (
         ""
@@ -130,6 +123,20 @@ def lever_table(results: Mapping[str, Any]) -> str:
             "rows evaluated there from its checkpoints): "
         )
     )
+    lines.append("")
+    if results.get("orders"):  # the paper's recipe over its fine-tuning orders (`lever_seeds`)
+        lines.append(where + _orders_footer(results, n))
+        return "\n".join(lines)
+    pipeline = results.get("pipeline_seeds")  # a pooled table (`lever_seeds.pool`)
+    if pipeline:
+        lines.append(
+            f"{where}Pipeline seeds {', '.join(map(str, pipeline))} pooled: "
+            f"{len(results['routes'])} (pipeline seed, route) pairs x {len(results['seeds'])} "
+            f"seeds = {n} episodes per row; tests are paired per (pipeline seed, route) (mean DS "
+            "over seeds), one-sided Wilcoxon, bootstrap ci95 over the pairs; steps and risk "
+            "movement: the per-seed files."
+        )
+        return "\n".join(lines)
     lines.append(
         f"{where}{len(results['routes'])} routes x {len(results['seeds'])} seeds = {n} episodes "
         "per row; tests are route-paired (mean DS over seeds), one-sided Wilcoxon, bootstrap "
@@ -137,3 +144,40 @@ def lever_table(results: Mapping[str, Any]) -> str:
         "the norm of Δ(1) - Δ(0), how far apart the token puts risk 0 and 1."
     )
     return "\n".join(lines)
+
+
+def _orders_footer(results: Mapping[str, Any], n: int) -> str:
+    orders, pipeline = results["orders"], results["pipeline_seeds"]
+    text = (
+        f"The paper's recipe at fine-tuning orders {', '.join(map(str, orders))} (seed offsets) x "
+        f"pipeline seeds {', '.join(map(str, pipeline))}, {len(orders) * len(pipeline)} draws of "
+        f"the fine-tune: {len(results['routes'])} (order, pipeline seed, route) pairs x "
+        f"{len(results['seeds'])} seeds = {n} episodes per row; tests are paired per (order, "
+        "pipeline seed, route) (mean DS over seeds), one-sided Wilcoxon, bootstrap ci95 over the "
+        "pairs; steps and risk movement: the per-seed files."
+    )
+    rows = results["rows"]
+    tests = comparisons(rows, results["cells"])
+    for t in tests:
+        a, b = (name.split("/", 1)[1] for name in (t["a"], t["b"]))
+        if t["kind"] == _VS_PLACEBO:
+            text += (
+                f" {a} > {b}: ΔDS {t['mean_diff']:+.2f} [{t['ci95'][0]:+.2f}, "
+                f"{t['ci95'][1]:+.2f}], p {format_p(t['p'])}."
+            )
+        elif t["kind"] == _VS_NO_TOKEN and a == "finetune_vlaad_mil":  # one draw vs another
+            draws = _per_draw(rows[t["a"]], rows[t["b"]])
+            spread = float(np.std(list(draws.values()), ddof=1)) if len(draws) > 1 else 0.0
+            listed = ", ".join(f"{d} {v:+.2f}" for d, v in draws.items())
+            text += f" {a} - {b} per draw: {listed} (SD {spread:.2f})."
+    return text
+
+
+def _per_draw(a: Sequence[Mapping[str, Any]], b: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """``{draw: mean over its routes of a's route mean DS - b's}``; a route is ``<draw>:<route>``
+    (`lever_seeds.orders`)."""
+    ma, mb = route_means(a), route_means(b)
+    diffs: dict[str, list[float]] = {}
+    for route in sorted(set(ma) & set(mb)):
+        diffs.setdefault(route.rsplit(":", 1)[0], []).append(ma[route] - mb[route])
+    return {draw: float(np.mean(v)) for draw, v in diffs.items()}

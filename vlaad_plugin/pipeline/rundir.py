@@ -22,7 +22,7 @@ class RunDir:
         root: the directory (created).
         preset: the run's preset; a directory of another preset is refused unless only
             `EVALUATION_FIELDS` differ (then evaluate and every later stage run again) or
-            `DIAGNOSIS_FIELDS` (then the diagnosis stage and the report).
+            `DIAGNOSIS_FIELDS` (then the diagnosis stage and the report; `_forget_after`).
         stages: the pipeline's stage names, in order.
         redo: re-run this stage and every later one.
         log: where stage lines go.
@@ -68,12 +68,19 @@ class RunDir:
 
     def _forget_after(self, changed: list[str]) -> None:
         """Evaluation fields changed: evaluate and every later stage run again; only diagnosis
-        fields: the diagnosis stage and the report."""
-        first = "evaluate" if set(changed) & set(EVALUATION_FIELDS) else "diagnosis"
-        if first not in self.stages:  # a stage list without it: from evaluate on
-            first = "evaluate"
-        self.log(f"evaluation settings changed ({changed}): re-running {first} and later stages")
-        for s in self.stages[self.stages.index(first) :]:
+        fields: the diagnosis stage and the report. A stage list without those stages (`vlaad
+        levers`' cells, each ``"evaluate <cell>"``) forgets every evaluation on an evaluation
+        change, and nothing on a diagnosis one: its cells do not read the diagnosis settings."""
+        evaluation = bool(set(changed) & set(EVALUATION_FIELDS))
+        first = "evaluate" if evaluation else "diagnosis"
+        if first in self.stages:
+            forget = list(self.stages[self.stages.index(first) :])
+            what = f"{first} and later stages"
+        else:
+            forget = [s for s in self.stages if evaluation and s.startswith("evaluate ")]
+            what = "every evaluation" if forget else "nothing (no stage reads them)"
+        self.log(f"evaluation settings changed ({changed}): re-running {what}")
+        for s in forget:
             self.state.pop(s, None)
 
     def save(self) -> None:

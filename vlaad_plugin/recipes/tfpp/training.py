@@ -374,14 +374,7 @@ def finetune(
     """
     if token is not None and risk is not None:
         raise ValueError("pass either token= or risk=, not both")
-    if config is None:
-        recorded = getattr(policy, "metadata", {}).get("train_config")
-        config = BCConfig.from_dict(recorded) if recorded else BCConfig()
-    if risk_lr_scale is not None:
-        config = config.replace(risk_lr_scale=risk_lr_scale)
-    if isinstance(seed_offset, bool) or not isinstance(seed_offset, int) or seed_offset < 0:
-        raise ValueError(f"seed_offset: expected an int >= 0, got {seed_offset!r}")
-    config = config.replace(seed=config.seed + seed_offset)
+    config = _finetune_config(policy, config, risk_lr_scale, seed_offset)
     if copy_policy:
         policy = copy.deepcopy(policy)
     with_risk = token is not None or risk is not None
@@ -412,8 +405,7 @@ def finetune(
         parallel=parallel,
         on_step=on_step,
     )
-    meta = dict(getattr(policy, "metadata", {}))
-    meta["finetune"] = {
+    record = {
         "epochs": epochs,
         "lr": lr,
         "steps": result.steps,
@@ -422,11 +414,26 @@ def finetune(
         "cross_attention_dropout": 0.0,
     }
     if config.risk_lr_scale != 1.0:  # a lever of issue 15 (the paper: one learning rate)
-        meta["finetune"]["risk_lr_scale"] = config.risk_lr_scale
+        record["risk_lr_scale"] = config.risk_lr_scale
     if history > 1:  # a lever of issue 15 (the paper: the current risk only)
-        meta["finetune"]["risk_history"] = history
-    policy.metadata = meta
+        record["risk_history"] = history
+    policy.metadata = {**getattr(policy, "metadata", {}), "finetune": record}
     return policy, result
+
+
+def _finetune_config(
+    policy, config: BCConfig | None, risk_lr_scale: float | None, seed_offset: int
+) -> BCConfig:
+    """The hyperparameters a fine-tune runs with: ``config``, else the ones the checkpoint
+    recorded, else ``BCConfig()``; then a lever's risk lr scale and seed offset (`finetune`)."""
+    if config is None:
+        recorded = getattr(policy, "metadata", {}).get("train_config")
+        config = BCConfig.from_dict(recorded) if recorded else BCConfig()
+    if risk_lr_scale is not None:
+        config = config.replace(risk_lr_scale=risk_lr_scale)
+    if isinstance(seed_offset, bool) or not isinstance(seed_offset, int) or seed_offset < 0:
+        raise ValueError(f"seed_offset: expected an int >= 0, got {seed_offset!r}")
+    return config.replace(seed=config.seed + seed_offset)
 
 
 def risk_movement(policy) -> dict[str, float]:
