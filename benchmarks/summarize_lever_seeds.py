@@ -6,9 +6,9 @@
 
 Each input is a ``vlaad levers --publish`` file; `vlaad_plugin.pipeline.lever_seeds` says what
 is pooled and how; with ``--orders`` the paper recipe's rows and those reseed levers' rows are
-pooled once more, as draws of one recipe (`lever_seeds.orders`). Writes the sources and the pooled table (format `lever_seeds.FORMAT`; the
-README shows the table verbatim for a file under docs/results/, recomputed there from the
-sources) and prints the table.
+pooled once more, as draws of one recipe (`lever_seeds.orders`). Writes the sources and the
+pooled table (format `lever_seeds.FORMAT`; the README shows the table verbatim for a file under
+docs/results/, recomputed there from the sources) and prints the table.
 """
 
 from __future__ import annotations
