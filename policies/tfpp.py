@@ -439,9 +439,19 @@ class TFPPStylePolicy(nn.Module):
         return (target_speed[:, None] - self.speed_class_values[None]).abs().argmin(dim=1)
 
     def loss(
-        self, output: TFPPOutput, waypoints: torch.Tensor, speed_class: torch.Tensor
+        self,
+        output: TFPPOutput,
+        waypoints: torch.Tensor,
+        speed_class: torch.Tensor,
+        sample_weight: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        """L1 on waypoints + class-weighted CE on target-speed classes."""
+        """L1 on waypoints + class-weighted CE on target-speed classes.
+
+        ``sample_weight`` (B,), optional: each sample's loss times its weight (weights of mean 1
+        over a set keep its scale): the L1 becomes ``mean_b(w_b * l1_b)`` and the CE
+        ``sum_b(w_b * cw_b * ce_b) / sum_b(cw_b)`` with ``cw`` the class weights, so all-ones
+        weights give the unweighted loss.
+        """
         c = self.config
         waypoints = torch.as_tensor(waypoints, dtype=torch.float32, device=self.queries.device)
         speed_class = torch.as_tensor(speed_class, device=self.queries.device).long()
@@ -450,10 +460,22 @@ class TFPPStylePolicy(nn.Module):
                 f"target waypoints must be {tuple(output.waypoints.shape)}, got "
                 f"{tuple(waypoints.shape)}"
             )
-        l1 = F.l1_loss(output.waypoints, waypoints)
-        ce = F.cross_entropy(
-            output.speed_logits, speed_class, weight=self.speed_class_weight_values
-        )
+        if sample_weight is None:
+            l1 = F.l1_loss(output.waypoints, waypoints)
+            ce = F.cross_entropy(
+                output.speed_logits, speed_class, weight=self.speed_class_weight_values
+            )
+        else:
+            w = torch.as_tensor(sample_weight, dtype=torch.float32, device=self.queries.device)
+            if tuple(w.shape) != (len(speed_class),):
+                raise ValueError(
+                    f"sample_weight must be ({len(speed_class)},), got {tuple(w.shape)}"
+                )
+            l1_b = (output.waypoints - waypoints).abs().mean(dim=(1, 2))  # (B,)
+            ce_b = F.cross_entropy(output.speed_logits, speed_class, reduction="none")  # (B,)
+            cw = self.speed_class_weight_values[speed_class]  # (B,)
+            l1 = (w * l1_b).mean()
+            ce = (w * cw * ce_b).sum() / cw.sum()
         total = c.waypoint_loss_weight * l1 + c.speed_loss_weight * ce
         return total, {
             "loss": float(total.detach()),

@@ -5,14 +5,23 @@ fine-tunes and evaluates them on a finished run's routes."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from _backends import tiny_driving_data
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from vlaad_plugin.adapters.tfpp import RISK_INPUTS, from_pretrained, inject_risk, risk_parameters
+from vlaad_plugin.adapters.tfpp import (
+    RISK_INPUTS,
+    from_pretrained,
+    inject_risk,
+    is_risk_injected,
+    risk_parameters,
+)
 from vlaad_plugin.cli import main
 from vlaad_plugin.closedloop.rollout import RolloutConfig
 from vlaad_plugin.closedloop.routes import Route, make_routes
@@ -27,7 +36,13 @@ from vlaad_plugin.recipes.base import check_paper_levers
 from vlaad_plugin.recipes.diagnosis import SwappedTokenAgentFactory
 from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
 from vlaad_plugin.recipes.tfpp.recipe import TFPPRecipe
-from vlaad_plugin.recipes.tfpp.training import BCConfig, risk_movement, train_bc
+from vlaad_plugin.recipes.tfpp.training import (
+    BCConfig,
+    finetune,
+    risk_movement,
+    risk_sample_weight,
+    train_bc,
+)
 from vlaad_plugin.scorer import ScorerConfig, VLAADScorer
 
 CFG = TFPPConfig.tiny()
@@ -140,11 +155,11 @@ def test_parse_levers_names_combinations_and_rows():
     [
         (
             "lr1000",
-            r"unknown 'lr1000'; expected \['lr10', 'lr100', 'logit', 'hist4', 'frames2', 'set4x', 'dagger8x', 'ep4x', 'reseed1', 'reseed2'\]",
+            f"unknown 'lr1000'; expected {re.escape(str(list(S.ATOMS)))}",
         ),
         ("lr10+lr100", "sets \\['risk_lr_scale'\\] a second time"),
         ("lr10:pilot", "Lever.rows: expected distinct names"),
-        ("lr10:no_token", "only a set, frame, epoch or reseed lever"),
+        ("lr10:no_token", "only a set, frame, epoch, reseed or pretok lever"),
         ("lr10:mil,lr10:mil", "asked twice"),
         ("", "at least one"),
     ],
@@ -609,6 +624,27 @@ def test_epoch_lever_scales_only_the_epochs_and_brings_its_own_control(tmp_path)
     assert reseed_ctx.data_dir == run.root / "policy_data" and reseed_ctx.seed == 0
 
 
+def _measure_flat(monkeypatch, run: Path, out: Path, spec: str, lines: list, seen: dict) -> dict:
+    """`measure_levers` of ``spec`` with every row evaluated at DS 50 (its factory kept in
+    ``seen``), in one process, logging to ``lines``."""
+
+    def fake_evaluate(factories, routes, seeds, rollout, *, executor, progress):
+        ((name, factory),) = factories.items()
+        seen[name] = factory
+        return {name: [_record(r.name, s, 50.0) for r in routes for s in seeds]}
+
+    monkeypatch.setattr(L, "evaluate", fake_evaluate)
+    return L.measure_levers(
+        run,
+        out,
+        S.parse_levers(spec),
+        workers=1,
+        executor=object(),
+        progress=False,
+        log=lines.append,
+    )
+
+
 def test_frame_lever_pretrains_its_own_checkpoint_on_the_runs_demonstrations(tmp_path, monkeypatch):
     run = _fake_run(tmp_path / "run")
     results = json.loads((run / "results.json").read_text())
@@ -618,23 +654,8 @@ def test_frame_lever_pretrains_its_own_checkpoint_on_the_runs_demonstrations(tmp
     before = _tree(run)
     seen: dict[str, object] = {}
 
-    def fake_evaluate(factories, routes, seeds, rollout, *, executor, progress):
-        ((name, factory),) = factories.items()
-        seen[name] = factory
-        return {name: [_record(r.name, s, 50.0) for r in routes for s in seeds]}
-
-    monkeypatch.setattr(L, "evaluate", fake_evaluate)
     lines: list[str] = []
-    (lever,) = S.parse_levers("frames2:oracle")
-    res = L.measure_levers(
-        run,
-        tmp_path / "out",
-        [lever],
-        workers=1,
-        executor=object(),
-        progress=False,
-        log=lines.append,
-    )
+    res = _measure_flat(monkeypatch, run, tmp_path / "out", "frames2:oracle", lines, seen)
     assert _tree(run) == before
     own = tmp_path / "out" / "policies" / "frames2"
     pretrained = TFPPStylePolicy.from_pretrained(own / "baseline")
@@ -801,3 +822,104 @@ def test_a_lever_dir_keeps_its_cells_when_only_the_runs_diagnosis_rows_change(tm
     moved = RunDir(tmp_path, rows.replace(n_routes=preset.n_routes + 1), stages, None, logs.append)
     assert [s for s in stages if moved.done(s)] == ["finetune x/finetune_no_token"]
     assert logs[-1] == "evaluation settings changed (['n_routes']): re-running every evaluation"
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    b=st.integers(1, 6),
+    seed=st.integers(0, 2**16),
+    raw=st.lists(st.floats(0.0, 5.0), min_size=6, max_size=6),
+)
+def test_weighted_loss_is_the_plain_loss_at_equal_weights_and_ignores_zero_weighted_rows(
+    b, seed, raw
+):
+    policy = TFPPStylePolicy(CFG, seed=0).eval()
+    g = torch.Generator().manual_seed(seed)
+    image, speed, command = _inputs(b, seed)
+    with torch.no_grad():
+        out = policy(image, speed, command)
+    target = torch.randn(out.waypoints.shape, generator=g)
+    cls = torch.randint(0, len(CFG.speed_classes), (b,), generator=g)
+    plain, _ = policy.loss(out, target, cls)
+    ones, _ = policy.loss(out, target, cls, torch.ones(b))
+    torch.testing.assert_close(ones, plain, atol=1e-5, rtol=1e-5)
+    w = torch.tensor(raw[:b])
+    w[0] = 0.0  # the first row weighs nothing: changing its targets changes nothing
+    moved = target.clone()
+    moved[0] += 10.0
+    other = cls.clone()
+    other[0] = (cls[0] + 1) % len(CFG.speed_classes)
+    a, _ = policy.loss(out, target, cls, w)
+    c, _ = policy.loss(out, moved, other, w)
+    torch.testing.assert_close(a, c, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="sample_weight must be"):
+        policy.loss(out, target, cls, torch.ones(b + 1))
+
+
+def test_risk_weight_weights_rows_by_their_risk_and_only_risk_rows():
+    risk = np.array([0.0, 0.0, 1.0, 0.5], dtype=np.float32)
+    w = risk_sample_weight(risk, 9.0)
+    np.testing.assert_allclose(w.mean(), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(w / w[0], [1.0, 1.0, 10.0, 5.5], rtol=1e-6)
+    hist = np.stack([risk[::-1], risk], axis=1)  # (N, 2): the current (last) value counts
+    np.testing.assert_array_equal(risk_sample_weight(hist, 9.0), w)
+    np.testing.assert_array_equal(risk_sample_weight(risk, 0.0), np.ones(4, np.float32))
+    for bad in (-1.0, float("nan"), True, "9"):
+        with pytest.raises(ValueError, match="strength"):
+            risk_sample_weight(risk, bad)
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        risk_sample_weight(np.array([0.2, 1.5]), 9.0)
+    pretrained = TFPPStylePolicy(CFG, seed=0)
+    data = _data()
+    risk = np.linspace(0, 1, len(data)).astype(np.float32)
+    kw = {"epochs": 1, "log": None, "config": BCConfig(batch_size=4)}
+    paper, _ = finetune(pretrained, data, risk=risk, **kw)
+    weighted, result = finetune(pretrained, data, risk=risk, risk_weight=9.0, **kw)
+    assert weighted.metadata["finetune"]["risk_weight"] == 9.0
+    assert "risk_weight" not in paper.metadata["finetune"]
+    moved = [
+        not torch.equal(a, b)
+        for a, b in zip(paper.state_dict().values(), weighted.state_dict().values(), strict=True)
+    ]
+    assert any(moved)  # another loss, other weights
+    with pytest.raises(ValueError, match="give token= or risk="):
+        finetune(pretrained, data, risk_weight=9.0, **kw)
+    with pytest.raises(ValueError, match="one weight per row"):
+        train_bc(TFPPStylePolicy(CFG), data, epochs=1, log=None, sample_weight=np.ones(3))
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        train_bc(TFPPStylePolicy(CFG), data, epochs=1, log=None, sample_weight=np.zeros(12))
+    (lever,) = S.parse_levers("wloss10:oracle+mil+placebo")
+    assert lever.risk_weight == 9.0 and not lever.own_control
+    assert lever.control() == "paper/finetune_no_token"
+    with pytest.raises(ValueError, match="risk_weight=9.0"):
+        check_paper_levers(PRESETS["smoke"].replace(risk_weight=9.0), "sb3")
+
+
+def test_pretok_pretrains_each_row_with_its_own_risk_from_the_first_step(tmp_path, monkeypatch):
+    run = _fake_run(tmp_path / "run")
+    before = _tree(run)
+    (lever,) = S.parse_levers("pretok:oracle+mil")
+    assert lever.rows == ("no_token", "oracle", "mil") and lever.pretrains_each
+    assert lever.control() == "pretok/finetune_no_token" and not lever.pretrains
+    lines: list[str] = []
+    res = _measure_flat(monkeypatch, run, tmp_path / "out", "pretok:oracle+mil", lines, {})
+    assert _tree(run) == before
+    own = tmp_path / "out" / "policies" / "pretok"
+    plain = from_pretrained(own / "pretrained_no_token")
+    oracle = from_pretrained(own / "pretrained_oracle")
+    assert not is_risk_injected(plain) and is_risk_injected(oracle)
+    assert is_risk_injected(from_pretrained(own / "finetune_oracle"))
+    for policy in (plain, oracle):  # every row's pretraining drew the same dropout masks
+        assert policy.metadata["pretrain"]["cross_attention_dropout"] == 0.0
+    assert oracle.metadata["pretrain"]["with_risk"] and not plain.metadata["pretrain"]["with_risk"]
+    # the oracle row's risk weights learned over pretraining's steps, not only the fine-tune's
+    cell = res["cells"]["pretok/finetune_oracle"]
+    steps = cell["pretrain"]["steps"] + cell["finetune"]["steps"]
+    assert cell["finetune"]["risk_movement"]["max_abs"] > 0.5 * 3e-4 * cell["pretrain"]["steps"]
+    assert steps > cell["finetune"]["steps"]
+    assert "[pretrain pretok/finetune_vlaad_mil] running" in lines
+    assert "[pretrain pretok/finetune_no_token] running" in lines
+    with pytest.raises(ValueError, match="pretok pretrains with the paper's injection"):
+        S.parse_levers("pretok+logit")
+    with pytest.raises(ValueError, match="its own no_token row"):
+        S.Lever(name="pretok", risk_pretrain=True, rows=("mil",))

@@ -31,6 +31,18 @@
 ``reseed1``  the paper's recipe with another fine-tuning order: the shuffling and dropout seed
              plus 1 (``reseed2``: plus 2), its own no-token row included. Nothing but the draw
              changes, so its rows measure how far a fine-tuned checkpoint moves by chance
+``wloss10``  a risk-weighted loss: each fine-tuning state's loss weighted ``1 + 9 r`` by the
+             row's own risk r (a state at risk 1 weighs 10 x one at risk 0), normalised to mean
+             1 over the set (`recipes.tfpp.training.risk_sample_weight`), so the near-collision
+             states get more of the gradient; the placebo row is weighted by its deranged risk,
+             and the no-token row (the run's) stays unweighted
+``pretok``   the token from the start: every row pretrains its own checkpoint on the run's
+             demonstrations with the run's recipe and seed, its risk input injected before the
+             first step (zero-initialised, so exact at init) and fed its risk source over the
+             demonstrations, then fine-tunes from it as the paper does. The risk weights then
+             learn over pretraining's steps too, not only the fine-tune's 55. Every row's
+             pretraining runs with the cross-attention dropout off (`same_dropout_masks`), its
+             own no-token row included (its control: pretrained without a risk, the same masks)
 =========== ===========================================================================
 
 A lever's rows (``:oracle+mil``; default `DEFAULT_ROWS`, with ``no_token`` added for a set lever)
@@ -38,7 +50,7 @@ are ``oracle`` (the diagnosis row's privileged risk, `vlaad_plugin.recipes.diagn
 (the run's VLAAD-MIL token), ``placebo`` (the VLAAD-MIL risk of other episodes, as the diagnosis
 row: fine-tuned on the set's deranged MIL risk, driven with the run's ``finetune_vlaad_mil``
 evaluation traces, deranged; it tells information from "one more input") and ``no_token`` (only
-with a lever that changes the no-token recipe too, a set, frame, epoch or reseed lever:
+with a lever that changes the no-token recipe too, a set, frame, epoch, reseed or pretok lever:
 otherwise it is the run's own row, which no risk lever changes). Every cell is compared,
 route-paired (one-sided Wilcoxon and a bootstrap ci95 over routes, `vlaad_plugin.closedloop.stats`),
 with the matching no-token row: the run's ``finetune_no_token``, or the lever's own.
@@ -53,7 +65,7 @@ from typing import Any
 from vlaad_plugin.pipeline.lever_results import PAPER
 from vlaad_plugin.policies.tfpp import MAX_FRAME_HISTORY
 from vlaad_plugin.recipes.base import RISK_INPUTS
-from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
+from vlaad_plugin.strict import StrictConfig, check_bool, check_choice, check_float, check_int
 from vlaad_plugin.windows import MAX_RISK_HISTORY
 
 __all__ = ["ATOMS", "DEFAULT_ROWS", "LEVER_ROWS", "Lever", "merged", "parse_levers"]
@@ -69,6 +81,8 @@ ATOMS: dict[str, dict[str, Any]] = {
     "ep4x": {"epoch_scale": 4},
     "reseed1": {"seed_offset": 1},
     "reseed2": {"seed_offset": 2},
+    "wloss10": {"risk_weight": 9.0},
+    "pretok": {"risk_pretrain": True},
 }
 """The named levers and the `Lever` fields each sets (see the module docstring)."""
 LEVER_ROWS: dict[str, tuple[str, str | None]] = {
@@ -98,6 +112,7 @@ def _own_control(fields: Mapping[str, Any]) -> bool:
     return (
         _own_set(fields)
         or _pretrains(fields)
+        or fields.get("risk_pretrain", False)
         or fields.get("epoch_scale", 1) > 1
         or fields.get("seed_offset", 0) > 0
     )
@@ -118,6 +133,10 @@ class Lever(StrictConfig):
         dagger_scale: its DAgger episodes times this, on top of ``set_scale`` (1: the run's).
         epoch_scale: the fine-tuning epochs times this (1: the paper's 5).
         seed_offset: added to the fine-tune's shuffling and dropout seed (0: the run's).
+        risk_weight: the risk rows' loss weight per state is ``1 + risk_weight * r``, mean 1
+            (0: the paper, unweighted).
+        risk_pretrain: every row pretrains its own checkpoint, with its risk input from the
+            first step (False: the paper, the run's pretrained checkpoint).
         rows: `LEVER_ROWS` keys to fine-tune and evaluate.
     """
 
@@ -130,6 +149,8 @@ class Lever(StrictConfig):
     dagger_scale: int = 1
     epoch_scale: int = 1
     seed_offset: int = 0
+    risk_weight: float = 0.0
+    risk_pretrain: bool = False
     rows: tuple[str, ...] = DEFAULT_ROWS
 
     def __post_init__(self) -> None:
@@ -141,6 +162,8 @@ class Lever(StrictConfig):
         check_int(self, "dagger_scale", minimum=1)
         check_int(self, "epoch_scale", minimum=1)
         check_int(self, "seed_offset", minimum=0)
+        check_float(self, "risk_weight", minimum=0.0)
+        check_bool(self, "risk_pretrain")
         rows = tuple(self.rows)
         object.__setattr__(self, "rows", rows)
         unknown = [r for r in rows if r not in LEVER_ROWS]
@@ -153,19 +176,32 @@ class Lever(StrictConfig):
                 f"lever {self.name!r}: a frame lever pretrains on the run's demonstrations and "
                 "fine-tunes on the run's set; it does not combine with a set lever"
             )
+        injection = (self.risk_input, self.risk_history, self.policy_frames)
+        if self.risk_pretrain and injection != ("probability", 1, 1):
+            raise ValueError(
+                f"lever {self.name!r}: pretok pretrains with the paper's injection (the "
+                "probability, one value, one frame); it does not combine with logit, hist4 or "
+                "frames2"
+            )
         own = {"no_token": self.own_control, "baseline": self.pretrains}
         for row, needed in own.items():
             if not needed and row in rows:
                 raise ValueError(
                     f"lever {self.name!r}: its {row} row would be the run's own "
-                    f"{LEVER_ROWS[row][0]} (only a set, frame, epoch or reseed lever, e.g. set4x, "
-                    "changes finetune_no_token and only a frame lever, e.g. frames2, the "
-                    "baseline); leave it out"
+                    f"{LEVER_ROWS[row][0]} (only a set, frame, epoch, reseed or pretok lever, "
+                    "e.g. set4x, changes finetune_no_token and only a frame lever, e.g. "
+                    "frames2, the baseline); leave it out"
                 )
             if needed and row not in rows:
                 raise ValueError(f"lever {self.name!r}: it needs its own {row} row (its control)")
-        recipe = (self.risk_lr_scale, self.risk_input, self.risk_history, self.policy_frames)
-        if not self.own_control and recipe == (1.0, "probability", 1, 1):
+        recipe = (
+            self.risk_lr_scale,
+            self.risk_input,
+            self.risk_history,
+            self.policy_frames,
+            self.risk_weight,
+        )
+        if not self.own_control and recipe == (1.0, "probability", 1, 1, 0.0):
             raise ValueError(f"lever {self.name!r} changes nothing: it is the run's own recipe")
 
     @property
@@ -175,9 +211,14 @@ class Lever(StrictConfig):
 
     @property
     def own_control(self) -> bool:
-        """It fine-tunes its own ``no_token`` row, its control (a set, frame, epoch or reseed
-        lever)."""
+        """It fine-tunes its own ``no_token`` row, its control (a set, frame, epoch, reseed or
+        pretok lever)."""
         return _own_control(vars(self))
+
+    @property
+    def pretrains_each(self) -> bool:
+        """A ``pretok`` lever: every row pretrains its own checkpoint, with its risk input."""
+        return self.risk_pretrain
 
     @property
     def pretrains(self) -> bool:

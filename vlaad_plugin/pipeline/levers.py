@@ -128,6 +128,7 @@ def _context(run: _Run, out: RunDir, lever: Lever, executor: Any, progress: bool
         dagger_episodes=p.dagger_episodes * lever.set_scale * lever.dagger_scale,
         finetune_epochs=p.finetune_epochs * lever.epoch_scale,
         finetune_seed_offset=p.finetune_seed_offset + lever.seed_offset,
+        risk_weight=lever.risk_weight,
         rows=(),
     )
     suffix = run.recipe.dir_suffix
@@ -187,11 +188,20 @@ def _run_cell(
     ctx = _context(run, out, lever, pool, progress, log)
     if lever.own_set:
         out.stage(f"data {lever.data_name}", lambda: run.recipe.finetune_data(ctx))
+    demos = run.root / f"policy_data{run.recipe.dir_suffix}"
     if lever.pretrains:  # the run's demonstrations, recipe and seed; its own policy config
-        pretrain_ctx = replace(ctx, data_dir=run.root / f"policy_data{run.recipe.dir_suffix}")
+        pretrain_ctx = replace(ctx, data_dir=demos)
         out.stage(f"pretrain {lever.name}", lambda: run.recipe.pretrain(pretrain_ctx))
     run_row, source = LEVER_ROWS[row]
     cell = lever.cell(row)
+    if lever.pretrains_each:  # pretok: this row's own checkpoint, its risk from the first step
+        own = out.root / "policies" / lever.name / f"pretrained_{row}"
+        ctx = replace(ctx, policy_dirs={**ctx.policy_dirs, "baseline": own})
+        pretrain_ctx = replace(ctx, data_dir=demos)
+        out.stage(
+            f"pretrain {cell}",
+            lambda: run.recipe.pretrain(pretrain_ctx, source, same_masks=True),
+        )
     if row != "baseline":
         out.stage(f"finetune {cell}", lambda: run.recipe.finetune_rows(ctx, [(run_row, source)]))
     _evaluate_stage(out, cell, lambda: _factory(run, ctx, row, ev), ev, pool, progress)
@@ -309,6 +319,7 @@ def _open_out(run: _Run, out_dir, levers: Sequence[Lever], fresh: int | None, lo
     ]
     data = sorted({f"data {lv.data_name}" for lv in held if lv.own_set})
     pretrained = [f"pretrain {lv.name}" for lv in held if lv.pretrains]
+    pretrained += [f"pretrain {lv.cell(r)}" for lv, r in _cells(held) if lv.pretrains_each]
     reference = [f"evaluate {PAPER}/{r}" for r in _reference_rows(run)] if fresh is not None else []
     out = RunDir(out_root, run.preset, [*reference, *data, *pretrained, *names], None, log)
     out.state.update(
@@ -334,6 +345,7 @@ def _cell_meta(out: RunDir, lever: Lever, row: str) -> dict[str, Any]:
         "paper_row": f"{PAPER}/{LEVER_ROWS[row][0]}",  # a set or frame lever: its whole effect
         "finetune": trained,
         "data": out.info(f"data {lever.data_name}") if lever.own_set else "run",
+        **({"pretrain": out.info(f"pretrain {cell}")} if lever.pretrains_each else {}),
     }
 
 

@@ -71,6 +71,9 @@ class PipelinePreset(StrictConfig):
         finetune_seed_offset: added to the fine-tune's shuffling and dropout seed (0: the
             pretrained checkpoint's recorded seed, which every fine-tuned row shares; ``k``: a
             lever of issue 15 that draws another order, TF++ recipe only).
+        risk_weight: the token rows weight each fine-tuning state's loss ``1 + risk_weight * r``
+            by the row's own risk r, normalised to mean 1 (0: the paper, every state the same; a
+            lever of issue 15, TF++ recipe only; the no-token row stays unweighted).
         rows: the optional diagnosis rows to run (`vlaad_plugin.recipes.diagnosis.DIAGNOSIS_ROWS`:
             ``finetune_oracle``, ``finetune_placebo``, ``baseline_shield``,
             ``baseline_oracle_shield``); none by default (``vlaad demo --rows all`` adds them).
@@ -116,6 +119,7 @@ class PipelinePreset(StrictConfig):
     risk_history: int = 1
     policy_frames: int = 1
     finetune_seed_offset: int = 0
+    risk_weight: float = 0.0
     rows: tuple[str, ...] = ()
     shield_rule: str = DEFAULT_SHIELD_RULE
     shield_budget: float = DEFAULT_BUDGET
@@ -139,6 +143,7 @@ class PipelinePreset(StrictConfig):
         check_int(self, "risk_history", minimum=1, maximum=MAX_RISK_HISTORY)
         check_int(self, "policy_frames", minimum=1, maximum=MAX_FRAME_HISTORY)
         check_int(self, "finetune_seed_offset", minimum=0)
+        check_float(self, "risk_weight", minimum=0.0)
         for name in (
             "head_epochs",
             "demo_episodes",

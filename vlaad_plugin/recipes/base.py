@@ -50,14 +50,15 @@ ROW_SCORERS: tuple[tuple[str, str | None], ...] = (("baseline", None), *FINETUNE
 
 def check_paper_levers(preset: Any, stack: str) -> None:
     """Refuse the issue-15 levers (`PipelinePreset.risk_lr_scale`, ``risk_input``,
-    ``risk_history``, ``policy_frames``, ``finetune_seed_offset``) for a stack that does not
-    implement them: never a silent fall-back to the paper's recipe."""
+    ``risk_history``, ``policy_frames``, ``finetune_seed_offset``, ``risk_weight``) for a stack
+    that does not implement them: never a silent fall-back to the paper's recipe."""
     paper_recipe = (
         ("risk_lr_scale", 1.0),
         ("risk_input", "probability"),
         ("risk_history", 1),
         ("policy_frames", 1),
         ("finetune_seed_offset", 0),
+        ("risk_weight", 0.0),
     )
     changed = [
         f"{name}={getattr(preset, name)!r}"

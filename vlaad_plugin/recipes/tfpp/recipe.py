@@ -89,6 +89,22 @@ def _stored_token(ctx: StageContext, scorer: str) -> RiskToken:
     )
 
 
+def _source_risk(ctx: StageContext, data, source: str, cache: dict) -> dict[str, Any]:
+    """A row's risk over ``data`` as `finetune`'s keyword: ``{"risk": (N,)}`` for ``"oracle"``
+    / ``"placebo"`` (as the diagnosis rows; the VLAAD-MIL risk the placebo deranges is kept in
+    ``cache``), ``{"token": RiskToken}`` for a scorer of ``ctx.scorer_dirs``."""
+    if source in ("oracle", "placebo"):
+        if source == "placebo" and "mil" not in cache:
+            cache["mil"] = compute_risk(data, _stored_token(ctx, "vlaad_mil"))
+        return {"risk": diagnosis_risk(source, data, mil_risk=cache.get("mil"), seed=ctx.seed)}
+    if source not in ctx.scorer_dirs:
+        raise ValueError(
+            f"risk source {source!r} is not a scorer of the run ({sorted(ctx.scorer_dirs)}), "
+            "'oracle', 'placebo' or None"
+        )
+    return {"token": _stored_token(ctx, source)}
+
+
 def _finetune_row(
     ctx: StageContext, pretrained, data, row: str, *, detail: bool = False, **risk: Any
 ) -> dict[str, Any]:
@@ -101,11 +117,12 @@ def _finetune_row(
         epochs=ctx.preset.finetune_epochs,
         lr=ctx.preset.finetune_lr,
         log=ctx.epoch_log,
-        # the issue-15 levers (paper defaults: 1.0, "probability", 1, 0)
+        # the issue-15 levers (paper defaults: 1.0, "probability", 1, 0, 0.0)
         risk_lr_scale=ctx.preset.risk_lr_scale,
         risk_input=ctx.preset.risk_input,
         risk_history=ctx.preset.risk_history,
         seed_offset=ctx.preset.finetune_seed_offset,
+        risk_weight=ctx.preset.risk_weight if risk else 0.0,  # the no-token row: unweighted
         **risk,
     )
     policy.save_pretrained(row_dir(ctx, row))
@@ -140,8 +157,17 @@ class TFPPRecipe:
         data.save(ctx.data_dir / "demos.safetensors")
         return info
 
-    def pretrain(self, ctx: StageContext) -> dict[str, Any]:
+    def pretrain(
+        self, ctx: StageContext, source: str | None = None, *, same_masks: bool = False
+    ) -> dict[str, Any]:
+        """Pretrain on the demonstrations -> ``ctx.policy_dirs["baseline"]``; ``source`` (the
+        lever ``pretok``, `vlaad_plugin.pipeline.lever_spec`): with that risk input from the
+        first step (`_source_risk`), ``same_masks``: cross-attention dropout off."""
         data = DrivingDataset.load(ctx.data_dir / "demos.safetensors")
+        risk = None
+        if source is not None:  # a token's risk computed causally over the demonstrations
+            given = _source_risk(ctx, data, source, {})
+            risk = given["risk"] if "risk" in given else compute_risk(data, given["token"])
         policy, result = pretrain(
             data,
             policy_config(ctx.preset, ctx.frame_size),
@@ -149,6 +175,8 @@ class TFPPRecipe:
             config=BCConfig(seed=ctx.seed),
             seed=ctx.seed,
             log=ctx.epoch_log,
+            risk=risk,
+            same_masks=same_masks,
         )
         policy.save_pretrained(ctx.policy_dirs["baseline"])
         return {"rows": len(data), "history": result.history, "steps": result.steps}
@@ -189,11 +217,9 @@ class TFPPRecipe:
         """The diagnosis rows (``[(row, "oracle" | "placebo")]``), trained as the token rows."""
         data = DrivingDataset.load(ctx.data_dir / "finetune.safetensors")
         pretrained = TFPPStylePolicy.from_pretrained(ctx.policy_dirs["baseline"])
-        out, mil = {}, None
+        out, cache = {}, {}
         for row, kind in rows:
-            if kind == "placebo" and mil is None:
-                mil = compute_risk(data, _stored_token(ctx, "vlaad_mil"))
-            risk = diagnosis_risk(kind, data, mil_risk=mil, seed=ctx.seed)
+            risk = _source_risk(ctx, data, kind, cache)["risk"]
             out[row] = _finetune_row(ctx, pretrained, data, row, risk=risk)
             out[row]["mean_risk"] = float(risk.mean())
         return out
@@ -210,21 +236,10 @@ class TFPPRecipe:
         `risk_movement`.
         """
         data = DrivingDataset.load(ctx.data_dir / "finetune.safetensors")
-        pretrained = TFPPStylePolicy.from_pretrained(ctx.policy_dirs["baseline"])
-        out, mil = {}, None
+        pretrained = from_pretrained(ctx.policy_dirs["baseline"])  # (risk-injected: pretok)
+        out, cache = {}, {}
         for row, source in rows:
-            risk: dict[str, Any] = {}
-            if source in ("oracle", "placebo"):
-                if source == "placebo" and mil is None:
-                    mil = compute_risk(data, _stored_token(ctx, "vlaad_mil"))
-                risk["risk"] = diagnosis_risk(source, data, mil_risk=mil, seed=ctx.seed)
-            elif source is not None:
-                if source not in ctx.scorer_dirs:
-                    raise ValueError(
-                        f"row {row!r}: source {source!r} is not a scorer of the run "
-                        f"({sorted(ctx.scorer_dirs)}), 'oracle', 'placebo' or None"
-                    )
-                risk["token"] = _stored_token(ctx, source)
+            risk = _source_risk(ctx, data, source, cache) if source is not None else {}
             out[row] = _finetune_row(ctx, pretrained, data, row, detail=True, **risk)
         return out
 

@@ -52,6 +52,7 @@ __all__ = [
     "finetune",
     "risk_movement",
     "same_dropout_masks",
+    "risk_sample_weight",
 ]
 
 
@@ -146,6 +147,43 @@ def _checked_risk(policy, data: DrivingDataset, epochs: int, risk) -> np.ndarray
     return risk
 
 
+def _checked_weights(sample_weight, n: int, parallel) -> np.ndarray | None:
+    """Validate `train_bc`'s ``sample_weight``: None, or (n,) finite, >= 0, not all zero."""
+    if sample_weight is None:
+        return None
+    if parallel is not None:
+        raise ValueError("sample_weight is implemented for one process (parallel=None)")
+    w = np.asarray(sample_weight, dtype=np.float32)
+    if w.shape != (n,):
+        raise ValueError(f"sample_weight must be ({n},) (one weight per row), got {w.shape}")
+    if not np.isfinite(w).all() or (w < 0).any() or not w.any():
+        raise ValueError("sample_weight must be finite and >= 0, and not all zero")
+    return w
+
+
+def risk_sample_weight(risk: np.ndarray, strength: float) -> np.ndarray:
+    """Each row's loss weight from its risk: ``1 + strength * r``, normalised to mean 1.
+
+    ``risk`` is (N,) in [0, 1], or (N, H) histories, whose current (last) value counts. With
+    ``strength`` 9 a row at risk 1 weighs 10 x one at risk 0; the mean of 1 keeps the loss's
+    scale, so the learning rate means what it meant (a lever of issue 15: the near-collision
+    states the token is about get more of the gradient).
+    """
+    if (
+        isinstance(strength, bool)
+        or not isinstance(strength, int | float)
+        or not math.isfinite(strength)
+        or strength < 0
+    ):
+        raise ValueError(f"risk weight strength: expected a number >= 0, got {strength!r}")
+    r = np.asarray(risk, dtype=np.float64)
+    r = r[:, -1] if r.ndim == 2 else r  # (N,)
+    if r.ndim != 1 or not np.isfinite(r).all() or (r < 0).any() or (r > 1).any():
+        raise ValueError(f"risk must be (N,) or (N, H) in [0, 1], got shape {np.shape(risk)}")
+    w = 1.0 + float(strength) * r  # (N,)
+    return (w / w.mean()).astype(np.float32)
+
+
 def _param_groups(policy, config: BCConfig):
     """All parameters at ``config.lr``; with ``risk_lr_scale != 1`` the ``risk_*`` ones in a
     group of their own at ``lr * risk_lr_scale`` (scale 1: the one group of the paper's recipe)."""
@@ -172,6 +210,7 @@ def train_bc(
     log: Callable[[str], None] | None = print,
     parallel=None,
     on_step: Callable[[float], None] | None = None,
+    sample_weight: np.ndarray | None = None,
 ) -> TrainResult:
     """Behaviour cloning (L1 waypoints + weighted CE speed classes) with AdamW, in place.
 
@@ -189,6 +228,8 @@ def train_bc(
             global batch ``idx``, ``loss(policy, out, waypoints, speed_class, idx, rows)`` the
             loss to back-propagate and the global batch's parts, ``teardown(policy)``.
         on_step: called with each optimiser step's loss (None: nothing).
+        sample_weight: (N,) weight of each row's loss (None: all equal, the paper;
+            `risk_sample_weight` for a lever of issue 15); one process only.
 
     Returns:
         A :class:`TrainResult` with per-epoch mean loss / l1 / ce / seconds / steps.
@@ -198,6 +239,7 @@ def train_bc(
         config = dataclasses.replace(config, lr=lr)
     risk = _checked_risk(policy, data, epochs, risk)
     injected = risk is not None
+    weights = _checked_weights(sample_weight, len(data), parallel)
     n = len(data)
     pc = policy.config
 
@@ -242,7 +284,8 @@ def train_bc(
             out = model(image, speed, command, tp, **kwargs)
             waypoints = torch.from_numpy(data["waypoints"][rows])
             if parallel is None:
-                loss, parts = policy.loss(out, waypoints, cls_targets[rows])
+                w = None if weights is None else torch.from_numpy(weights[rows])  # (b,)
+                loss, parts = policy.loss(out, waypoints, cls_targets[rows], w)
             else:
                 loss, parts = parallel.loss(policy, out, waypoints, cls_targets, idx, rows)
             optimizer.zero_grad(set_to_none=True)
@@ -284,11 +327,19 @@ def pretrain(
     seed: int = 0,
     log: Callable[[str], None] | None = print,
     parallel=None,
+    risk: np.ndarray | None = None,
+    same_masks: bool = False,
 ):
     """Train a fresh ``TFPPStylePolicy`` by behaviour cloning -> the pretrained checkpoint.
 
     The hyperparameters are recorded in ``policy.metadata["train_config"]`` (saved by
     ``save_pretrained``) so :func:`finetune` reuses them with only the learning rate changed.
+
+    ``risk`` (N,): the policy is risk-injected (`inject_risk`, the paper's settings: exact at
+    init) before its first step and learns with the risk from the start (a lever of issue 15;
+    None: the paper, no risk). ``same_masks``: the decoder's cross-attention dropout off
+    (`same_dropout_masks`), so that checkpoints pretrained with and without a risk draw the same
+    dropout masks, as the fine-tuned rows do.
 
     Returns:
         ``(policy, TrainResult)``.
@@ -300,11 +351,17 @@ def pretrain(
         )
     config = config or BCConfig(seed=seed)
     policy = TFPPStylePolicy(policy_config, seed=seed)
-    result = train_bc(policy, data, epochs=epochs, config=config, log=log, parallel=parallel)
-    policy.metadata = {
-        "train_config": config.to_dict(),
-        "pretrain": {"epochs": epochs, "steps": result.steps, "rows": len(data), "seed": seed},
-    }
+    if risk is not None:
+        policy = inject_risk(policy, inplace=True)
+    if same_masks:
+        same_dropout_masks(policy)
+    result = train_bc(
+        policy, data, epochs=epochs, config=config, log=log, parallel=parallel, risk=risk
+    )
+    record = {"epochs": epochs, "steps": result.steps, "rows": len(data), "seed": seed}
+    if risk is not None or same_masks:  # a lever of issue 15
+        record.update(with_risk=risk is not None, cross_attention_dropout=0.0)
+    policy.metadata = {"train_config": config.to_dict(), "pretrain": record}
     return policy, result
 
 
@@ -339,6 +396,7 @@ def finetune(
     risk_input: str = "probability",
     risk_history: int = 1,
     seed_offset: int = 0,
+    risk_weight: float = 0.0,
 ):
     """Fine-tune a pretrained policy for ``epochs`` (5) at ``lr`` (1e-4), other settings unchanged.
 
@@ -365,6 +423,8 @@ def finetune(
             (`dataset.history_rows`, from the (N,) risk).
         seed_offset: added to ``config.seed`` (0: the recorded seed, which every row of a
             comparison shares; ``k``: another shuffling order and dropout stream, a lever).
+        risk_weight: each row's loss weighted ``1 + risk_weight * r`` by its own risk, mean 1
+            (`risk_sample_weight`; 0: unweighted, the paper; a lever, risk rows only).
 
     Every row trains from the same seeded state with the same dropout masks
     (`same_dropout_masks`; see the module docstring).
@@ -385,14 +445,10 @@ def finetune(
             "the policy is risk-injected but no token/risk was given; the w/o-VLAAD control "
             "fine-tunes the unpatched pretrained policy"
         )
-    if token is not None:
-        t0 = time.perf_counter()
-        risk = compute_risk(data, token)
-        if log is not None:
-            log(f"risk computed causally for {len(data)} rows in {time.perf_counter() - t0:.2f}s")
+    if risk_weight and not with_risk:
+        raise ValueError("risk_weight weights rows by their risk: give token= or risk=")
+    risk, weights = _rows_risk(policy, data, token, risk, risk_weight, log)
     history = policy.risk_history_length if with_risk else 1
-    if history > 1 and np.ndim(risk) == 1:
-        risk = history_rows(data, risk, history)  # (N,) -> (N, H), causal within each episode
     same_dropout_masks(policy)
     result = train_bc(
         policy,
@@ -404,6 +460,7 @@ def finetune(
         log=log,
         parallel=parallel,
         on_step=on_step,
+        sample_weight=weights,
     )
     record = {
         "epochs": epochs,
@@ -417,8 +474,28 @@ def finetune(
         record["risk_lr_scale"] = config.risk_lr_scale
     if history > 1:  # a lever of issue 15 (the paper: the current risk only)
         record["risk_history"] = history
+    if risk_weight:  # a lever of issue 15 (the paper: every row weighs the same)
+        record["risk_weight"] = risk_weight
     policy.metadata = {**getattr(policy, "metadata", {}), "finetune": record}
     return policy, result
+
+
+def _rows_risk(policy, data: DrivingDataset, token, risk, risk_weight: float, log):
+    """A fine-tune's risk input and loss weights: ``risk`` (or the token's, computed causally
+    over ``data``) as the policy reads it, (N,) or (N, H) histories, and the rows' weights
+    (`risk_sample_weight`; None: unweighted). No risk: ``(None, None)``."""
+    if token is not None:
+        t0 = time.perf_counter()
+        risk = compute_risk(data, token)
+        if log is not None:
+            log(f"risk computed causally for {len(data)} rows in {time.perf_counter() - t0:.2f}s")
+    if risk is None:
+        return None, None
+    weights = risk_sample_weight(risk, risk_weight) if risk_weight else None
+    history = policy.risk_history_length
+    if history > 1 and np.ndim(risk) == 1:
+        risk = history_rows(data, risk, history)  # (N,) -> (N, H), causal within each episode
+    return risk, weights
 
 
 def _finetune_config(
