@@ -9,6 +9,7 @@ per-episode records (`closedloop.tables`) and must appear verbatim in README.md.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -71,6 +72,18 @@ def test_readme_shows_the_lever_table_its_results_file_regenerates(path):
         f"README.md does not show the lever table that {path.relative_to(ROOT)} regenerates:\n"
         f"{table}"
     )
+
+
+def test_readme_shows_the_step_budget_table_its_lever_files_regenerate():
+    """The table of `benchmarks/risk_step_bound.py` over the files its README command names."""
+    readme = (ROOT / "README.md").read_text()
+    start = readme.index("benchmarks/risk_step_bound.py tfpp-quick")
+    files = re.findall(r"tfpp-quick-levers[\w-]*\.json", readme[start : readme.index("```", start)])
+    assert len(files) >= 10, files
+    bound = benchmark("risk_step_bound")
+    results = [json.loads((ROOT / "docs" / "results" / f).read_text()) for f in files]
+    table = bound.grouped_table([c for r in results for c in bound.risk_cells(r)])
+    assert table in readme, f"README.md does not show the step-budget table:\n{table}"
 
 
 LEVER_SEED_FILES = _results_files(lever_seeds.FORMAT)
