@@ -8,8 +8,10 @@ Each input is a ``vlaad levers --publish`` file; `vlaad_plugin.pipeline.lever_se
 is pooled and how; with ``--orders`` the paper recipe's rows and those reseed levers' rows are
 pooled once more, as draws of one recipe (`lever_seeds.orders`). Writes the sources and the
 pooled table (format `lever_seeds.FORMAT`; the README shows the table verbatim for a file under
-docs/results/, recomputed there from the sources) and prints the table; ``--outcomes`` also
-prints, per pooled row, how its episodes ended and its infractions by kind.
+docs/results/, recomputed there from the sources) and prints the table, then, where the files
+have them, the tests between two cells (`lever_results.cross_table`: MIL vs its lever's placebo,
+a combined lever vs its lever without the last atom; recorded too); ``--outcomes`` also prints,
+per pooled row, how its episodes ended and its infractions by kind.
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         runs = [json.loads(p.read_text()) for p in args.results]
         pooled = lever_seeds.recompute(runs, orders)
         table = lever_results.lever_table(pooled)
+        cross = lever_results.cross_table(pooled)
     except (ValueError, FileNotFoundError, json.JSONDecodeError) as err:
         parser.error(str(err))
     doc = {
@@ -82,10 +85,13 @@ def main(argv: list[str] | None = None) -> int:
         "pipeline_seeds": [r["seed"] for r in runs],
         "orders": orders,
         "table": table,
+        **({"cross_table": cross} if cross else {}),
     }
     if args.out is not None:
         atomic_write_json(args.out, doc, indent=2)
     print(table)
+    if cross:
+        print("\n" + cross)
     if args.outcomes:
         print("\n" + outcomes_table(pooled["rows"]))
     return 0

@@ -26,6 +26,7 @@ from vlaad_plugin.cli import main
 from vlaad_plugin.closedloop.rollout import RolloutConfig
 from vlaad_plugin.closedloop.routes import Route, make_routes
 from vlaad_plugin.closedloop.stats import route_means, wilcoxon_greater
+from vlaad_plugin.executors import SerialExecutor
 from vlaad_plugin.pipeline import PRESETS, lever_seeds
 from vlaad_plugin.pipeline import lever_results as R
 from vlaad_plugin.pipeline import lever_spec as S
@@ -34,6 +35,8 @@ from vlaad_plugin.pipeline.rundir import RunDir
 from vlaad_plugin.policies.tfpp import TFPPConfig, TFPPStylePolicy
 from vlaad_plugin.recipes.base import check_paper_levers
 from vlaad_plugin.recipes.diagnosis import SwappedTokenAgentFactory
+from vlaad_plugin.recipes.tfpp import demos
+from vlaad_plugin.recipes.tfpp.agent import TFPPAgentFactory
 from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
 from vlaad_plugin.recipes.tfpp.recipe import TFPPRecipe
 from vlaad_plugin.recipes.tfpp.training import (
@@ -594,6 +597,19 @@ def test_set_lever_context_scales_only_the_set_and_keeps_the_runs_checkpoint(tmp
         "finetune_no_token"
     )
     assert small.seed == large.seed == 0
+    # selfdagger's sets are per row (`_run_cell`); with dagger8x each has 8 x the DAgger episodes
+    (own,) = S.parse_levers("pretok+selfdagger+dagger8x:mil")
+    assert own.sets_each and not own.own_set and own.rows == ("no_token", "mil")
+    own_ctx = L._context(run, out, own, None, False, [].append)
+    assert own_ctx.preset.dagger_episodes == 8 * p.dagger_episodes
+    (long,) = S.parse_levers("daggerlen4x:mil")  # a set lever: its DAgger episodes 4 x as long
+    assert long.own_set and long.data_name == "daggerlen4x" and long.rows == ("no_token", "mil")
+    long_ctx = L._context(run, out, long, None, False, [].append)
+    assert {k for k, v in long_ctx.preset.to_dict().items() if p.to_dict()[k] != v} == {
+        "dagger_seconds"
+    }
+    assert long_ctx.preset.dagger_seconds == 4 * p.dagger_seconds
+    assert long_ctx.data_dir == out.root / "data" / "daggerlen4x"
 
 
 def test_epoch_lever_scales_only_the_epochs_and_brings_its_own_control(tmp_path):
@@ -624,7 +640,9 @@ def test_epoch_lever_scales_only_the_epochs_and_brings_its_own_control(tmp_path)
     assert reseed_ctx.data_dir == run.root / "policy_data" and reseed_ctx.seed == 0
 
 
-def _measure_flat(monkeypatch, run: Path, out: Path, spec: str, lines: list, seen: dict) -> dict:
+def _measure_flat(
+    monkeypatch, run: Path, out: Path, spec: str, lines: list, seen: dict, executor=None
+) -> dict:
     """`measure_levers` of ``spec`` with every row evaluated at DS 50 (its factory kept in
     ``seen``), in one process, logging to ``lines``."""
 
@@ -639,7 +657,7 @@ def _measure_flat(monkeypatch, run: Path, out: Path, spec: str, lines: list, see
         out,
         S.parse_levers(spec),
         workers=1,
-        executor=object(),
+        executor=executor if executor is not None else object(),
         progress=False,
         log=lines.append,
     )
@@ -923,3 +941,59 @@ def test_pretok_pretrains_each_row_with_its_own_risk_from_the_first_step(tmp_pat
         S.parse_levers("pretok+logit")
     with pytest.raises(ValueError, match="its own no_token row"):
         S.Lever(name="pretok", risk_pretrain=True, rows=("mil",))
+
+
+def test_selfdagger_drives_each_rows_dagger_episodes_with_its_own_checkpoint_and_risk(
+    tmp_path, monkeypatch
+):
+    run = _fake_run(tmp_path / "run")
+    before = _tree(run)
+    (lever,) = S.parse_levers("pretok+selfdagger:oracle+mil")
+    assert lever.rows == ("no_token", "oracle", "mil") and lever.sets_each and not lever.own_set
+    drivers: list = []  # the agent factory of every DAgger episode, in the order they ran
+    real = demos.dagger_episode
+
+    def recorded(task):
+        drivers.append(task.agent)
+        return real(task)  # a real highway-env episode, the real checkpoint and risk source
+
+    monkeypatch.setattr(demos, "dagger_episode", recorded)
+    spec, lines = "pretok+selfdagger:oracle+mil", []
+    res = _measure_flat(monkeypatch, run, tmp_path / "out", spec, lines, {}, SerialExecutor())
+    assert _tree(run) == before
+    own = (tmp_path / "out" / "policies" / "pretok+selfdagger").resolve()
+    mil = str((run / "scorers" / "vlaad_mil").resolve())
+    plain = TFPPAgentFactory(str(own / "pretrained_no_token"))
+    token = TFPPAgentFactory(str(own / "pretrained_mil"), mil)
+    oracle = SwappedTokenAgentFactory(
+        TFPPAgentFactory(str(own / "pretrained_oracle"), mil), "oracle"
+    )
+    assert drivers == [plain, oracle, token]  # each row's own checkpoint, with its own risk
+    sets = {
+        row: DrivingDataset.load(
+            tmp_path / "out" / "data" / "pretok+selfdagger" / row / "finetune.safetensors"
+        )
+        for row in ("no_token", "oracle", "mil")
+    }
+    expert = [d["frames"][d["source"] == 0] for d in sets.values()]
+    assert all(np.array_equal(expert[0], e) for e in expert[1:])  # the same expert episodes
+    for row, data in sets.items():
+        cell = res["cells"][lever.cell(row)]
+        assert cell["data"]["policy_rows"] == int((data["source"] == 1).sum()) > 0
+        assert cell["finetune"]["rows"] == len(data)
+        assert f"[data {lever.cell(row)}] running" in lines
+    # pretok's own cells in the same directory: each selfdagger cell is tested against its
+    # pretok cell (the same pretrained checkpoint, the run's set instead of its own DAgger)
+    both = _measure_flat(monkeypatch, run, tmp_path / "out", "pretok:oracle+mil", lines, {})
+    vs_base = [
+        (c["a"], c["b"])
+        for c in both["comparisons"]
+        if c["kind"] == "vs the lever without its last atom"
+    ]
+    assert vs_base == [
+        (lever.cell(r), f"pretok/{lever.cell(r).partition('/')[2]}") for r in lever.rows
+    ]
+    with pytest.raises(ValueError, match="use pretok[+]selfdagger"):
+        S.parse_levers("selfdagger")
+    with pytest.raises(ValueError, match="selfdagger has no placebo row"):
+        S.parse_levers("pretok+selfdagger:mil+placebo")

@@ -94,8 +94,12 @@ def test_readme_shows_the_pooled_lever_table_its_sources_regenerate(path):
     doc = json.loads(path.read_text())
     assert all(s.startswith("docs/results/") for s in doc["sources"]), "pool the published files"
     runs = [json.loads((ROOT / s).read_text()) for s in doc["sources"]]
-    table = lever_results.lever_table(lever_seeds.recompute(runs, doc.get("orders", ())))
+    pooled = lever_seeds.recompute(runs, doc.get("orders", ()))
+    table = lever_results.lever_table(pooled)
     assert table == doc["table"]
+    if "cross_table" in doc:  # MIL vs placebo, a combined lever vs its base (summarize prints it)
+        cross = lever_results.cross_table(pooled)
+        assert cross == doc["cross_table"] and cross in (ROOT / "README.md").read_text(), cross
     assert table in (ROOT / "README.md").read_text(), (
         f"README.md does not show the pooled lever table {path.relative_to(ROOT)} regenerates:\n"
         f"{table}"

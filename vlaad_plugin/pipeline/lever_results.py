@@ -23,12 +23,21 @@ from vlaad_plugin.closedloop.published import DROPPED_RECORD_KEYS
 from vlaad_plugin.closedloop.stats import route_means, wilcoxon_greater
 from vlaad_plugin.closedloop.tables import format_p
 
-__all__ = ["FORMAT", "PAPER", "compare", "comparisons", "lever_table", "publish_levers"]
+__all__ = [
+    "FORMAT",
+    "PAPER",
+    "compare",
+    "comparisons",
+    "cross_table",
+    "lever_table",
+    "publish_levers",
+]
 
 FORMAT = "vlaad-lever-results"
 PAPER = "paper"
 """The reference rows' lever name: the run's own rows (the paper's recipe), not re-run."""
 _VS_NO_TOKEN, _VS_PLACEBO = "vs no-token", "vs placebo, same lever"
+_VS_BASE = "vs the lever without its last atom"
 
 
 def compare(rows: Mapping[str, Sequence[Mapping[str, Any]]], a: str, b: str) -> dict[str, Any]:
@@ -43,9 +52,14 @@ def compare(rows: Mapping[str, Sequence[Mapping[str, Any]]], a: str, b: str) -> 
 
 def comparisons(rows: Mapping[str, Any], cells: Mapping[str, Mapping[str, Any]]) -> list[dict]:
     """Every cell's tests (`compare`): vs its no-token control, vs the paper recipe's row of its
-    kind and, for a MIL cell, vs its own lever's placebo cell."""
+    kind, for a MIL cell vs its own lever's placebo cell and, for a combined lever whose lever
+    without its last atom has the same row in ``cells`` (``pretok+selfdagger`` and ``pretok``),
+    vs that cell: what the last atom adds."""
     out = []
     for cell, meta in cells.items():
+        base = f"{meta['lever'].rpartition('+')[0]}/{cell.partition('/')[2]}"
+        if "+" in meta["lever"] and base in cells:
+            out.append({**compare(rows, cell, base), "kind": _VS_BASE})
         if meta["control"] != cell:  # (a lever's own no-token row is its own control)
             out.append({**compare(rows, cell, meta["control"]), "kind": _VS_NO_TOKEN})
         if meta["paper_row"] != cell and meta["paper_row"] in rows:
@@ -76,6 +90,28 @@ def _movement(meta: Mapping[str, Any]) -> str:
     if not m:
         return "—"
     return f"{m['max_abs']:.3g} / {m['spread']:.3g}"
+
+
+def cross_table(results: Mapping[str, Any]) -> str:
+    """The tests between two lever cells that `lever_table` does not show (`comparisons`' MIL vs
+    its lever's placebo, and a combined lever's cell vs its lever without the last atom), from
+    the records alone; ``""`` when ``results`` has none."""
+    rows = results["rows"]
+    tests = [t for t in comparisons(rows, results["cells"]) if t["kind"] in (_VS_PLACEBO, _VS_BASE)]
+    if not tests:
+        return ""
+    lines = [
+        "| test | cell | against | ΔDS [95 % CI] | p (cell > against) | Col/km: cell / against |",
+        "|---|---|---|---:|---:|---:|",
+    ]
+    for t in tests:
+        a, b = aggregate(rows[t["a"]]), aggregate(rows[t["b"]])
+        lo, hi = t["ci95"]
+        lines.append(
+            f"| {t['kind']} | {t['a']} | {t['b']} | {t['mean_diff']:+.2f} [{lo:+.2f}, {hi:+.2f}] "
+            f"| {format_p(t['p'])} | {a['col_per_km']:.3f} / {b['col_per_km']:.3f} |"
+        )
+    return "\n".join(lines)
 
 
 def lever_table(results: Mapping[str, Any]) -> str:

@@ -43,6 +43,17 @@
              learn over pretraining's steps too, not only the fine-tune's 55. Every row's
              pretraining runs with the cross-attention dropout off (`same_dropout_masks`), its
              own no-token row included (its control: pretrained without a risk, the same masks)
+``selfdagger`` with ``pretok`` (``pretok+selfdagger``): each row's fine-tuning set has DAgger
+             episodes of its *own* pretrained checkpoint, driven with its own risk source (the
+             oracle's, the VLAAD-MIL token's; the no-token row without one), labelled by the
+             expert, beside the run's expert episodes (same episodes and seeds as the run's
+             set). So the set holds the states where the token policy itself brakes or stops,
+             with the expert's plan from there (when to move on). No placebo row: a placebo
+             has no risk to replay outside the evaluation episodes. Combines with ``dagger8x``
+             and ``daggerlen4x``
+``daggerlen4x`` DAgger episodes 4 x as long (24 s instead of the quick preset's 6), the same
+             episodes and seeds: they reach the later parts of a scenario, where a policy slows
+             or stops before a merge or a junction; a set lever, combinable with ``selfdagger``
 =========== ===========================================================================
 
 A lever's rows (``:oracle+mil``; default `DEFAULT_ROWS`, with ``no_token`` added for a set lever)
@@ -78,11 +89,13 @@ ATOMS: dict[str, dict[str, Any]] = {
     "frames2": {"policy_frames": 2},
     "set4x": {"set_scale": 4},
     "dagger8x": {"dagger_scale": 8},
+    "daggerlen4x": {"dagger_seconds_scale": 4},
     "ep4x": {"epoch_scale": 4},
     "reseed1": {"seed_offset": 1},
     "reseed2": {"seed_offset": 2},
     "wloss10": {"risk_weight": 9.0},
     "pretok": {"risk_pretrain": True},
+    "selfdagger": {"own_dagger": True},
 }
 """The named levers and the `Lever` fields each sets (see the module docstring)."""
 LEVER_ROWS: dict[str, tuple[str, str | None]] = {
@@ -98,7 +111,8 @@ DEFAULT_ROWS = ("oracle", "mil")
 
 def _own_set(fields: Mapping[str, Any]) -> bool:
     """Do a lever's fields (`ATOMS`' values) give it a fine-tuning set of its own?"""
-    return fields.get("set_scale", 1) > 1 or fields.get("dagger_scale", 1) > 1
+    scales = ("set_scale", "dagger_scale", "dagger_seconds_scale")
+    return any(fields.get(name, 1) > 1 for name in scales)
 
 
 def _pretrains(fields: Mapping[str, Any]) -> bool:
@@ -131,12 +145,15 @@ class Lever(StrictConfig):
             pretrained checkpoint (its ``baseline`` row).
         set_scale: the fine-tuning set's expert and DAgger episodes times this (1: the run's).
         dagger_scale: its DAgger episodes times this, on top of ``set_scale`` (1: the run's).
+        dagger_seconds_scale: each DAgger episode's length times this (1: the run's).
         epoch_scale: the fine-tuning epochs times this (1: the paper's 5).
         seed_offset: added to the fine-tune's shuffling and dropout seed (0: the run's).
         risk_weight: the risk rows' loss weight per state is ``1 + risk_weight * r``, mean 1
             (0: the paper, unweighted).
         risk_pretrain: every row pretrains its own checkpoint, with its risk input from the
             first step (False: the paper, the run's pretrained checkpoint).
+        own_dagger: every row's DAgger episodes are driven by its own pretrained checkpoint with
+            its risk source (needs ``risk_pretrain``; False: the run's set).
         rows: `LEVER_ROWS` keys to fine-tune and evaluate.
     """
 
@@ -147,10 +164,12 @@ class Lever(StrictConfig):
     policy_frames: int = 1
     set_scale: int = 1
     dagger_scale: int = 1
+    dagger_seconds_scale: int = 1
     epoch_scale: int = 1
     seed_offset: int = 0
     risk_weight: float = 0.0
     risk_pretrain: bool = False
+    own_dagger: bool = False
     rows: tuple[str, ...] = DEFAULT_ROWS
 
     def __post_init__(self) -> None:
@@ -160,10 +179,12 @@ class Lever(StrictConfig):
         check_int(self, "policy_frames", minimum=1, maximum=MAX_FRAME_HISTORY)
         check_int(self, "set_scale", minimum=1)
         check_int(self, "dagger_scale", minimum=1)
+        check_int(self, "dagger_seconds_scale", minimum=1)
         check_int(self, "epoch_scale", minimum=1)
         check_int(self, "seed_offset", minimum=0)
         check_float(self, "risk_weight", minimum=0.0)
         check_bool(self, "risk_pretrain")
+        check_bool(self, "own_dagger")
         rows = tuple(self.rows)
         object.__setattr__(self, "rows", rows)
         unknown = [r for r in rows if r not in LEVER_ROWS]
@@ -182,6 +203,16 @@ class Lever(StrictConfig):
                 f"lever {self.name!r}: pretok pretrains with the paper's injection (the "
                 "probability, one value, one frame); it does not combine with logit, hist4 or "
                 "frames2"
+            )
+        if self.own_dagger and not self.risk_pretrain:
+            raise ValueError(
+                f"lever {self.name!r}: selfdagger drives each row's own pretrained checkpoint "
+                "(without pretok that is the run's, and the set the run's); use pretok+selfdagger"
+            )
+        if self.own_dagger and "placebo" in rows:
+            raise ValueError(
+                f"lever {self.name!r}: selfdagger has no placebo row (a placebo has no risk to "
+                "replay in DAgger episodes, only in the evaluation episodes); leave it out"
             )
         own = {"no_token": self.own_control, "baseline": self.pretrains}
         for row, needed in own.items():
@@ -206,8 +237,9 @@ class Lever(StrictConfig):
 
     @property
     def own_set(self) -> bool:
-        """A set lever: it fine-tunes on a set of its own (and its own ``no_token`` row)."""
-        return _own_set(vars(self))
+        """A set lever: it fine-tunes on a set of its own (and its own ``no_token`` row), one for
+        all its rows (a ``selfdagger`` lever's are per row: `sets_each`)."""
+        return _own_set(vars(self)) and not self.own_dagger
 
     @property
     def own_control(self) -> bool:
@@ -226,10 +258,19 @@ class Lever(StrictConfig):
         return _pretrains(vars(self))
 
     @property
+    def sets_each(self) -> bool:
+        """A ``selfdagger`` lever: every row fine-tunes on a set of its own DAgger episodes."""
+        return self.own_dagger
+
+    @property
     def data_name(self) -> str:
-        """The fine-tuning set it trains on: ``"run"``, ``"set<k>x"``, ``"dagger<k>x"`` or both
-        joined by ``+``."""
-        scales = (("set", self.set_scale), ("dagger", self.dagger_scale))
+        """The fine-tuning set it trains on: ``"run"``, ``"set<k>x"``, ``"dagger<k>x"``,
+        ``"daggerlen<k>x"`` or several joined by ``+``."""
+        scales = (
+            ("set", self.set_scale),
+            ("dagger", self.dagger_scale),
+            ("daggerlen", self.dagger_seconds_scale),
+        )
         return "+".join(f"{kind}{k}x" for kind, k in scales if k > 1) or "run"
 
     def cell(self, row: str) -> str:

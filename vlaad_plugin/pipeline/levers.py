@@ -126,6 +126,7 @@ def _context(run: _Run, out: RunDir, lever: Lever, executor: Any, progress: bool
         policy_frames=lever.policy_frames,
         finetune_demo_episodes=p.finetune_demo_episodes * lever.set_scale,
         dagger_episodes=p.dagger_episodes * lever.set_scale * lever.dagger_scale,
+        dagger_seconds=p.dagger_seconds * lever.dagger_seconds_scale,
         finetune_epochs=p.finetune_epochs * lever.epoch_scale,
         finetune_seed_offset=p.finetune_seed_offset + lever.seed_offset,
         risk_weight=lever.risk_weight,
@@ -202,6 +203,10 @@ def _run_cell(
             f"pretrain {cell}",
             lambda: run.recipe.pretrain(pretrain_ctx, source, same_masks=True),
         )
+    if lever.sets_each:  # selfdagger: that checkpoint, with its risk, drives the DAgger episodes
+        ctx = replace(ctx, data_dir=out.root / "data" / lever.name / row)
+        driver = _row_factory(run, ctx.policy_dirs["baseline"], source, ev)
+        out.stage(f"data {cell}", lambda: run.recipe.finetune_data(ctx, driver))
     if row != "baseline":
         out.stage(f"finetune {cell}", lambda: run.recipe.finetune_rows(ctx, [(run_row, source)]))
     _evaluate_stage(out, cell, lambda: _factory(run, ctx, row, ev), ev, pool, progress)
@@ -318,6 +323,7 @@ def _open_out(run: _Run, out_dir, levers: Sequence[Lever], fresh: int | None, lo
         if (kind, r) != ("finetune", "baseline")  # a checkpoint of its own: pretrained
     ]
     data = sorted({f"data {lv.data_name}" for lv in held if lv.own_set})
+    data += [f"data {lv.cell(r)}" for lv, r in _cells(held) if lv.sets_each]
     pretrained = [f"pretrain {lv.name}" for lv in held if lv.pretrains]
     pretrained += [f"pretrain {lv.cell(r)}" for lv, r in _cells(held) if lv.pretrains_each]
     reference = [f"evaluate {PAPER}/{r}" for r in _reference_rows(run)] if fresh is not None else []
@@ -329,6 +335,13 @@ def _open_out(run: _Run, out_dir, levers: Sequence[Lever], fresh: int | None, lo
     )
     out.save()
     return out, held
+
+
+def _cell_data(out: RunDir, lever: Lever, row: str) -> Any:
+    """The info of the set a cell fine-tuned on (``"run"``: the run's)."""
+    if lever.sets_each:
+        return out.info(f"data {lever.cell(row)}")
+    return out.info(f"data {lever.data_name}") if lever.own_set else "run"
 
 
 def _cell_meta(out: RunDir, lever: Lever, row: str) -> dict[str, Any]:
@@ -344,7 +357,7 @@ def _cell_meta(out: RunDir, lever: Lever, row: str) -> dict[str, Any]:
         "control": lever.control() if row not in ("no_token", "baseline") else cell,
         "paper_row": f"{PAPER}/{LEVER_ROWS[row][0]}",  # a set or frame lever: its whole effect
         "finetune": trained,
-        "data": out.info(f"data {lever.data_name}") if lever.own_set else "run",
+        "data": _cell_data(out, lever, row),
         **({"pretrain": out.info(f"pretrain {cell}")} if lever.pretrains_each else {}),
     }
 

@@ -25,9 +25,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from vlaad_plugin.executors import SerialExecutor
-from vlaad_plugin.policies.controller import TFPPAgent
 from vlaad_plugin.policies.expert import PrivilegedExpert
-from vlaad_plugin.policies.tfpp import TFPPStylePolicy
 from vlaad_plugin.rates import DEFAULT_RATES
 from vlaad_plugin.recipes.tfpp.dataset import DrivingDataset
 from vlaad_plugin.sim.env import ego_frame, make_env, render_frame
@@ -202,24 +200,33 @@ def hindsight_demonstrations(
 
 @dataclass(frozen=True)
 class DaggerTask(StrictConfig):
-    """One DAgger episode: a policy checkpoint drives, the expert's plan labels the stored states.
+    """One DAgger episode: a policy drives, the expert's plan labels the stored states.
 
     Attributes:
-        policy_dir: ``TFPPStylePolicy`` checkpoint (unpatched) that drives.
+        agent: a picklable factory of the closed-loop agent that drives (``build()`` -> an agent
+            with ``reset()`` and ``act(env, frame)``, `vlaad_plugin.closedloop.rollout`'s
+            protocol): the recipe's pretrained checkpoint without a token
+            (`vlaad_plugin.recipes.tfpp.agent.TFPPAgentFactory`), or, for the lever
+            ``selfdagger``, a row's own risk-injected checkpoint with its risk source.
         demo: the scenario / seed / label settings (``DemoTask``).
     """
 
-    policy_dir: str
+    agent: Any
     demo: DemoTask
+
+    def __post_init__(self) -> None:
+        if not callable(getattr(self.agent, "build", None)):
+            raise TypeError(
+                f"DaggerTask.agent: expected an agent factory with build(), got {self.agent!r}"
+            )
 
 
 def dagger_episode(task: DaggerTask) -> dict[str, Any]:
-    """States visited by the policy, labelled by ``PrivilegedExpert.label`` (waypoints, target
+    """States visited by ``task.agent``, labelled by ``PrivilegedExpert.label`` (waypoints, target
     speed) plus the route target point; ``source = 1``. A crash ends the episode; the states up
     to it are kept (the expert's labels there say how to avoid it)."""
     d = task.demo
-    policy = TFPPStylePolicy.from_pretrained(task.policy_dir)
-    agent = TFPPAgent(policy)
+    agent = task.agent.build()
     env = make_env(
         d.scenario,
         variant=d.variant,
@@ -264,8 +271,7 @@ def dagger_episode(task: DaggerTask) -> dict[str, Any]:
                 cols["tick"].append(tick)
                 cols["target_point"].append(tp)
                 cols["oracle_risk"].append(oracle_risk(env))
-            use_tp = policy.config.use_target_point
-            action = agent.act(frame, speed, command, tp if use_tp else None)
+            action = agent.act(env, frame)  # (it reads the same command, speed and target point)
             _, _, terminated, truncated, info = env.step(action)
             if info.get("crashed") or info.get("infractions"):
                 crashed = True

@@ -181,7 +181,10 @@ class TFPPRecipe:
         policy.save_pretrained(ctx.policy_dirs["baseline"])
         return {"rows": len(data), "history": result.history, "steps": result.steps}
 
-    def finetune_data(self, ctx: StageContext) -> dict[str, Any]:
+    def finetune_data(self, ctx: StageContext, driver: Any = None) -> dict[str, Any]:
+        """The fine-tuning set -> ``ctx.data_dir / "finetune.safetensors"``: expert episodes, then
+        DAgger episodes driven by ``driver`` (an agent factory, `DaggerTask.agent`; None: the
+        pretrained checkpoint without a token; the lever ``selfdagger``: a row's own)."""
         # The fine-tuning set draws its episodes from the front of this order: every scenario first.
         episodes = finetune_episodes(
             interleave_scenarios(ctx.train_configs),
@@ -189,8 +192,9 @@ class TFPPRecipe:
         )
         # Expert episodes get hindsight labels; in the DAgger ones the pretrained policy drives.
         experts = [_demo_task(ctx, ep) for ep in episodes if ep.beta == 1.0]
-        pretrained = str(ctx.policy_dirs["baseline"].resolve())
-        daggers = [DaggerTask(pretrained, _demo_task(ctx, ep)) for ep in episodes if ep.beta < 1.0]
+        if driver is None:
+            driver = TFPPAgentFactory(str(ctx.policy_dirs["baseline"].resolve()))
+        daggers = [DaggerTask(driver, _demo_task(ctx, ep)) for ep in episodes if ep.beta < 1.0]
         parts, info = [], {}
         for key, tasks in (("expert", experts), ("dagger", daggers)):
             if tasks:
