@@ -993,6 +993,8 @@ def test_selfdagger_drives_each_rows_dagger_episodes_with_its_own_checkpoint_and
     assert vs_base == [
         (lever.cell(r), f"pretok/{lever.cell(r).partition('/')[2]}") for r in lever.rows
     ]
+    with pytest.raises(TypeError, match="expected an agent factory with build"):
+        demos.DaggerTask(str(own / "pretrained_mil"), demos.DemoTask("highway", 0, 1))
     with pytest.raises(ValueError, match="use pretok[+]selfdagger"):
         S.parse_levers("selfdagger")
     with pytest.raises(ValueError, match="selfdagger has no placebo row"):
