@@ -510,6 +510,10 @@ class TraceAgentFactory:
         frame_stride: ticks per token frame.
         others: ``((name, scorer_dir), ...)``: more tokens traced under their own names on the
             same episodes (paired comparisons of scorers); after ``"token"`` and ``"oracle"``.
+        oracles: ``((name, pairs), ...)``: more oracles traced under their own names, each with
+            the ``(name, value)`` pairs of its `vlaad_plugin.sim.oracle.OracleConfig` (e.g. the
+            lookahead model); after ``others``.
+        oracle_config: the ``"oracle"`` trace's `OracleConfig` pairs (empty: its defaults).
     """
 
     agent: Any
@@ -517,14 +521,16 @@ class TraceAgentFactory:
     oracle: bool = True
     frame_stride: int = DEFAULT_RATES.frame_stride
     others: tuple[tuple[str, str], ...] = ()
+    oracles: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
+    oracle_config: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
-        names = [name for name, _ in self.others]
+        names = [name for name, _ in self.others] + [name for name, _ in self.oracles]
         taken = {"token", "oracle"} & set(names)
         if taken or len(set(names)) != len(names):
             raise ValueError(
-                f"TraceAgentFactory.others: expected unique names other than 'token' and "
-                f"'oracle', got {names}"
+                f"TraceAgentFactory.others and .oracles: expected unique names other than "
+                f"'token' and 'oracle', got {names}"
             )
 
     @property
@@ -539,9 +545,13 @@ class TraceAgentFactory:
                 None, "token", scorer_dir=self.scorer_dir, frame_stride=self.frame_stride
             ).source()
         if self.oracle:
-            sources["oracle"] = ShieldAgentFactory(None, "oracle").source()
+            sources["oracle"] = ShieldAgentFactory(
+                None, "oracle", oracle=self.oracle_config
+            ).source()
         for name, scorer_dir in self.others:
             sources[name] = ShieldAgentFactory(
                 None, "token", scorer_dir=scorer_dir, frame_stride=self.frame_stride
             ).source()
+        for name, pairs in self.oracles:
+            sources[name] = ShieldAgentFactory(None, "oracle", oracle=tuple(pairs)).source()
         return TracedAgent(self.agent.build(), sources)

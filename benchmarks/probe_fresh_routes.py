@@ -3,6 +3,7 @@
     ./run python benchmarks/probe_fresh_routes.py RUN --seed-base N
         [--rows baseline_oracle_shield,baseline_shield] [--workers 2] [--out F.json]
     ./run python benchmarks/probe_fresh_routes.py RUN --seed-base N --sweep 0.8,0.9 [--out F.json]
+        [--oracle model:lookahead,period_ticks:5]
     ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...] [--pool]
 
 RUN is a finished `vlaad demo` run directory (any stack) with shield rows. Its pretrained policy,
@@ -17,6 +18,11 @@ of each shield row against the baseline.
 With ``--sweep T1,T2,...`` each shield row is driven at every one of those thresholds instead
 (rows ``ROW@T``): the curve of overrides against collisions that a threshold moves along. A
 sweep characterises; it chooses nothing (the rows' thresholds stay the calibrated ones).
+
+The oracle shield reads the oracle its run calibrated (``vlaad demo --shield-oracle``). With
+``--oracle KEY:VALUE,...`` it reads an oracle with those `vlaad_plugin.sim.oracle.OracleConfig`
+fields instead (e.g. ``model:lookahead,period_ticks:5``); unless that is the run's own, the
+thresholds then come from ``--sweep``, since the run calibrated none for it.
 
 With ``--pool``, the ``--table`` files that share a label are one line per shield row: runs of
 one stack at different pipeline seeds on the same fresh routes, each (pipeline seed, route) its
@@ -34,7 +40,6 @@ from pathlib import Path
 from typing import Any
 
 from vlaad_plugin import recipes
-from vlaad_plugin.adapters.shield import ShieldAgentFactory
 from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.published import add_probe_arguments, print_labelled_table, write_probe
 from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate
@@ -43,9 +48,10 @@ from vlaad_plugin.closedloop.seeds import pooled_rows
 from vlaad_plugin.closedloop.shield_metrics import horizon_ticks, intervention_summary
 from vlaad_plugin.closedloop.stats import compare_rows
 from vlaad_plugin.closedloop.tables import format_p
+from vlaad_plugin.pipeline.diagnosis import DiagnosisConfig, shield_factory
 from vlaad_plugin.pipeline.report import git_head
 from vlaad_plugin.recipes.diagnosis import SHIELD_ROWS
-from vlaad_plugin.shield import ShieldConfig
+from vlaad_plugin.sim.oracle import oracle_pairs
 
 
 def probe(
@@ -55,6 +61,7 @@ def probe(
     workers: int,
     progress: bool = True,
     sweep: Sequence[float] = (),
+    oracle: tuple[tuple[str, Any], ...] | None = None,
 ) -> dict[str, Any]:
     results = json.loads((run / "results.json").read_text())
     recipe = recipes.get(results["policy"])
@@ -64,8 +71,15 @@ def probe(
     if unknown:
         raise SystemExit(f"{run}: no shield row(s) {unknown} (shield rows: {list(kinds)})")
     calibration = config["diagnosis"]["shield_calibration"]
-    hold = calibration["config"]["shield_min_hold_ticks"]
-    action = calibration["config"]["shield_action"]
+    shield = DiagnosisConfig.from_dict(calibration["config"])  # hold, safe action, oracle
+    own = shield.oracle()  # the oracle it calibrated
+    if oracle is None:
+        oracle = own
+    elif oracle != own and not sweep and any(kinds[r] == "oracle" for r in rows):
+        raise ValueError(
+            "--oracle: the run calibrated its oracle shield's threshold for another oracle "
+            f"({dict(own) or 'constant velocity'}); give the thresholds to drive with --sweep"
+        )
     pretrained = run / f"policies{recipe.dir_suffix}" / "pretrained"
     base = recipe.agent_factory(str(pretrained.resolve()), None)
     mil = str((run / "scorers" / "vlaad_mil").resolve())
@@ -77,13 +91,7 @@ def probe(
         chosen = {f"{row}@{t:g}": float(t) for t in sweep} or {row: calibration[kind]["used"]}
         for name, threshold in chosen.items():
             thresholds[name] = float(threshold)
-            factories[name] = ShieldAgentFactory(
-                base,
-                kind,
-                ShieldConfig(threshold=thresholds[name], min_hold_ticks=hold),
-                scorer_dir=mil if kind == "token" else None,
-                action=action,
-            )
+            factories[name] = shield_factory(base, kind, threshold, mil, shield, oracle)
     preset = config["preset"]
     routes = make_routes(
         config["held_out_configs"],
@@ -101,7 +109,8 @@ def probe(
         "seed_base": seed_base,
         "routes": [r.to_dict() for r in routes],
         "seeds": results["seeds"],
-        "safe_action": action,
+        "safe_action": shield.shield_action,
+        "oracle": dict(oracle),
         "thresholds": thresholds,
         "command": config["command"],
         "versions": results["versions"],
@@ -137,8 +146,8 @@ def pool(found: Sequence[dict[str, Any]]) -> dict[str, Any]:
     if None in pipeline_seeds or len(set(pipeline_seeds)) != len(found):
         raise ValueError(f"expected one probe per pipeline seed, got seeds {pipeline_seeds}")
     for f in found[1:]:
-        for key in ("seed_base", "seeds", "routes", "safe_action"):
-            if f[key] != first[key]:
+        for key in ("seed_base", "seeds", "routes", "safe_action", "oracle"):
+            if f.get(key) != first.get(key):
                 raise ValueError(f"probe of seed {f['pipeline_seed']}: {key} differs")
         if list(f["thresholds"]) != shields:
             raise ValueError(f"probe of seed {f['pipeline_seed']}: other shield rows")
@@ -148,6 +157,7 @@ def pool(found: Sequence[dict[str, Any]]) -> dict[str, Any]:
     same = all(f["thresholds"] == first["thresholds"] for f in found)  # e.g. one --sweep
     return {
         "safe_action": first["safe_action"],
+        "oracle": first.get("oracle", {}),
         "thresholds": dict(first["thresholds"]) if same else dict.fromkeys(shields),
         **summarize(records, shields, horizon),
     }
@@ -175,7 +185,7 @@ def table(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
             col = rows[row]["col_per_km"]
             lo, hi = t["ci95"]
             lines.append(
-                f"| {label} | {'oracle' if 'oracle' in row else 'token'} ({found['safe_action']}) "
+                f"| {label} | {_source(row, found)} ({found['safe_action']}) "
                 f"| {_threshold(found['thresholds'][row])} | {100 * iv['intervention_rate']:.1f} % "
                 f"({100 * iv['paired_intervention_rate']:.1f} %) | {base:.2f} → {col:.2f} "
                 f"({100 * (col / base - 1):+.0f} %) | {t['mean_diff']:+.2f} [{lo:+.2f}, {hi:+.2f}] "
@@ -187,6 +197,14 @@ def table(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
 def pooled_table(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
     """`table` of the probes with those that share a label pooled (`pooled_labelled`)."""
     return table(pooled_labelled(labelled))
+
+
+def _source(row: str, found: dict[str, Any]) -> str:
+    """The shield's risk source as the table names it: token, oracle, or the oracle's model."""
+    if "oracle" not in row:
+        return "token"
+    model = found.get("oracle", {}).get("model", "constant_velocity")
+    return "oracle" if model == "constant_velocity" else f"oracle, {model}"
 
 
 def _threshold(value: float | None) -> str:
@@ -208,6 +226,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="drive each shield row at these thresholds instead of its calibrated one (rows "
         "ROW@T): the trade of overrides against collisions, never a choice of threshold",
     )
+    parser.add_argument(
+        "--oracle",
+        default="",
+        metavar="KEY:VALUE[,KEY:VALUE]",
+        help="the oracle shield's OracleConfig fields (e.g. model:lookahead,period_ticks:5); "
+        "default: the run's (constant velocity)",
+    )
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     if args.table:
@@ -217,7 +242,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = [r for r in args.rows.split(",") if r]
     try:
         sweep = [float(t) for t in args.sweep.split(",") if t]
-        found = probe(args.run, args.seed_base, rows, args.workers, sweep=sweep)
+        oracle = oracle_pairs(args.oracle) if args.oracle else None
+        found = probe(args.run, args.seed_base, rows, args.workers, sweep=sweep, oracle=oracle)
     except ValueError as err:
         parser.error(str(err))
     print(f"{len(found['routes'])} fresh routes from seed {args.seed_base} x {found['seeds']}")

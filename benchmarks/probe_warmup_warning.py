@@ -36,6 +36,7 @@ from vlaad_plugin.closedloop.shield_metrics import first_contact_s, horizon_tick
 from vlaad_plugin.pipeline.diagnosis import calibration_routes
 from vlaad_plugin.pipeline.presets import PRESETS
 from vlaad_plugin.recipes import tfpp
+from vlaad_plugin.sim.oracle import oracle_pairs
 
 
 def first_contacts(records: Sequence[dict], after: int, control_hz: float) -> dict[str, Any]:
@@ -59,6 +60,7 @@ def probe(
     scorer: str | None = None,
     fresh_seed_base: int | None = None,
     compare: Sequence[tuple[str, str]] = (),
+    oracles: Sequence[tuple[str, tuple[tuple[str, Any], ...]]] = (),
 ) -> dict[str, Any]:
     results = json.loads((run / "results.json").read_text())
     if results.get("policy") != "tfpp":
@@ -90,13 +92,20 @@ def probe(
         "scorer": scorer,
         "fresh_seed_base": fresh_seed_base,
         "compare": dict(compare),
+        "oracles": {name: dict(pairs) for name, pairs in oracles},
         "warmups": {},
     }
     for seconds in warmups:
         ticks = int(round(seconds * rollout.control_hz))
         factory = TraceAgentFactory(
-            WarmupAgentFactory(base, ticks), scorer, True, rollout.frame_stride, tuple(compare)
+            WarmupAgentFactory(base, ticks),
+            scorer,
+            True,
+            rollout.frame_stride,
+            tuple(compare),
+            tuple(oracles),
         )
+        traced = ("token", "oracle", *(name for name, _ in compare), *(n for n, _ in oracles))
         entry: dict[str, Any] = {"ticks": ticks}
         for name, routes in route_sets.items():
             t0 = time.perf_counter()
@@ -106,10 +115,7 @@ def probe(
             entry[name] = {
                 "seconds": round(time.perf_counter() - t0, 1),
                 "contacts": first_contacts(records, ticks, rollout.control_hz),
-                **{
-                    src: warning_summary(records, src, horizon, from_tick=ticks)
-                    for src in ("token", "oracle", *(name for name, _ in compare))
-                },
+                **{src: warning_summary(records, src, horizon, from_tick=ticks) for src in traced},
             }
         out["warmups"][f"{seconds:g}"] = entry
     return out
@@ -135,6 +141,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         metavar="NAME=DIR",
         help="also trace this scorer (a directory or shipped name) as NAME",
     )
+    parser.add_argument(
+        "--compare-oracle",
+        action="append",
+        default=[],
+        metavar="NAME=KEY:VALUE[,KEY:VALUE]",
+        help="also trace an oracle with these OracleConfig fields as NAME "
+        "(e.g. lookahead=model:lookahead)",
+    )
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument(
         "--fresh-seed-base",
@@ -150,6 +164,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     compare = [tuple(item.split("=", 1)) for item in args.compare]
     if any(len(c) != 2 or not all(c) for c in compare):
         parser.error("--compare: expected NAME=DIR")
+    try:
+        oracles = []
+        for item in args.compare_oracle:
+            name, sep, spec = item.partition("=")
+            if not (sep and name):
+                raise ValueError(f"expected NAME=KEY:VALUE[,KEY:VALUE], got {item!r}")
+            oracles.append((name, oracle_pairs(spec)))
+    except ValueError as err:
+        parser.error(f"--compare-oracle: {err}")
     found = probe(
         args.run,
         args.warmup_s,
@@ -157,8 +180,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         scorer=args.scorer,
         fresh_seed_base=args.fresh_seed_base,
         compare=compare,
+        oracles=oracles,
     )
-    others = [name for name, _ in compare]
+    others = [name for name, _ in compare] + [name for name, _ in oracles]
     print("| warm-up | routes | token AUC (+ / ticks) | oracle AUC | "
           + "".join(f"{n} AUC | " for n in others)
           + "contacts after hand-over (quartiles, s) | contacts during warm-up |")  # fmt: skip

@@ -134,6 +134,22 @@ def test_factory_checks_its_source():
     for others in ((("oracle", "/s"),), (("a", "/s"), ("a", "/t"))):  # a name traced twice
         with pytest.raises(ValueError, match="unique names other than 'token' and 'oracle'"):
             TraceAgentFactory(Checkpoint(), "/s", others=others)
+    lookahead = (("model", "lookahead"), ("period_ticks", 5))
+    with pytest.raises(ValueError, match="unique names"):  # a scorer and an oracle share "a"
+        TraceAgentFactory(Checkpoint(), others=(("a", "/s"),), oracles=(("a", lookahead),))
+
+    class Plain:
+        def build(self):
+            return object()
+
+    traced = TraceAgentFactory(Plain(), oracles=(("lookahead", lookahead),)).build()
+    sources = traced.token.sources
+    assert list(sources) == ["oracle", "lookahead"]
+    assert sources["oracle"].config.model == "constant_velocity"
+    assert (sources["lookahead"].config.model, sources["lookahead"].config.period_ticks) == (
+        "lookahead",
+        5,
+    )
 
 
 # ---- SB3 ------------------------------------------------------------------------------------

@@ -49,6 +49,7 @@ def _check_run(out: Path, policy: str) -> dict:
         "shield_budget": 0.1,
         "shield_min_hold_ticks": 10,
         "shield_action": "brake",  # the default: brake, the agent's steering kept
+        "shield_oracle": "constant_velocity",  # the default: every published oracle row
     }
     for source in ("token", "oracle"):
         assert 0.0 < cal[source]["used"] <= 1.0 and cal[source]["rule"] == "budget"
@@ -385,6 +386,26 @@ def test_fresh_routes_probe_reproduces_the_run_on_its_own_routes(tfpp_run):
     assert f"| TF++ | oracle (brake) | {oracle:.3f} |" in bench.table([("TF++", swept)])
     with pytest.raises(ValueError, match="threshold"):
         bench.probe(tfpp_run, ROUTE_SEED_BASE, rows[:1], workers=1, progress=False, sweep=[1.5])
+    # --oracle: the oracle shield on another oracle model, at swept thresholds only
+    lookahead = (("model", "lookahead"), ("period_ticks", 5))
+    with pytest.raises(ValueError, match="--sweep"):
+        bench.probe(
+            tfpp_run, ROUTE_SEED_BASE, rows[:1], workers=1, progress=False, oracle=lookahead
+        )
+    ahead = bench.probe(
+        tfpp_run,
+        ROUTE_SEED_BASE,
+        rows[:1],
+        workers=1,
+        progress=False,
+        sweep=[1.0],
+        oracle=lookahead,
+    )
+    assert ahead["oracle"] == {"model": "lookahead", "period_ticks": 5}
+    assert ahead["rows"]["baseline"] == same["rows"]["baseline"]
+    assert "| TF++ | oracle, lookahead (brake) | 1.000 |" in bench.table([("TF++", ahead)])
+    with pytest.raises(ValueError, match="oracle differs"):
+        bench.pool([found, dict(other, oracle=dict(lookahead))])
 
 
 def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_path):

@@ -13,7 +13,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vlaad_plugin.sim import make_env
-from vlaad_plugin.sim.oracle import OracleConfig, OracleToken, oracle_risk, time_to_collision
+from vlaad_plugin.sim.oracle import (
+    OracleConfig,
+    OracleToken,
+    oracle_pairs,
+    oracle_risk,
+    time_to_collision,
+)
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
 
@@ -153,3 +159,130 @@ def test_token_surface():
     with pytest.raises(ValueError, match="unknown"):
         OracleConfig.from_dict({"horizon": 3.0})
     env.close()
+
+
+LOOKAHEAD = OracleConfig(model="lookahead")
+
+
+def test_lookahead_matches_constant_velocity_on_a_stalled_car_within_one_substep():
+    """Ego holding zero controls toward a stalled car: both models predict the same contact,
+    the lookahead at the first physics sub-step at which highway-env has crashed the ego."""
+    env = _env()
+    u, ego = _empty_road(env, speed=20.0)
+    other = Vehicle(u.road, _ahead(ego, 30.0), heading=ego.heading, speed=0.0)
+    u.road.vehicles.append(other)
+    ego.action = {"steering": 0.0, "acceleration": 0.0}
+    dt = 1.0 / u.config["simulation_frequency"]
+    cv, la = time_to_collision(env), time_to_collision(env, LOOKAHEAD)
+    assert math.isfinite(cv) and abs(la - cv) <= dt + 1e-9
+    assert round(la / dt, 6).is_integer()  # a whole number of sub-steps
+    # Actors beyond radius_m are not in the copy: the stalled car 30 m ahead is then unseen.
+    assert time_to_collision(env, OracleConfig(model="lookahead", radius_m=20.0)) == math.inf
+    # Braking hard now (the held control) stops short of it.
+    ego.action = {"steering": 0.0, "acceleration": -20.0}
+    assert time_to_collision(env, LOOKAHEAD) == math.inf
+    env.close()
+
+
+def test_lookahead_sees_a_leader_braking_that_constant_velocity_misses():
+    """An IDM leader at the ego's speed brakes for a stalled car: constant velocity (everybody
+    keeps going) predicts nothing within 3 s; the lookahead, with the ego holding its speed,
+    predicts the rear-end contact. A car passing by in the next lane is zero under both."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    env = _env()
+    u, ego = _empty_road(env, speed=20.0)
+    ego.action = {"steering": 0.0, "acceleration": 0.0}
+    leader = IDMVehicle(u.road, _ahead(ego, 20.0), ego.heading, speed=20.0, target_speed=20.0)
+    leader.enable_lane_change = False
+    stalled = Vehicle(u.road, _ahead(ego, 70.0), heading=ego.heading, speed=0.0)
+    u.road.vehicles += [leader, stalled]
+    assert time_to_collision(env) == math.inf
+    ttc = time_to_collision(env, LOOKAHEAD)
+    assert 0.5 < ttc < 3.0
+    u.road.vehicles = [ego, Vehicle(u.road, _ahead(ego, 15.0, 4.0), ego.heading, speed=25.0)]
+    assert oracle_risk(env, LOOKAHEAD) == oracle_risk(env) == 0.0
+    env.close()
+
+
+def test_lookahead_already_crashed_is_one():
+    env = _env()
+    _, ego = _empty_road(env)
+    ego.crashed = True
+    assert oracle_risk(env, LOOKAHEAD) == 1.0
+    env.close()
+
+
+@settings(max_examples=6, deadline=None)
+@given(
+    scenario=st.sampled_from(["highway", "highway-blocked", "merge", "roundabout", "intersection"]),
+    seed=st.integers(0, 50),
+    ticks=st.integers(0, 5),
+    accel=st.floats(-1.0, 1.0),
+    steer=st.floats(-0.2, 0.2),
+)
+def test_lookahead_reads_the_state_and_leaves_the_env_untouched(
+    scenario, seed, ticks, accel, steer
+):
+    """The lookahead steps a copy of the road only: the env, its random generators and its
+    future are bit for bit those of a twin that never asked; a deep copy gives the same value."""
+    env, twin = _env(scenario, seed), _env(scenario, seed)
+    action = np.array([accel, steer], np.float32)
+    for _ in range(ticks):
+        env.step(action)
+        twin.step(action)
+    value = time_to_collision(env, LOOKAHEAD)
+    assert value == math.inf or 0.0 <= value <= LOOKAHEAD.horizon_s
+    assert time_to_collision(copy.deepcopy(env.unwrapped), LOOKAHEAD) == value
+    assert time_to_collision(env, LOOKAHEAD) == value  # asking again: the same
+    assert (
+        env.unwrapped.np_random.bit_generator.state == twin.unwrapped.np_random.bit_generator.state
+    )
+    for _ in range(3):
+        env.step(action)
+        twin.step(action)
+    for a, b in zip(env.unwrapped.road.vehicles, twin.unwrapped.road.vehicles, strict=True):
+        assert np.array_equal(a.position, b.position) and a.speed == b.speed
+    env.close()
+    twin.close()
+
+
+def test_token_period_holds_the_risk_between_recomputations():
+    env = _env()
+    u, ego = _empty_road(env, speed=20.0)
+    u.road.vehicles.append(Vehicle(u.road, _ahead(ego, 40.0), heading=ego.heading, speed=0.0))
+    token = OracleToken(OracleConfig(period_ticks=3)).bind(env)
+    token.reset()
+    got, fresh = [], []
+    for _ in range(7):
+        got.append(token.step())
+        fresh.append(oracle_risk(env))
+        env.step(CRUISE)
+    assert got == [fresh[0]] * 3 + [fresh[3]] * 3 + [fresh[6]]
+    assert fresh[0] < fresh[3] < fresh[6]  # closing in: holding is visible
+    token.reset()  # a new episode recomputes on its first tick
+    assert token.step() == oracle_risk(env)
+    assert "period_ticks=3" in repr(token)
+    env.close()
+
+
+def test_oracle_config_and_spec_errors():
+    with pytest.raises(ValueError, match="model"):
+        OracleConfig(model="ballistic")
+    with pytest.raises(ValueError, match="margin"):
+        OracleConfig(model="lookahead", margin_m=0.5)
+    with pytest.raises(ValueError, match="period_ticks"):
+        OracleConfig(period_ticks=0)
+    assert oracle_pairs("model:lookahead,radius_m:60,period_ticks:5") == (
+        ("model", "lookahead"),
+        ("radius_m", 60.0),
+        ("period_ticks", 5),
+    )
+    for bad, match in (
+        ("speed:3", "KEY one of"),
+        ("model", "KEY one of"),
+        ("period_ticks:x", "period_ticks"),
+        ("model:x", "model"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            oracle_pairs(bad)

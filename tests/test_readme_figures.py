@@ -177,6 +177,18 @@ FRESH_HOLD = [
 ]
 """The same three seeds with a 0.1 s minimum hold (``--shield-hold 0.1``)."""
 FRESH_HOLD_POOLED = [("TF++ seeds 0-2, hold 0.1 s", stem) for _, stem in FRESH_HOLD]
+ORACLES = (("lookahead", "oracle-lookahead"), ("constant velocity", "oracle-cv"))
+FRESH_ORACLE = [
+    (f"TF++ seed {n}, {label}", f"tfpp-quick-{kind}-expert-seed{n}")
+    for label, kind in ORACLES
+    for n in range(3)
+]
+"""The lookahead and constant-velocity oracle shields on the same checkpoints, fresh routes."""
+FRESH_ORACLE_POOLED = [
+    (f"TF++ seeds 0-2, {label}", f"tfpp-quick-{kind}-expert-seed{n}")
+    for label, kind in ORACLES
+    for n in range(3)
+]
 SWEEP_TABLE = [(f"TF++ seed {n}", f"tfpp-quick-vehicle-expert-seed{n}") for n in range(3)]
 """The README's threshold sweeps on the fresh routes (``--sweep``: ``sweep-<results stem>``)."""
 SWEEP_POOLED = [("TF++ seeds 0-2", stem) for _, stem in SWEEP_TABLE]
@@ -237,6 +249,8 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         ("probe_fresh_routes", "fresh-routes", FRESH_POOLED, "pooled_table"),
         ("probe_fresh_routes", "fresh-routes", FRESH_HOLD, "table"),
         ("probe_fresh_routes", "fresh-routes", FRESH_HOLD_POOLED, "pooled_table"),
+        ("probe_fresh_routes", "fresh-routes", FRESH_ORACLE, "table"),
+        ("probe_fresh_routes", "fresh-routes", FRESH_ORACLE_POOLED, "pooled_table"),
         ("probe_fresh_routes", "sweep", SWEEP_TABLE, "table"),
         ("probe_fresh_routes", "sweep", SWEEP_POOLED, "pooled_table"),
     ],
@@ -247,6 +261,8 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         "fresh-pooled",
         "fresh-hold",
         "fresh-hold-pooled",
+        "fresh-oracle",
+        "fresh-oracle-pooled",
         "sweep",
         "sweep-pooled",
     ],
@@ -264,7 +280,10 @@ def test_readme_shows_the_probe_tables(script, prefix, labelled, printer):
         assert f"{label}=docs/results/{prefix}-{stem}.json" in readme
 
 
-SCENARIO_TABLES = [[f"tfpp-quick-vehicle-expert-seed{n}" for n in range(3)]]
+SCENARIO_TABLES = [
+    [f"tfpp-quick-{kind}-expert-seed{n}" for n in range(3)]
+    for kind in ("vehicle", "oracle-lookahead", "oracle-cv")
+]
 """The README's per-scenario tables: the published files each pools (``vlaad report ...
 --scenarios``)."""
 

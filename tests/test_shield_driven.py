@@ -270,3 +270,59 @@ def test_smoke_run_with_the_driven_rule(tmp_path):
     summary = results["config"]["diagnosis"]["shield"]["baseline_oracle_shield"]
     assert summary["threshold"] == oracle["used"]
     assert {"unjudged_interventions", "paired_ticks", "paired_intervention_rate"} <= set(summary)
+
+
+def test_shield_oracle_flag_reaches_the_calibration_and_the_row(monkeypatch, tmp_path):
+    from vlaad_plugin.pipeline.presets import DIAGNOSIS_FIELDS
+
+    parser = argparse.ArgumentParser()
+    demo_cli.add_arguments(parser)
+    assert parser.parse_args([]).shield_oracle is None
+    seen = {}
+
+    def fake_pipeline(preset, out, **kwargs):
+        seen["preset"] = preset
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(demo_cli, "run_pipeline", fake_pipeline)
+    args = parser.parse_args(
+        ["--preset", "smoke", "--out", str(tmp_path), "--shield-oracle", "lookahead"]
+    )
+    assert demo_cli.run(args) == 2 and seen["preset"].shield_oracle == "lookahead"
+    assert "shield_oracle" in DIAGNOSIS_FIELDS  # another oracle re-runs the diagnosis stage only
+    with pytest.raises(ValueError, match="shield_oracle"):
+        pipeline.PRESETS["quick"].replace(shield_oracle="ballistic")
+    with pytest.raises(ValueError, match="shield_oracle"):
+        D.DiagnosisConfig(shield_oracle="ballistic")
+    assert D.DiagnosisConfig.from_preset(pipeline.PRESETS["quick"], 20).oracle() == ()
+    config = D.DiagnosisConfig.from_preset(seen["preset"], 20)
+    assert config.oracle() == (("model", "lookahead"), ("period_ticks", D.ORACLE_PERIOD_TICKS))
+    # the row's shield reads it, the token row does not
+    row = D.shield_factory(SimpleNamespace(), "oracle", 0.5, None, config)
+    assert (row.source().config.model, row.source().config.period_ticks) == ("lookahead", 5)
+    assert D.shield_factory(SimpleNamespace(), "token", 0.5, "/s", config).oracle == ()
+    # ... and so does the calibration's "oracle" trace, which picks the row's threshold
+    traced = {}
+
+    def fake_evaluate(factories, routes, seeds, rollout, *, executor, progress):
+        traced.update(factories)
+        raise RuntimeError("traced")
+
+    monkeypatch.setattr(D, "evaluate", fake_evaluate)
+    recipe = SimpleNamespace(agent_factory=lambda policy, scorer: SimpleNamespace())
+    ctx = SimpleNamespace(
+        policy_dirs={"baseline": "/p"},
+        scorer_dirs={"vlaad_mil": "/s"},
+        train_configs=["highway/v0"],
+        preset=pipeline.PRESETS["smoke"],
+    )
+    with pytest.raises(RuntimeError, match="traced"):
+        D.calibrate_shields(
+            recipe,
+            ctx,
+            SimpleNamespace(frame_stride=5),
+            executor=None,
+            progress=False,
+            config=config,
+        )
+    assert traced["calibration"].oracle_config == config.oracle()

@@ -15,6 +15,7 @@ from vlaad_plugin.pipeline.run import run_pipeline
 from vlaad_plugin.pipeline.stages import STAGES, scorer_sources
 from vlaad_plugin.pipeline.token_demo import run_token
 from vlaad_plugin.recipes.diagnosis import parse_rows
+from vlaad_plugin.sim.oracle import MODELS as ORACLE_MODELS
 
 __all__ = ["add_arguments", "run"]
 
@@ -93,6 +94,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="the shield rows' minimum hold once engaged (default 0.5 s; at least one tick)",
     )
     parser.add_argument(
+        "--shield-oracle",
+        default=None,
+        choices=ORACLE_MODELS,
+        help="the oracle shield row's oracle, in its calibration and its row: constant_velocity "
+        "(the default) or lookahead (highway-env's physics and drivers run 3 s ahead on a copy "
+        "of the road, the ego holding its controls)",
+    )
+    parser.add_argument(
         "--scorers",
         default="train",
         metavar="{" + ",".join(scorer_sources()) + "} or DIR",
@@ -128,6 +137,8 @@ def run(args: argparse.Namespace) -> int:
             preset = preset.replace(shield_action=args.shield_action)
         if args.shield_hold is not None:
             preset = preset.replace(shield_hold_s=args.shield_hold)
+        if args.shield_oracle is not None:
+            preset = preset.replace(shield_oracle=args.shield_oracle)
         run_pipeline(
             preset,
             out,

@@ -83,11 +83,13 @@ from vlaad_plugin.recipes.diagnosis import (
 )
 from vlaad_plugin.shield import ShieldConfig
 from vlaad_plugin.sim.oracle import DEFAULT_HORIZON_S
+from vlaad_plugin.sim.oracle import MODELS as ORACLE_MODELS
 from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
 
 __all__ = [
     "CALIBRATION_SEED_BASE",
     "FALLBACK_THRESHOLD",
+    "ORACLE_PERIOD_TICKS",
     "SHIELD_CRITERIA",
     "DiagnosisConfig",
     "calibration_routes",
@@ -97,8 +99,11 @@ __all__ = [
     "redraw_shield_episode",
     "replay_shield_episode",
     "run_diagnosis",
+    "shield_factory",
 ]
 
+ORACLE_PERIOD_TICKS = DEFAULT_RATES.frame_stride
+"""The lookahead oracle shield recomputes its risk every this many ticks (the token's 4 Hz)."""
 CALIBRATION_SEED_BASE = 9_500_000
 """Route seeds of the calibration episodes (disjoint from evaluation routes and policy data)."""
 FALLBACK_THRESHOLD = 0.5
@@ -127,15 +132,20 @@ class DiagnosisConfig(StrictConfig):
         shield_action: the rows' safe action, a name in
             `vlaad_plugin.adapters.shield.SAFE_ACTIONS` (``"brake"``, ``"recover"``,
             ``"follow"``, ``"expert"``).
+        shield_oracle: the oracle shield's model, in its calibration and its row
+            (`vlaad_plugin.sim.oracle.MODELS`; the lookahead recomputed at the token's frame
+            rate, `ORACLE_PERIOD_TICKS`).
     """
 
     shield_rule: str = DEFAULT_SHIELD_RULE
     shield_budget: float = DEFAULT_BUDGET
     shield_min_hold_ticks: int = DEFAULT_RATES.ticks(0.5)
     shield_action: str = "brake"
+    shield_oracle: str = "constant_velocity"
 
     def __post_init__(self) -> None:
         check_choice(self, "shield_action", tuple(SAFE_ACTIONS))
+        check_choice(self, "shield_oracle", ORACLE_MODELS)
         check_choice(self, "shield_rule", THRESHOLD_RULES)
         check_float(self, "shield_budget", minimum=0.0, maximum=1.0)
         check_int(self, "shield_min_hold_ticks", minimum=1)
@@ -149,7 +159,14 @@ class DiagnosisConfig(StrictConfig):
             shield_budget=preset.shield_budget,
             shield_action=preset.shield_action,
             shield_min_hold_ticks=max(1, round(preset.shield_hold_s * control_hz)),
+            shield_oracle=preset.shield_oracle,
         )
+
+    def oracle(self) -> tuple[tuple[str, Any], ...]:
+        """The oracle shield's `OracleConfig` as ``(name, value)`` pairs (empty: the defaults)."""
+        if self.shield_oracle == "constant_velocity":
+            return ()
+        return (("model", self.shield_oracle), ("period_ticks", ORACLE_PERIOD_TICKS))
 
     def shield(self, threshold: float) -> ShieldConfig:
         """The rows' `ShieldConfig` at ``threshold``."""
@@ -170,15 +187,23 @@ def calibration_routes(train_configs: Sequence[str], preset: Any) -> list[Route]
     )
 
 
-def _shield_factory(
-    base: Any, kind: str, threshold: float, mil_dir: str | None, config: DiagnosisConfig
+def shield_factory(
+    base: Any,
+    kind: str,
+    threshold: float,
+    mil_dir: str | None,
+    config: DiagnosisConfig,
+    oracle: tuple[tuple[str, Any], ...] | None = None,
 ) -> ShieldAgentFactory:
-    """The shield row of risk source ``kind`` over the pretrained policy ``base``."""
+    """The shield row of risk source ``kind`` (``"token"`` / ``"oracle"``) over the pretrained
+    policy factory ``base`` at ``threshold``, as ``config`` runs it (its hold, safe action and
+    oracle; ``oracle``: other `OracleConfig` pairs instead, e.g. a probe's)."""
     return ShieldAgentFactory(
         base,
         kind,
         config.shield(threshold),
         scorer_dir=mil_dir if kind == "token" else None,
+        oracle=(config.oracle() if oracle is None else oracle) if kind == "oracle" else (),
         action=config.shield_action,
     )
 
@@ -251,7 +276,7 @@ def drive_ladder(
         if not todo:
             break
         factories = {
-            kind: _shield_factory(base, kind, threshold, mil_dir, config)
+            kind: shield_factory(base, kind, threshold, mil_dir, config)
             for kind, threshold in todo.items()
         }
         out = evaluate(factories, routes, [0], rollout, executor=executor, progress=progress)
@@ -280,7 +305,11 @@ def calibrate_shields(
     config = config or DiagnosisConfig()
     base = recipe.agent_factory(_resolved(ctx.policy_dirs["baseline"]), None)
     factory = TraceAgentFactory(
-        base, _resolved(ctx.scorer_dirs["vlaad_mil"]), True, rollout.frame_stride
+        base,
+        _resolved(ctx.scorer_dirs["vlaad_mil"]),
+        True,
+        rollout.frame_stride,
+        oracle_config=config.oracle(),  # the shield's own oracle picks its threshold
     )
     routes = calibration_routes(ctx.train_configs, ctx.preset)
     records = evaluate(
@@ -354,7 +383,7 @@ def _factories(
     base = recipe.agent_factory(_resolved(ctx.policy_dirs["baseline"]), None)
     for row, kind in SHIELD_ROWS:
         if row in rows:
-            factories[row] = _shield_factory(base, kind, calibration[kind]["used"], mil_dir, config)
+            factories[row] = shield_factory(base, kind, calibration[kind]["used"], mil_dir, config)
     return factories
 
 
@@ -428,12 +457,7 @@ def redraw_shield_episode(root: str | Path, path: str | Path | None = None) -> d
     base = recipe.agent_factory(_resolved(policies / "pretrained"), None)
     mil_dir = _resolved(scorer_dirs(root)["vlaad_mil"])
     factories = {
-        row: ShieldAgentFactory(
-            base,
-            kind,
-            config.shield(diag["shield"][row]["threshold"]),
-            scorer_dir=mil_dir if kind == "token" else None,
-        )
+        row: shield_factory(base, kind, diag["shield"][row]["threshold"], mil_dir, config)
         for row, kind in SHIELD_ROWS
         if row in results["rows"]
     }

@@ -14,6 +14,7 @@ from vlaad_plugin.closedloop.shield_metrics import (
 from vlaad_plugin.policies.tfpp import MAX_FRAME_HISTORY
 from vlaad_plugin.recipes.base import RISK_INPUTS
 from vlaad_plugin.recipes.diagnosis import parse_rows
+from vlaad_plugin.sim.oracle import MODELS as ORACLE_MODELS
 from vlaad_plugin.strict import (
     StrictConfig,
     check_choice,
@@ -28,7 +29,14 @@ __all__ = ["DIAGNOSIS_FIELDS", "EVALUATION_FIELDS", "PRESETS", "PipelinePreset"]
 # Preset fields that only change the evaluation: a run directory can be re-evaluated with them.
 EVALUATION_FIELDS = ("n_routes", "n_seeds", "route_seconds", "workers")
 # Preset fields that only change the diagnosis rows: the diagnosis stage and the report re-run.
-DIAGNOSIS_FIELDS = ("rows", "shield_rule", "shield_budget", "shield_action", "shield_hold_s")
+DIAGNOSIS_FIELDS = (
+    "rows",
+    "shield_rule",
+    "shield_budget",
+    "shield_action",
+    "shield_hold_s",
+    "shield_oracle",
+)
 
 
 @dataclass(frozen=True)
@@ -92,6 +100,12 @@ class PipelinePreset(StrictConfig):
             engaged ticks: a fallback controller).
         shield_hold_s: the shield rows' minimum hold in seconds (at least one control tick),
             in the calibration and in the evaluated rows (0.5 s: 10 ticks at 20 Hz).
+        shield_oracle: the oracle of the ``baseline_oracle_shield`` row and of its calibration
+            (`vlaad_plugin.sim.oracle.MODELS`): ``"constant_velocity"`` (the default) or
+            ``"lookahead"`` (highway-env's physics and drivers run 3 s ahead on a copy of the
+            road, the ego holding its controls; recomputed at the token's frame rate). The
+            ``finetune_oracle`` row keeps the constant-velocity oracle its fine-tuning set
+            recorded.
         notes: free-form notes.
     """
 
@@ -125,6 +139,7 @@ class PipelinePreset(StrictConfig):
     shield_budget: float = DEFAULT_BUDGET
     shield_action: str = "brake"
     shield_hold_s: float = 0.5
+    shield_oracle: str = "constant_velocity"
     notes: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
@@ -139,6 +154,7 @@ class PipelinePreset(StrictConfig):
         check_float(self, "shield_budget", minimum=0.0, maximum=1.0)
         check_choice(self, "shield_action", tuple(SAFE_ACTIONS))
         check_float(self, "shield_hold_s", minimum=0.0, inclusive=False)
+        check_choice(self, "shield_oracle", ORACLE_MODELS)
         check_float(self, "risk_lr_scale", minimum=0.0, inclusive=False)
         check_int(self, "risk_history", minimum=1, maximum=MAX_RISK_HISTORY)
         check_int(self, "policy_frames", minimum=1, maximum=MAX_FRAME_HISTORY)

@@ -37,6 +37,7 @@ __all__ = [
     "NullObservation",
     "make_env",
     "render_frame",
+    "beyond_roadside",
     "ego_frame",
     "OBSERVATIONS",
     "EGO_COLOR",
@@ -67,6 +68,22 @@ def ego_frame(origin_xy, heading: float, points_xy) -> np.ndarray:
     x = d[..., 0] * c + d[..., 1] * s
     y = d[..., 0] * s - d[..., 1] * c
     return np.stack([x, y], axis=-1)
+
+
+def beyond_roadside(vehicle) -> float | None:
+    """Metres past its lane's edge when ``vehicle`` has hit the roadside, else None.
+
+    The roadside rule of `CollideEnv`: the centre more than `OFFROAD_MARGIN_M` beyond the edge of
+    the closest lane (within the mapped road: past a lane's end is an exit, not a roadside).
+    """
+    lane = vehicle.lane
+    if lane is None:
+        return None
+    s, lat = lane.local_coordinates(vehicle.position)
+    if not 0.0 <= s <= lane.length:
+        return None
+    half = lane.width_at(s) / 2
+    return abs(lat) - half if abs(lat) > half + OFFROAD_MARGIN_M else None
 
 
 def _unwrap(env):
@@ -392,17 +409,10 @@ class CollideEnv(gym.Wrapper, RecordConstructorArgs):
         for agent, ego in enumerate(controlled):
             if ego.crashed:
                 continue
-            lane = ego.lane
-            if lane is None:
-                continue
-            s, lat = lane.local_coordinates(ego.position)
-            if not 0.0 <= s <= lane.length:
-                continue  # past the end of the mapped road (exit reached): not a roadside
-            if abs(lat) > lane.width_at(s) / 2 + OFFROAD_MARGIN_M:
+            beyond = beyond_roadside(ego)
+            if beyond is not None:
                 ego.crashed = True  # the roadside (barrier, kerb) stops it
-                new.append(
-                    self._infraction(agent, ego, None, beyond=abs(lat) - lane.width_at(s) / 2)
-                )
+                new.append(self._infraction(agent, ego, None, beyond=beyond))
         self.infraction_log.extend(new)
         return new
 

@@ -18,6 +18,24 @@ so an overlap now gives 1, a collision ``horizon_s`` or more away (or none) give
 risk rises linearly as the predicted contact approaches. The ego's steering, the road's curvature
 and the actors' reactions are ignored: the oracle answers "what if everybody kept going?".
 
+**The lookahead model** (``OracleConfig(model="lookahead")``) answers "what if the ego kept its
+controls?" instead: it copies the road (its vehicles, objects and pedestrians; the lane network
+is shared, read-only) and runs highway-env's own physics and drivers forward for ``horizon_s`` at
+the env's simulation rate, the ego holding the last controls it applied (steering and
+acceleration), every other vehicle driving on as its IDM/MOBIL model decides, reacting to the
+ego and to each other; ``ttc`` is the first sub-step at which the ego's copy has crashed into an
+actor, or has hit the roadside by the env's own rule (`vlaad_plugin.sim.env.beyond_roadside`,
+checked at every control tick as `CollideEnv` does; a roadside is invisible to the
+constant-velocity model, which knows no road). It
+sees what the constant-velocity model cannot (curved lanes, a leader braking, a vehicle turning
+across the ego's path) and nothing the current state does not determine: the real env is not
+stepped, its random generators are not drawn from, and vehicles the env would spawn later are
+absent. Actors farther than ``radius_m`` from the ego are left out of the copy (they cannot
+reach it within the horizon at these scenarios' speeds; this is what makes it affordable). It
+costs a simulation of ``horizon_s`` per call, so `OracleToken` recomputes it every
+``period_ticks`` ticks and holds the value in between (4 Hz at the default rates, the token's
+frame rate).
+
 `OracleToken` puts it behind the `RiskToken` surface the agents call (``reset()``,
 ``step(frame) -> float``, ``ready``, ``stats``); since agents hand their token frames, not the
 env, the token reads the env it was last `OracleToken.bind`-ed to (the shield and the oracle
@@ -26,20 +44,33 @@ rows bind it every tick before the agent acts).
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from vlaad_plugin.strict import StrictConfig, check_float
+from vlaad_plugin.sim.env import beyond_roadside
+from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
 
-__all__ = ["DEFAULT_HORIZON_S", "OracleConfig", "OracleToken", "oracle_risk", "time_to_collision"]
+__all__ = [
+    "DEFAULT_HORIZON_S",
+    "MODELS",
+    "OracleConfig",
+    "OracleToken",
+    "oracle_pairs",
+    "oracle_risk",
+    "time_to_collision",
+]
 
 
 DEFAULT_HORIZON_S = 3.0
 """The oracle's horizon, and "a collision within the horizon" of the shield's threshold labels
 and false interventions (`vlaad_plugin.closedloop.shield_metrics`)."""
+MODELS = ("constant_velocity", "lookahead")
+"""How the oracle predicts the next ``horizon_s`` seconds (see the module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -48,15 +79,54 @@ class OracleConfig(StrictConfig):
 
     Attributes:
         horizon_s: a predicted contact this far ahead or further gives risk 0 (seconds).
-        margin_m: clearance added around both boxes on each axis (metres).
+        margin_m: clearance added around both boxes on each axis (metres; constant-velocity
+            model only: the lookahead uses highway-env's own collision test).
+        model: ``"constant_velocity"`` (the default, every row so far) or ``"lookahead"``
+            (highway-env's physics and drivers run forward on a copy of the road).
+        radius_m: lookahead only: actors farther than this from the ego are left out of the copy.
+        period_ticks: `OracleToken` recomputes the risk every this many ticks and holds it in
+            between (1: every tick).
     """
 
     horizon_s: float = DEFAULT_HORIZON_S
     margin_m: float = 0.0
+    model: str = "constant_velocity"
+    radius_m: float = 100.0
+    period_ticks: int = 1
 
     def __post_init__(self) -> None:
         check_float(self, "horizon_s", minimum=0.0, inclusive=False)
         check_float(self, "margin_m", minimum=0.0)
+        check_choice(self, "model", MODELS)
+        check_float(self, "radius_m", minimum=0.0, inclusive=False)
+        check_int(self, "period_ticks", minimum=1)
+        if self.model == "lookahead" and self.margin_m:
+            raise ValueError(
+                "OracleConfig.margin_m: the lookahead model uses highway-env's own collision "
+                f"test and takes no margin; got margin_m={self.margin_m}"
+            )
+
+
+def oracle_pairs(spec: str) -> tuple[tuple[str, Any], ...]:
+    """``"model:lookahead,radius_m:60"`` -> the ``(name, value)`` pairs of a valid `OracleConfig`
+    (values typed as the fields' defaults; an unknown field or bad value is a ``ValueError``)."""
+    defaults = OracleConfig()
+    pairs = []
+    for item in (part.strip() for part in spec.split(",")):
+        key, sep, text = item.partition(":")
+        if not sep or not hasattr(defaults, key):
+            raise ValueError(
+                f"oracle spec {spec!r}: expected KEY:VALUE items with KEY one of "
+                f"{[f.name for f in dataclasses.fields(OracleConfig)]}, got {item!r}"
+            )
+        kind = type(getattr(defaults, key))
+        try:
+            value = kind(text)
+        except ValueError as err:
+            raise ValueError(f"oracle spec {spec!r}: {key}: {err}") from None
+        pairs.append((key, value))
+    OracleConfig(**dict(pairs))  # validates
+    return tuple(pairs)
 
 
 def _actors(u: Any, ego: Any) -> list[Any]:
@@ -105,11 +175,14 @@ def time_to_collision(env: Any, config: OracleConfig | None = None, vehicle: Any
 
     Returns:
         The time to collision in ``[0, horizon_s]``, or ``inf`` when no contact is predicted
-        within the horizon. Reads only the current state (the env is not stepped or copied).
+        within the horizon. Reads only the current state: the env is never stepped (the
+        lookahead model steps a copy of its road).
     """
     config = config or OracleConfig()
     u = env.unwrapped if hasattr(env, "unwrapped") else env
     ego = u.vehicle if vehicle is None else vehicle
+    if config.model == "lookahead":
+        return _lookahead_ttc(u, ego, config)
     actors = _actors(u, ego)
     if not actors:
         return math.inf
@@ -122,6 +195,36 @@ def time_to_collision(env: Any, config: OracleConfig | None = None, vehicle: Any
     end = np.minimum(np.minimum(hi_x, hi_y), config.horizon_s)
     hits = start[start <= end]
     return float(hits.min()) if hits.size else math.inf
+
+
+def _lookahead_ttc(u: Any, ego: Any, config: OracleConfig) -> float:
+    """The lookahead model's time to collision (module docstring): a copy of the road, run on."""
+    if ego.crashed:
+        return 0.0
+    road = u.road
+    # Copy only what can move: the lane network (and its regulation) stays shared, read-only,
+    # and an actor farther than radius_m maps to None, dropped from the copy below.
+    memo: dict[int, Any] = {id(road.network): road.network}
+    memo.update((id(lane), lane) for lane in road.network.lanes_list())  # vehicles point at lanes
+    for actor in _actors(u, ego):
+        if _distance(actor, ego) > config.radius_m:
+            memo[id(actor)] = None
+    sim = copy.deepcopy(road, memo)
+    sim.vehicles = [v for v in sim.vehicles if v is not None]
+    sim.objects = [o for o in sim.objects if o is not None]
+    twin = memo[id(ego)]  # the ego's copy
+    sim_hz = float(u.config["simulation_frequency"])
+    per_tick = max(1, int(sim_hz // float(u.config["policy_frequency"])))
+    for k in range(1, int(round(config.horizon_s * sim_hz)) + 1):
+        sim.act()  # the ego's copy keeps its stored action; every IDM driver decides anew
+        sim.step(1.0 / sim_hz)
+        if twin.crashed or (k % per_tick == 0 and beyond_roadside(twin) is not None):
+            return k / sim_hz
+    return math.inf
+
+
+def _distance(a: Any, ego: Any) -> float:
+    return float(np.hypot(*(np.asarray(a.position) - np.asarray(ego.position))))
 
 
 def oracle_risk(env: Any, config: OracleConfig | None = None, vehicle: Any = None) -> float:
@@ -140,13 +243,16 @@ class OracleToken:
         config: the oracle's horizon and margin.
 
     ``bind(env)`` before the agent acts each tick (the agent hands ``step`` a frame, which the
-    oracle ignores); ``step`` returns the bound env's current `oracle_risk`.
+    oracle ignores); ``step`` returns the bound env's current `oracle_risk`, recomputed on the
+    first tick of an episode and every ``config.period_ticks`` ticks after it, held in between.
     """
 
     def __init__(self, config: OracleConfig | None = None) -> None:
         self.config = config or OracleConfig()
         self.env: Any = None
         self._stats = {"ticks": 0}
+        self._since = 0  # ticks since the held risk was computed (0: compute on the next step)
+        self._held = 0.0
 
     def bind(self, env: Any) -> OracleToken:
         """Read the risk from ``env`` from now on (returns self)."""
@@ -154,7 +260,8 @@ class OracleToken:
         return self
 
     def reset(self, streams: Any = None) -> None:
-        """A new episode: nothing to forget (the oracle keeps no history)."""
+        """A new episode: the next step computes afresh (the oracle keeps no other history)."""
+        self._since = 0
 
     @property
     def ready(self) -> bool:
@@ -173,9 +280,14 @@ class OracleToken:
                 "OracleToken.step: no env bound; call bind(env) before the agent acts"
             )
         self._stats["ticks"] += 1
-        return oracle_risk(self.env, self.config)
+        if self._since == 0:
+            self._held = oracle_risk(self.env, self.config)
+        self._since = (self._since + 1) % self.config.period_ticks
+        return self._held
 
     def __repr__(self) -> str:
+        c = self.config
         return (
-            f"OracleToken(horizon_s={self.config.horizon_s:g}, margin_m={self.config.margin_m:g})"
+            f"OracleToken(model={c.model!r}, horizon_s={c.horizon_s:g}, margin_m={c.margin_m:g}, "
+            f"period_ticks={c.period_ticks})"
         )
