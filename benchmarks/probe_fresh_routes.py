@@ -147,7 +147,7 @@ def pool(found: Sequence[dict[str, Any]]) -> dict[str, Any]:
         raise ValueError(f"expected one probe per pipeline seed, got seeds {pipeline_seeds}")
     for f in found[1:]:
         for key in ("seed_base", "seeds", "routes", "safe_action", "oracle"):
-            if f.get(key) != first.get(key):
+            if f.get(key, {}) != first.get(key, {}):  # files before --oracle: no key, the default
                 raise ValueError(f"probe of seed {f['pipeline_seed']}: {key} differs")
         if list(f["thresholds"]) != shields:
             raise ValueError(f"probe of seed {f['pipeline_seed']}: other shield rows")
@@ -231,7 +231,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         default="",
         metavar="KEY:VALUE[,KEY:VALUE]",
         help="the oracle shield's OracleConfig fields (e.g. model:lookahead,period_ticks:5); "
-        "default: the run's (constant velocity)",
+        "default: the oracle the run calibrated (vlaad demo --shield-oracle)",
     )
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
