@@ -428,7 +428,10 @@ class ShieldAgentFactory:
             # Local: the simulator room needs the [highway] extra; the shield itself does not.
             from vlaad_plugin.sim.oracle import OracleConfig, OracleToken
 
-            return OracleToken(OracleConfig(**dict(self.oracle)))
+            config = OracleConfig(**dict(self.oracle))
+            # The takeover model asks whether the expert fallback can still avoid the crash.
+            driver = _fallback_expert().act if config.model == "takeover" else None
+            return OracleToken(config, driver=driver)
         return RiskToken.from_pretrained(self.scorer_dir, frame_stride=self.frame_stride)
 
     def build(self) -> ShieldedAgent:

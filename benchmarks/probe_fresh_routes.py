@@ -5,6 +5,7 @@
     ./run python benchmarks/probe_fresh_routes.py RUN --seed-base N --sweep 0.8,0.9 [--out F.json]
         [--oracle model:lookahead,period_ticks:5]
     ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...] [--pool]
+        [--scenarios]
 
 RUN is a finished `vlaad demo` run directory (any stack) with shield rows. Its pretrained policy,
 alone and behind each shield row (the threshold the run calibrated on the training
@@ -28,6 +29,9 @@ With ``--pool``, the ``--table`` files that share a label are one line per shiel
 one stack at different pipeline seeds on the same fresh routes, each (pipeline seed, route) its
 own pair as in `vlaad_plugin.closedloop.seeds` (the overrides over the pooled ticks; each run
 keeps the threshold it calibrated, so the line has none, unless all share it, as sweeps do).
+With ``--scenarios``, the ``--table`` files that share a label are one per-scenario table
+instead (`vlaad_plugin.closedloop.tables.scenario_table` of their episodes together: Col/km /
+DS per row and scenario, and the share of each shield row's ticks overridden there).
 """
 
 from __future__ import annotations
@@ -47,7 +51,7 @@ from vlaad_plugin.closedloop.routes import make_routes
 from vlaad_plugin.closedloop.seeds import pooled_rows
 from vlaad_plugin.closedloop.shield_metrics import horizon_ticks, intervention_summary
 from vlaad_plugin.closedloop.stats import compare_rows
-from vlaad_plugin.closedloop.tables import format_p
+from vlaad_plugin.closedloop.tables import format_p, scenario_table
 from vlaad_plugin.pipeline.diagnosis import DiagnosisConfig, shield_factory
 from vlaad_plugin.pipeline.report import git_head
 from vlaad_plugin.recipes.diagnosis import SHIELD_ROWS
@@ -199,6 +203,14 @@ def pooled_table(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
     return table(pooled_labelled(labelled))
 
 
+def scenario_tables(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
+    """Per label, `tables.scenario_table` of its probes' episodes together (same rows each)."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for label, found in labelled:
+        groups.setdefault(label, []).append({"rows": found["records"]})
+    return "\n\n".join(f"{label}:\n\n{scenario_table(*docs)}" for label, docs in groups.items())
+
+
 def _source(row: str, found: dict[str, Any]) -> str:
     """The shield's risk source as the table names it: token, oracle, or the oracle's model."""
     if "oracle" not in row:
@@ -220,6 +232,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--pool", action="store_true", help="with --table: pool the files that share a label"
     )
     parser.add_argument(
+        "--scenarios",
+        action="store_true",
+        help="with --table: per-scenario tables, one per label (its files' episodes together)",
+    )
+    parser.add_argument(
         "--sweep",
         default="",
         metavar="T1,T2,...",
@@ -236,7 +253,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     if args.table:
-        return print_labelled_table(parser, args.table, pooled_table if args.pool else table)
+        printer = scenario_tables if args.scenarios else pooled_table if args.pool else table
+        return print_labelled_table(parser, args.table, printer)
     if args.run is None or args.seed_base is None:
         parser.error("a run directory and --seed-base are needed (or --table)")
     rows = [r for r in args.rows.split(",") if r]

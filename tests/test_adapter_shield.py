@@ -411,6 +411,38 @@ def test_oracle_shield_avoids_the_stalled_car_in_closed_loop():
     assert len(rec["risk"]) == rec["ticks"] and max(rec["risk"]) >= 0.3
 
 
+def test_takeover_shield_engages_at_the_last_moment_the_expert_can_still_act():
+    """The takeover oracle with the expert as its driver and its safe action: the stalled car
+    is avoided as with the lookahead oracle (both any predicted contact, 4 Hz), but the shield
+    engages later (when a takeover after the next check would come too late) and overrides
+    fewer ticks."""
+    from vlaad_plugin.closedloop.progress import RouteGoal
+    from vlaad_plugin.closedloop.rollout import RolloutConfig, run_episode
+    from vlaad_plugin.closedloop.routes import Route
+    from vlaad_plugin.policies.expert import PrivilegedExpert
+
+    config = RolloutConfig(frame_size=32, stuck_seconds=2.0)
+    route = Route("highway", 0, 1, 12.0, RouteGoal("ahead", 1000.0))
+    logs = {}
+    for model in ("lookahead", "takeover"):
+        factory = ShieldAgentFactory(
+            None, "oracle", oracle=(("model", model), ("period_ticks", 5)), action="expert"
+        )
+        source = factory.source()
+        if model == "takeover":  # the driver is the fallback the shield hands the car to
+            assert isinstance(source.driver.__self__, PrivilegedExpert)
+            assert source.driver.__self__.check_every == 1
+        agent = ShieldedAgent(
+            IntoStalledCar(), source, ShieldConfig(threshold=0.01), safe_action=expert_action
+        )
+        rec = run_episode(agent, route, 0, config)
+        assert rec["outcome"] != "collision" and not rec["infractions"]
+        logs[model] = rec["token_stats"]["shield_episode"]
+    first = {m: log["intervals"][0][0] for m, log in logs.items()}
+    assert first["takeover"] > first["lookahead"] + 20  # more than a second later
+    assert 0 < logs["takeover"]["interventions"] < logs["lookahead"]["interventions"]
+
+
 class IntoTheRoadside:
     """Clears the road and steers hard towards the roadside at 15 m/s."""
 

@@ -301,6 +301,10 @@ def test_scenario_table_splits_every_row_by_scenario():
     assert lines[3] == (
         f"| pretrained + shield (oracle) | 10.0 / {50 / 1.7:.1f} (50 %) | 0.0 / 100.0 (10 %) |"
     )
+    swept = tables.scenario_table(
+        {"rows": {"baseline": base, "baseline_oracle_shield@0.3": shield}}
+    )
+    assert swept.splitlines()[3] == lines[3].replace("(oracle) |", "(oracle) at 0.3 |")
     only_merge = {"rows": {"baseline": base, "baseline_shield": shield[:2]}}
     assert tables.scenario_table(only_merge).splitlines()[3].endswith("| – | 0.0 / 100.0 (10 %) |")
     with pytest.raises(ValueError, match="no shield log"):

@@ -384,6 +384,13 @@ def test_fresh_routes_probe_reproduces_the_run_on_its_own_routes(tfpp_run):
     assert swept["rows"][names[0]] == same["rows"]["baseline_oracle_shield"]
     assert [t["a"] for t in swept["wilcoxon"]] == names
     assert f"| TF++ | oracle (brake) | {oracle:.3f} |" in bench.table([("TF++", swept)])
+    # --scenarios: the sweep's episodes per scenario, its shield rows labelled with their threshold
+    per = bench.scenario_tables([("TF++", swept), ("TF++", swept)])
+    assert per.startswith("TF++:\n\n| row |")
+    assert per.endswith(
+        tables.scenario_table({"rows": swept["records"]}, {"rows": swept["records"]})
+    )
+    assert f"| pretrained + shield (oracle) at {oracle:g} |" in per
     with pytest.raises(ValueError, match="threshold"):
         bench.probe(tfpp_run, ROUTE_SEED_BASE, rows[:1], workers=1, progress=False, sweep=[1.5])
     # --oracle: the oracle shield on another oracle model, at swept thresholds only

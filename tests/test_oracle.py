@@ -213,11 +213,19 @@ def test_lookahead_already_crashed_is_one():
     env.close()
 
 
+STATES = {
+    "scenario": st.sampled_from(
+        ["highway", "highway-blocked", "merge", "roundabout", "intersection"]
+    ),
+    "seed": st.integers(0, 50),
+    "ticks": st.integers(0, 5),
+}
+"""A scenario driven a few ticks from a seed: the states the lookahead properties start from."""
+
+
 @settings(max_examples=6, deadline=None)
 @given(
-    scenario=st.sampled_from(["highway", "highway-blocked", "merge", "roundabout", "intersection"]),
-    seed=st.integers(0, 50),
-    ticks=st.integers(0, 5),
+    **STATES,
     accel=st.floats(-1.0, 1.0),
     steer=st.floats(-0.2, 0.2),
 )
@@ -241,6 +249,125 @@ def test_lookahead_reads_the_state_and_leaves_the_env_untouched(
     for _ in range(3):
         env.step(action)
         twin.step(action)
+    for a, b in zip(env.unwrapped.road.vehicles, twin.unwrapped.road.vehicles, strict=True):
+        assert np.array_equal(a.position, b.position) and a.speed == b.speed
+    env.close()
+    twin.close()
+
+
+TAKEOVER = OracleConfig(model="takeover")
+
+
+def _brake(view):
+    """A takeover driver: full brake, wheels straight (the env's continuous action)."""
+    assert view.vehicle is view.controlled_vehicles[0] and view.vehicle in view.road.vehicles
+    return np.array([-1.0, 0.0])
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    gap=st.floats(15.0, 80.0),
+    speed=st.floats(8.0, 30.0),
+    delays=st.tuples(*[st.integers(0, 8)] * 2),
+)
+def test_takeover_is_the_braking_distance_after_the_delay(gap, speed, delays):
+    """Ego holding its speed towards a stalled car, a braking driver taking over after ``k``
+    control ticks: a contact within the horizon exactly when the distance driven in the delay
+    plus the braking distance exceeds the gap and the braking car reaches it in time (up to one
+    control tick of discretisation); a later takeover is never safer; the hold decides the gate."""
+    env = _env()
+    u, ego = _empty_road(env, speed=speed)
+    u.road.vehicles.append(Vehicle(u.road, _ahead(ego, gap), heading=ego.heading, speed=0.0))
+    ego.action = {"steering": 0.0, "acceleration": 0.0}
+    dt = 1.0 / u.config["policy_frequency"]
+    free = gap - float(ego.LENGTH)  # bumper to bumper
+    ttc = {
+        k: time_to_collision(env, OracleConfig(model="takeover", takeover_ticks=k), driver=_brake)
+        for k in sorted(delays)
+    }
+    hold = time_to_collision(env, LOOKAHEAD)
+    for k, value in ttc.items():
+        if math.isinf(hold):  # the gate: holding on is safe, the driver is never asked
+            assert math.isinf(value)
+            continue
+        delay = k * dt
+        need = speed * delay + speed**2 / (2 * 5.0)  # 5 m/s^2 at |action| = 1
+        if need < free - speed * dt:
+            assert math.isinf(value), (k, need, free)
+        elif need > free + speed * dt:  # contact: while holding, or braking after the delay
+            rest = free - speed * delay
+            brake = (speed - math.sqrt(max(speed**2 - 10.0 * rest, 0.0))) / 5.0
+            contact = hold if delay >= hold else delay + brake
+            if contact < TAKEOVER.horizon_s - dt:
+                assert math.isfinite(value) and value >= hold - 1e-9, (k, need, free)
+            elif contact > TAKEOVER.horizon_s + dt:
+                assert math.isinf(value), (k, contact)
+    a, b = sorted(delays)
+    assert oracle_risk(env, OracleConfig(model="takeover", takeover_ticks=a), driver=_brake) <= (
+        oracle_risk(env, OracleConfig(model="takeover", takeover_ticks=b), driver=_brake)
+    )
+    env.close()
+
+
+def test_takeover_needs_a_driver_and_is_never_asked_when_holding_on_is_safe():
+    env = _env()
+    _empty_road(env)
+
+    def refuse(view):
+        raise AssertionError("the driver must not be asked: nothing ahead")
+
+    assert time_to_collision(env, TAKEOVER, driver=refuse) == math.inf
+    with pytest.raises(ValueError, match="needs a driver"):
+        time_to_collision(env, TAKEOVER)
+    with pytest.raises(ValueError, match="needs a driver"):
+        oracle_risk(env, LOOKAHEAD, driver=_brake)
+    with pytest.raises(ValueError, match="takeover_ticks"):
+        OracleConfig(model="takeover", takeover_ticks=-1)
+    assert oracle_pairs("model:takeover,takeover_ticks:10") == (
+        ("model", "takeover"),
+        ("takeover_ticks", 10),
+    )
+    with pytest.raises(ValueError, match="takeover_ticks"):
+        oracle_pairs("takeover_ticks:soon")
+    with pytest.raises(ValueError, match="takeover model"):
+        OracleConfig(model="takeover", margin_m=1.0)
+    token = OracleToken(TAKEOVER, driver=_brake).bind(env)
+    assert token.step() == 0.0 and token.driver is _brake
+    env.close()
+
+
+@settings(max_examples=5, deadline=None)
+@given(**STATES, accel=st.floats(0.0, 1.0))
+def test_takeover_by_the_expert_leaves_the_env_and_the_expert_untouched(
+    scenario, seed, ticks, accel
+):
+    """The takeover drives the privileged expert on the copy only: the env, its random
+    generators, its future and the expert's own state on the real ego are those of a twin that
+    never asked, and asking again gives the same value."""
+    from vlaad_plugin.policies.expert import PrivilegedExpert
+
+    expert = PrivilegedExpert(check_every=1)
+    env, twin = _env(scenario, seed), _env(scenario, seed)
+    action = np.array([accel, 0.0], np.float32)
+    for _ in range(ticks):
+        for e in (env, twin):
+            e.step(expert.act(e) if accel > 0.9 else action)  # the expert's state on both egos
+    value = time_to_collision(env, TAKEOVER, driver=expert.act)
+    assert value == math.inf or 0.0 <= value <= TAKEOVER.horizon_s
+    assert time_to_collision(env, TAKEOVER, driver=expert.act) == value
+    mine, theirs = env.unwrapped.vehicle, twin.unwrapped.vehicle
+    slots, twins = getattr(mine, "vlaad_expert", {}), getattr(theirs, "vlaad_expert", {})
+    assert slots.keys() == twins.keys()
+    for key, state in slots.items():  # the expert's speed cap, tick and shadow driver
+        other = twins[key]
+        assert (state["cap"], state["tick"]) == (other["cap"], other["tick"])
+        assert np.array_equal(state["shadow"].position, other["shadow"].position)
+    assert (
+        env.unwrapped.np_random.bit_generator.state == twin.unwrapped.np_random.bit_generator.state
+    )
+    for _ in range(3):
+        for e in (env, twin):
+            e.step(expert.act(e))
     for a, b in zip(env.unwrapped.road.vehicles, twin.unwrapped.road.vehicles, strict=True):
         assert np.array_equal(a.position, b.position) and a.speed == b.speed
     env.close()

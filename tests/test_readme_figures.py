@@ -20,6 +20,8 @@ from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.published import load_results
 from vlaad_plugin.closedloop.report import FORMAT as RESULTS_FORMAT
 from vlaad_plugin.pipeline import lever_results, lever_seeds
+from vlaad_plugin.pipeline.diagnosis import DiagnosisConfig
+from vlaad_plugin.sim.oracle import OracleConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -192,6 +194,18 @@ FRESH_ORACLE_POOLED = [
 SWEEP_TABLE = [(f"TF++ seed {n}", f"tfpp-quick-vehicle-expert-seed{n}") for n in range(3)]
 """The README's threshold sweeps on the fresh routes (``--sweep``: ``sweep-<results stem>``)."""
 SWEEP_POOLED = [("TF++ seeds 0-2", stem) for _, stem in SWEEP_TABLE]
+SWEEP_TAKEOVER = [
+    (
+        f"TF++ seed {n}, takeover after 5 ticks",
+        f"tfpp-quick-oracle-lookahead-expert-seed{n}+takeover",
+    )
+    for n in range(3)
+] + [
+    ("TF++ seed 0, takeover after 10 ticks", "tfpp-quick-oracle-lookahead-expert-seed0+takeover10")
+]
+"""The takeover oracle's shield (``--oracle model:takeover,...``) on the lookahead runs'
+checkpoints, fresh routes: ``sweep-<results stem>+<tag>.json``."""
+SWEEP_TAKEOVER_POOLED = [("TF++ seeds 0-2, takeover", stem) for _, stem in SWEEP_TAKEOVER[:3]]
 SWEEP_FILES = sorted((ROOT / "docs" / "results").glob("sweep-*.json"))
 
 
@@ -203,10 +217,16 @@ def test_sweep_files_recompute_from_their_records(path):
     from vlaad_plugin.closedloop.stats import compare_rows
 
     doc = json.loads(path.read_text())
-    results = load_results(ROOT / "docs" / "results" / f"{path.stem.removeprefix('sweep-')}.json")
+    stem, tagged, _ = path.stem.removeprefix("sweep-").partition("+")  # "+TAG": another oracle
+    results = load_results(ROOT / "docs" / "results" / f"{stem}.json")
     cal = results["config"]["diagnosis"]["shield_calibration"]
     assert doc["safe_action"] == cal["config"]["shield_action"]
     assert not {r["name"] for r in doc["routes"]} & {r["name"] for r in results["routes"]}
+    own = dict(DiagnosisConfig.from_dict(cal["config"]).oracle())
+    if tagged:  # --oracle: a valid oracle other than the run's
+        assert doc["oracle"] != own and OracleConfig(**doc["oracle"])
+    else:  # files before --oracle have none: the run's own
+        assert doc.get("oracle", own) == own
     for row, threshold in doc["thresholds"].items():
         assert row.split("@")[0] in results["rows"] and row == f"{row.split('@')[0]}@{threshold:g}"
     horizon = horizon_ticks(results["config"]["rollout"]["control_hz"])
@@ -251,8 +271,12 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         ("probe_fresh_routes", "fresh-routes", FRESH_HOLD_POOLED, "pooled_table"),
         ("probe_fresh_routes", "fresh-routes", FRESH_ORACLE, "table"),
         ("probe_fresh_routes", "fresh-routes", FRESH_ORACLE_POOLED, "pooled_table"),
+        ("probe_fresh_routes", "fresh-routes", FRESH_ORACLE_POOLED, "scenario_tables"),
         ("probe_fresh_routes", "sweep", SWEEP_TABLE, "table"),
         ("probe_fresh_routes", "sweep", SWEEP_POOLED, "pooled_table"),
+        ("probe_fresh_routes", "sweep", SWEEP_TAKEOVER, "table"),
+        ("probe_fresh_routes", "sweep", SWEEP_TAKEOVER_POOLED, "pooled_table"),
+        ("probe_fresh_routes", "sweep", SWEEP_TAKEOVER_POOLED, "scenario_tables"),
     ],
     ids=[
         "timing",
@@ -263,8 +287,12 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         "fresh-hold-pooled",
         "fresh-oracle",
         "fresh-oracle-pooled",
+        "fresh-oracle-scenarios",
         "sweep",
         "sweep-pooled",
+        "sweep-takeover",
+        "sweep-takeover-pooled",
+        "sweep-takeover-scenarios",
     ],
 )
 def test_readme_shows_the_probe_tables(script, prefix, labelled, printer):

@@ -156,7 +156,8 @@ def _scenario(record: Mapping[str, Any]) -> str:
 def scenario_table(*results: Mapping[str, Any]) -> str:
     """Col/km and DS of every row per scenario (the route configuration's scenario, its variant
     dropped), recomputed from the records with `metrics.aggregate`; a shield row's cell adds its
-    intervention rate there (interventions / ticks of that scenario's episodes). Several results
+    intervention rate there (interventions / ticks of that scenario's episodes; a sweep's rows
+    ``ROW@T`` too). Several results
     (the same rows in each) are pooled: their episodes together."""
     names = [list(_rows(r)) for r in results]
     if not names or any(n != names[0] for n in names):
@@ -177,7 +178,7 @@ def scenario_table(*results: Mapping[str, Any]) -> str:
                 continue
             a = aggregate(mine)
             cell = f"{_fmt(a['col_per_km'], 1)} / {_fmt(a['ds'], 1)}"
-            if row in SHIELD_ROWS:
+            if row.partition("@")[0] in SHIELD_ROWS:  # also a sweep's "ROW@T"
                 logs = [shield_episode(r) for r in mine]
                 if None in logs:
                     raise ValueError(f"scenario_table: a {row} episode has no shield log")
@@ -185,8 +186,15 @@ def scenario_table(*results: Mapping[str, Any]) -> str:
                 overridden = sum(int(log["interventions"]) for log in logs)
                 cell += f" ({_fmt(100 * overridden / ticks if ticks else None, 0)} %)"
             cells.append(cell)
-        lines.append(f"| {ROW_LABELS.get(row, row)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {_row_label(row)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _row_label(row: str) -> str:
+    """A row's label; a sweep's ``"ROW@T"`` is ROW's label "at T"."""
+    base, at, threshold = row.partition("@")
+    label = ROW_LABELS.get(base, base)
+    return f"{label} at {threshold}" if at else label
 
 
 def shield_table(results: Mapping[str, Any]) -> str | None:

@@ -99,7 +99,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=ORACLE_MODELS,
         help="the oracle shield row's oracle, in its calibration and its row: constant_velocity "
         "(the default) or lookahead (highway-env's physics and drivers run 3 s ahead on a copy "
-        "of the road, the ego holding its controls)",
+        "of the road, the ego holding its controls) or takeover (whether the privileged expert "
+        "taking over at the next check would still avoid that contact; use with --shield-action "
+        "expert)",
     )
     parser.add_argument(
         "--scorers",

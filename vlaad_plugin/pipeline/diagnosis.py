@@ -103,7 +103,8 @@ __all__ = [
 ]
 
 ORACLE_PERIOD_TICKS = DEFAULT_RATES.frame_stride
-"""The lookahead oracle shield recomputes its risk every this many ticks (the token's 4 Hz)."""
+"""The lookahead and takeover oracle shields recompute their risk every this many ticks (the
+token's 4 Hz)."""
 CALIBRATION_SEED_BASE = 9_500_000
 """Route seeds of the calibration episodes (disjoint from evaluation routes and policy data)."""
 FALLBACK_THRESHOLD = 0.5
@@ -133,8 +134,8 @@ class DiagnosisConfig(StrictConfig):
             `vlaad_plugin.adapters.shield.SAFE_ACTIONS` (``"brake"``, ``"recover"``,
             ``"follow"``, ``"expert"``).
         shield_oracle: the oracle shield's model, in its calibration and its row
-            (`vlaad_plugin.sim.oracle.MODELS`; the lookahead recomputed at the token's frame
-            rate, `ORACLE_PERIOD_TICKS`).
+            (`vlaad_plugin.sim.oracle.MODELS`; the lookahead and takeover models recomputed at
+            the token's frame rate, `ORACLE_PERIOD_TICKS`).
     """
 
     shield_rule: str = DEFAULT_SHIELD_RULE

@@ -103,7 +103,9 @@ class PipelinePreset(StrictConfig):
         shield_oracle: the oracle of the ``baseline_oracle_shield`` row and of its calibration
             (`vlaad_plugin.sim.oracle.MODELS`): ``"constant_velocity"`` (the default) or
             ``"lookahead"`` (highway-env's physics and drivers run 3 s ahead on a copy of the
-            road, the ego holding its controls; recomputed at the token's frame rate). The
+            road, the ego holding its controls; recomputed at the token's frame rate) or
+            ``"takeover"`` (the lookahead, and whether the privileged expert taking over at the
+            next check would still avoid the contact: meant with ``shield_action="expert"``). The
             ``finetune_oracle`` row keeps the constant-velocity oracle its fine-tuning set
             recorded.
         notes: free-form notes.

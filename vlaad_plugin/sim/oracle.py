@@ -36,6 +36,19 @@ costs a simulation of ``horizon_s`` per call, so `OracleToken` recomputes it eve
 ``period_ticks`` ticks and holds the value in between (4 Hz at the default rates, the token's
 frame rate).
 
+**The takeover model** (``OracleConfig(model="takeover")``) asks what a fallback shield needs
+to know: "if the agent drives on until the next check, can the fallback still avoid the
+crash?" It runs the lookahead (the ego holding its controls); when that predicts no contact,
+the risk is 0. Otherwise it runs a second copy in which the ego holds its controls for
+``takeover_ticks`` control ticks (by default ``period_ticks``: until the next check) and a
+*driver* takes over after that: a callable ``driver(view) -> (2,) action`` in the env's
+continuous action convention, called every control tick with a view of the copy (``road``,
+``vehicle``, ``controlled_vehicles``, ``config``, ``scenario``); the shield passes the
+privileged expert that is its safe action (`vlaad_plugin.adapters.shield.expert_action`).
+``ttc`` is that copy's first contact. A shield on it engages only when a takeover after the
+next check would come too late, the latest moment the fallback can still act, so a tight but
+recoverable moment costs no override.
+
 `OracleToken` puts it behind the `RiskToken` surface the agents call (``reset()``,
 ``step(frame) -> float``, ``ready``, ``stats``); since agents hand their token frames, not the
 env, the token reads the env it was last `OracleToken.bind`-ed to (the shield and the oracle
@@ -53,7 +66,13 @@ from typing import Any
 import numpy as np
 
 from vlaad_plugin.sim.env import beyond_roadside
-from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
+from vlaad_plugin.strict import (
+    StrictConfig,
+    check_choice,
+    check_float,
+    check_int,
+    check_optional_int,
+)
 
 __all__ = [
     "DEFAULT_HORIZON_S",
@@ -69,7 +88,7 @@ __all__ = [
 DEFAULT_HORIZON_S = 3.0
 """The oracle's horizon, and "a collision within the horizon" of the shield's threshold labels
 and false interventions (`vlaad_plugin.closedloop.shield_metrics`)."""
-MODELS = ("constant_velocity", "lookahead")
+MODELS = ("constant_velocity", "lookahead", "takeover")
 """How the oracle predicts the next ``horizon_s`` seconds (see the module docstring)."""
 
 
@@ -86,6 +105,8 @@ class OracleConfig(StrictConfig):
         radius_m: lookahead only: actors farther than this from the ego are left out of the copy.
         period_ticks: `OracleToken` recomputes the risk every this many ticks and holds it in
             between (1: every tick).
+        takeover_ticks: takeover only: control ticks the ego holds its controls before the
+            driver takes over (None: ``period_ticks``, i.e. until the token's next check).
     """
 
     horizon_s: float = DEFAULT_HORIZON_S
@@ -93,6 +114,7 @@ class OracleConfig(StrictConfig):
     model: str = "constant_velocity"
     radius_m: float = 100.0
     period_ticks: int = 1
+    takeover_ticks: int | None = None
 
     def __post_init__(self) -> None:
         check_float(self, "horizon_s", minimum=0.0, inclusive=False)
@@ -100,9 +122,10 @@ class OracleConfig(StrictConfig):
         check_choice(self, "model", MODELS)
         check_float(self, "radius_m", minimum=0.0, inclusive=False)
         check_int(self, "period_ticks", minimum=1)
-        if self.model == "lookahead" and self.margin_m:
+        check_optional_int(self, "takeover_ticks", minimum=0)
+        if self.model != "constant_velocity" and self.margin_m:
             raise ValueError(
-                "OracleConfig.margin_m: the lookahead model uses highway-env's own collision "
+                f"OracleConfig.margin_m: the {self.model} model uses highway-env's own collision "
                 f"test and takes no margin; got margin_m={self.margin_m}"
             )
 
@@ -119,7 +142,8 @@ def oracle_pairs(spec: str) -> tuple[tuple[str, Any], ...]:
                 f"oracle spec {spec!r}: expected KEY:VALUE items with KEY one of "
                 f"{[f.name for f in dataclasses.fields(OracleConfig)]}, got {item!r}"
             )
-        kind = type(getattr(defaults, key))
+        default = getattr(defaults, key)
+        kind = int if default is None else type(default)  # the optional fields are counts
         try:
             value = kind(text)
         except ValueError as err:
@@ -164,14 +188,18 @@ def _axis_window(p: np.ndarray, v: np.ndarray, bound: np.ndarray) -> tuple[np.nd
     return lo, hi
 
 
-def time_to_collision(env: Any, config: OracleConfig | None = None, vehicle: Any = None) -> float:
-    """Seconds until the ego's box first overlaps an actor's under constant velocities.
+def time_to_collision(
+    env: Any, config: OracleConfig | None = None, vehicle: Any = None, driver: Any = None
+) -> float:
+    """Seconds until the ego's box first overlaps an actor's, under the config's model.
 
     Args:
         env: a `vlaad_plugin.sim.make_env` env (or its unwrapped highway-env env).
-        config: the horizon and margin (default `OracleConfig()`).
+        config: the model, horizon and margin (default `OracleConfig()`: constant velocities).
         vehicle: whose time to collision (default: the env's ego, ``unwrapped.vehicle``; any
             other controlled vehicle of a multi-agent env).
+        driver: the takeover model's driver (module docstring); required by it, refused by the
+            other models.
 
     Returns:
         The time to collision in ``[0, horizon_s]``, or ``inf`` when no contact is predicted
@@ -181,8 +209,24 @@ def time_to_collision(env: Any, config: OracleConfig | None = None, vehicle: Any
     config = config or OracleConfig()
     u = env.unwrapped if hasattr(env, "unwrapped") else env
     ego = u.vehicle if vehicle is None else vehicle
+    if (driver is not None) != (config.model == "takeover"):
+        raise ValueError(
+            f"time_to_collision: the takeover model needs a driver and the others take none; "
+            f"got model={config.model!r}, driver={driver!r}"
+        )
     if config.model == "lookahead":
         return _lookahead_ttc(u, ego, config)
+    if config.model == "takeover":
+        if math.isinf(_lookahead_ttc(u, ego, config)):
+            return math.inf  # holding on is safe: nothing for the fallback to avoid
+        if not hasattr(u.action_type, "get_action"):
+            raise ValueError(
+                "time_to_collision: the takeover model drives one continuous-action ego; got "
+                f"action type {type(u.action_type).__name__}"
+            )
+        # The scenario as the expert reads it off the env it is handed (`make_env`'s wrapper).
+        view = _View(getattr(env, "scenario", None), u.config)
+        return _lookahead_ttc(u, ego, config, driver=driver, view=view)
     actors = _actors(u, ego)
     if not actors:
         return math.inf
@@ -197,8 +241,24 @@ def time_to_collision(env: Any, config: OracleConfig | None = None, vehicle: Any
     return float(hits.min()) if hits.size else math.inf
 
 
-def _lookahead_ttc(u: Any, ego: Any, config: OracleConfig) -> float:
-    """The lookahead model's time to collision (module docstring): a copy of the road, run on."""
+class _View:
+    """What the takeover driver sees of a copy of the road (the env surface the expert reads)."""
+
+    def __init__(self, scenario: Any, config: Any) -> None:
+        self.scenario, self.config = scenario, config
+        self.road: Any = None
+        self.vehicle: Any = None
+
+    @property
+    def controlled_vehicles(self) -> list[Any]:
+        return [self.vehicle]
+
+
+def _lookahead_ttc(
+    u: Any, ego: Any, config: OracleConfig, driver: Any = None, view: _View | None = None
+) -> float:
+    """The lookahead model's time to collision (module docstring): a copy of the road, run on;
+    with ``driver``, it drives the ego's copy from control tick ``takeover_ticks`` on."""
     if ego.crashed:
         return 0.0
     road = u.road
@@ -215,7 +275,14 @@ def _lookahead_ttc(u: Any, ego: Any, config: OracleConfig) -> float:
     twin = memo[id(ego)]  # the ego's copy
     sim_hz = float(u.config["simulation_frequency"])
     per_tick = max(1, int(sim_hz // float(u.config["policy_frequency"])))
+    if driver is not None:
+        view.road, view.vehicle = sim, twin
+        action_type = u.action_type
+        takeover = config.period_ticks if config.takeover_ticks is None else config.takeover_ticks
     for k in range(1, int(round(config.horizon_s * sim_hz)) + 1):
+        tick, sub = divmod(k - 1, per_tick)  # control tick of this sub-step (from 0)
+        if driver is not None and sub == 0 and tick >= takeover:
+            twin.act(action_type.get_action(np.asarray(driver(view), dtype=np.float64)))
         sim.act()  # the ego's copy keeps its stored action; every IDM driver decides anew
         sim.step(1.0 / sim_hz)
         if twin.crashed or (k % per_tick == 0 and beyond_roadside(twin) is not None):
@@ -227,10 +294,12 @@ def _distance(a: Any, ego: Any) -> float:
     return float(np.hypot(*(np.asarray(a.position) - np.asarray(ego.position))))
 
 
-def oracle_risk(env: Any, config: OracleConfig | None = None, vehicle: Any = None) -> float:
+def oracle_risk(
+    env: Any, config: OracleConfig | None = None, vehicle: Any = None, driver: Any = None
+) -> float:
     """``clip(1 - ttc / horizon_s, 0, 1)`` of `time_to_collision` (see the module docstring)."""
     config = config or OracleConfig()
-    ttc = time_to_collision(env, config, vehicle)
+    ttc = time_to_collision(env, config, vehicle, driver)
     if math.isinf(ttc):
         return 0.0
     return float(min(1.0, max(0.0, 1.0 - ttc / config.horizon_s)))
@@ -240,15 +309,17 @@ class OracleToken:
     """`oracle_risk` behind the `RiskToken` surface agents call (one stream).
 
     Args:
-        config: the oracle's horizon and margin.
+        config: the oracle's model, horizon and margin.
+        driver: the takeover model's driver (`time_to_collision`).
 
     ``bind(env)`` before the agent acts each tick (the agent hands ``step`` a frame, which the
     oracle ignores); ``step`` returns the bound env's current `oracle_risk`, recomputed on the
     first tick of an episode and every ``config.period_ticks`` ticks after it, held in between.
     """
 
-    def __init__(self, config: OracleConfig | None = None) -> None:
+    def __init__(self, config: OracleConfig | None = None, driver: Any = None) -> None:
         self.config = config or OracleConfig()
+        self.driver = driver
         self.env: Any = None
         self._stats = {"ticks": 0}
         self._since = 0  # ticks since the held risk was computed (0: compute on the next step)
@@ -281,7 +352,7 @@ class OracleToken:
             )
         self._stats["ticks"] += 1
         if self._since == 0:
-            self._held = oracle_risk(self.env, self.config)
+            self._held = oracle_risk(self.env, self.config, driver=self.driver)
         self._since = (self._since + 1) % self.config.period_ticks
         return self._held
 
