@@ -5,7 +5,9 @@
     ./run python benchmarks/probe_fresh_routes.py RUN --seed-base N --sweep 0.8,0.9 [--out F.json]
         [--oracle model:lookahead,period_ticks:5]
     ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...] [--pool]
-        [--scenarios]
+        [--scenarios] [--gate motorway+roundabout] [--gate-by road|scenario]
+    ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...]
+        --choose-gate 0.1 [--gate-by road|scenario]
 
 RUN is a finished `vlaad demo` run directory (any stack) with shield rows. Its pretrained policy,
 alone and behind each shield row (the threshold the run calibrated on the training
@@ -32,6 +34,15 @@ keeps the threshold it calibrated, so the line has none, unless all share it, as
 With ``--scenarios``, the ``--table`` files that share a label are one per-scenario table
 instead (`vlaad_plugin.closedloop.tables.scenario_table` of their episodes together: Col/km /
 DS per row and scenario, and the share of each shield row's ticks overridden there).
+
+With ``--gate a+b``, each file's shield rows are switched on only on road types ``a`` and ``b``
+(rows ``ROW[a+b]``, `vlaad_plugin.closedloop.scenario_gate.gate`: the shield row's episodes
+there, the baseline's elsewhere; exact, since each episode is its own simulation), before any
+of the tables above; ``--gate-by scenario`` names scenarios instead (privileged: a blocked
+motorway is its own scenario). ``--choose-gate BUDGET`` prints, per label (its files pooled) and
+shield row, the gate with the fewest collisions per km whose overrides fit the budget, chosen on
+those files (`scenario_gate.choose_gate`), and the next best: choose on one set of routes, then
+``--gate`` it on another.
 """
 
 from __future__ import annotations
@@ -46,8 +57,10 @@ from typing import Any
 from vlaad_plugin import recipes
 from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.published import add_probe_arguments, print_labelled_table, write_probe
+from vlaad_plugin.closedloop.report import FORMAT as RESULTS_FORMAT
 from vlaad_plugin.closedloop.rollout import RolloutConfig, evaluate
-from vlaad_plugin.closedloop.routes import make_routes
+from vlaad_plugin.closedloop.routes import ROUTE_SEED_BASE, make_routes
+from vlaad_plugin.closedloop.scenario_gate import GATE_KEYS, choose_gate, gate, gate_label
 from vlaad_plugin.closedloop.seeds import pooled_rows
 from vlaad_plugin.closedloop.shield_metrics import horizon_ticks, intervention_summary
 from vlaad_plugin.closedloop.stats import compare_rows
@@ -127,6 +140,41 @@ def probe(
     }
 
 
+def own_routes(results: dict[str, Any]) -> dict[str, Any]:
+    """A demo run's results as the probe of its own evaluation routes (what `probe` drives at the
+    run's route seeds, episode for episode): its baseline and shield rows, as ``--table`` reads."""
+    config = results["config"]
+    calibration = config["diagnosis"]["shield_calibration"]
+    shield = DiagnosisConfig.from_dict(calibration["config"])
+    kinds = dict(SHIELD_ROWS)
+    rows = [row for row in results["rows"] if row in kinds]  # in the run's order
+    if not rows:
+        raise ValueError("a demo results file without shield rows")
+    records = {name: results["rows"][name] for name in ["baseline", *rows]}
+    horizon = horizon_ticks(RolloutConfig.from_dict(config["rollout"]).control_hz)
+    return {
+        "run": None,
+        "pipeline_seed": config["seed"],
+        "seed_base": ROUTE_SEED_BASE,
+        "routes": results["routes"],
+        "seeds": results["seeds"],
+        "safe_action": shield.shield_action,
+        "oracle": dict(shield.oracle()),
+        "thresholds": {row: calibration[kinds[row]]["used"] for row in rows},
+        "command": config["command"],
+        **summarize(records, rows, horizon),
+        "records": records,
+    }
+
+
+def as_probes(labelled: Sequence[tuple[str, dict[str, Any]]]) -> list[tuple[str, Any]]:
+    """``--table`` items, a demo's own results file (``vlaad-closedloop-results``) read as the
+    probe of its own routes (`own_routes`)."""
+    return [
+        (label, own_routes(f) if f.get("format") == RESULTS_FORMAT else f) for label, f in labelled
+    ]
+
+
 def summarize(
     records: dict[str, list[dict[str, Any]]], rows: Sequence[str], horizon: int
 ) -> dict[str, Any]:
@@ -145,6 +193,21 @@ def pool(found: Sequence[dict[str, Any]]) -> dict[str, Any]:
     one: (pipeline seed, route) pairs (`seeds.pooled_rows`); the thresholds are left out (None)
     unless every probe drove the same ones (a ``--sweep``)."""
     first = found[0]
+    records, shields = pooled_records(found)
+    horizon = first["interventions"][shields[0]]["horizon_ticks"]
+    same = all(f["thresholds"] == first["thresholds"] for f in found)  # e.g. one --sweep
+    return {
+        "safe_action": first["safe_action"],
+        "oracle": first.get("oracle", {}),
+        "thresholds": dict(first["thresholds"]) if same else dict.fromkeys(shields),
+        **summarize(records, shields, horizon),
+    }
+
+
+def pooled_records(found: Sequence[dict[str, Any]]) -> tuple[dict[str, Any], list[str]]:
+    """The episode records of probes at different pipeline seeds on the same fresh routes and
+    seeds, each route renamed per seed (`seeds.pooled_rows`), and their shield rows."""
+    first = found[0]
     shields = list(first["thresholds"])
     pipeline_seeds = [f.get("pipeline_seed") for f in found]
     if None in pipeline_seeds or len(set(pipeline_seeds)) != len(found):
@@ -156,15 +219,67 @@ def pool(found: Sequence[dict[str, Any]]) -> dict[str, Any]:
         if list(f["thresholds"]) != shields:
             raise ValueError(f"probe of seed {f['pipeline_seed']}: other shield rows")
     runs = [{"config": {"seed": f["pipeline_seed"]}, "rows": f["records"]} for f in found]
-    horizon = first["interventions"][shields[0]]["horizon_ticks"]
-    records = pooled_rows(runs, ["baseline", *shields])
-    same = all(f["thresholds"] == first["thresholds"] for f in found)  # e.g. one --sweep
-    return {
-        "safe_action": first["safe_action"],
-        "oracle": first.get("oracle", {}),
-        "thresholds": dict(first["thresholds"]) if same else dict.fromkeys(shields),
-        **summarize(records, shields, horizon),
+    return pooled_rows(runs, ["baseline", *shields]), shields
+
+
+def gated(found: dict[str, Any], on: Sequence[str], by: str = "road") -> dict[str, Any]:
+    """A probe with each shield row ``ROW`` switched on only on the roads ``on`` (`scenario_gate`:
+    row ``ROW[a+b]``, composed from its own and the baseline's episodes), figures recomputed."""
+    base = found["records"]["baseline"]
+    names = {row: gate_label(row, on) for row in found["thresholds"]}
+    records = {
+        "baseline": base,
+        **{names[row]: gate(found["records"][row], base, on, by) for row in names},
     }
+    horizon = next(iter(found["interventions"].values()))["horizon_ticks"]
+    return {
+        **found,
+        "thresholds": {names[row]: t for row, t in found["thresholds"].items()},
+        "records": records,
+        **summarize(records, list(names.values()), horizon),
+    }
+
+
+def gate_choices(
+    labelled: Sequence[tuple[str, dict[str, Any]]], budget: float, by: str = "road"
+) -> str:
+    """Per label (its probes pooled, `pooled_records`) and shield row, where a shield gated by
+    road (``by``) would be on at ``budget`` (`scenario_gate.choose_gate`), chosen on them."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for label, found in labelled:
+        groups.setdefault(label, []).append(found)
+    lines = [
+        f"| probes | shield row | on (overrides <= {100 * budget:g} %) | overrides "
+        "| Col/km: baseline → gated | next best |",
+        "|---|---|---|---:|---:|---|",
+    ]
+    for label, group in groups.items():
+        records, shields = pooled_records(group)
+        base = aggregate(records["baseline"])["col_per_km"]
+        for row in shields:
+            chosen = choose_gate(records[row], records["baseline"], budget, by)
+            fits = sorted(
+                (c for c in chosen["candidates"] if c["overridden"] <= budget),
+                key=lambda c: (c["col_per_km"], c["overridden"]),
+            )
+            runner = fits[1] if len(fits) > 1 else None
+            lines.append(
+                f"| {label} | {row} | {_on(chosen)} | {100 * chosen['overridden']:.1f} % "
+                f"| {base:.2f} → {chosen['col_per_km']:.2f} "
+                f"({100 * (chosen['col_per_km'] / base - 1):+.0f} %) "
+                f"| {_on(runner) if runner else '–'}"
+                + (
+                    f": {100 * runner['overridden']:.1f} %, {runner['col_per_km']:.2f}"
+                    if runner
+                    else ""
+                )
+                + " |"
+            )
+    return "\n".join(lines)
+
+
+def _on(candidate: dict[str, Any]) -> str:
+    return ", ".join(candidate["on"]) or "nowhere (the baseline)"
 
 
 def pooled_labelled(labelled: Sequence[tuple[str, dict[str, Any]]]) -> list[tuple[str, Any]]:
@@ -250,11 +365,45 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="the oracle shield's OracleConfig fields (e.g. model:lookahead,period_ticks:5); "
         "default: the oracle the run calibrated (vlaad demo --shield-oracle)",
     )
+    parser.add_argument(
+        "--gate",
+        default="",
+        metavar="ROAD[+ROAD]",
+        help="with --table: each shield row switched on only on these road types (rows "
+        "ROW[a+b], composed from the probe's own episodes: the baseline's elsewhere)",
+    )
+    parser.add_argument(
+        "--gate-by",
+        choices=sorted(GATE_KEYS),
+        default="road",
+        help="what --gate and --choose-gate name: the road type (default; a map knows it) or the "
+        "scenario (privileged: it tells a blocked motorway from a free one)",
+    )
+    parser.add_argument(
+        "--choose-gate",
+        type=float,
+        default=None,
+        metavar="BUDGET",
+        help="with --table: the scenarios to gate each shield row on, chosen on these files "
+        "(pooled per label): the fewest collisions per km at overrides <= BUDGET (e.g. 0.1)",
+    )
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     if args.table:
+        if args.choose_gate is not None:
+            budget = args.choose_gate
+            return print_labelled_table(
+                parser, args.table, lambda lab: gate_choices(as_probes(lab), budget, args.gate_by)
+            )
         printer = scenario_tables if args.scenarios else pooled_table if args.pool else table
-        return print_labelled_table(parser, args.table, printer)
+        on = [s for s in args.gate.split("+") if s]
+        return print_labelled_table(
+            parser,
+            args.table,
+            lambda lab: printer(
+                [(k, gated(f, on, args.gate_by) if on else f) for k, f in as_probes(lab)]
+            ),
+        )
     if args.run is None or args.seed_base is None:
         parser.error("a run directory and --seed-base are needed (or --table)")
     rows = [r for r in args.rows.split(",") if r]

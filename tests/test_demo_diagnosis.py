@@ -349,6 +349,12 @@ def test_fresh_routes_probe_reproduces_the_run_on_its_own_routes(tfpp_run):
         "baseline_oracle_shield": cal["oracle"]["used"],
         "baseline_shield": cal["token"]["used"],
     }
+    # the run's results file read as that probe (--table of a demo's results): the same figures
+    own = json.loads(json.dumps(bench.own_routes(results)))
+    for key in ("rows", "thresholds", "interventions", "routes", "seeds", "oracle"):
+        assert own[key] == json.loads(json.dumps(same[key])), key
+    by_row = sorted(json.loads(json.dumps(same["wilcoxon"])), key=lambda t: t["a"])
+    assert sorted(own["wilcoxon"], key=lambda t: t["a"]) == by_row
     fresh = bench.probe(tfpp_run, 9_800_000, rows[:1], workers=1, progress=False)
     assert fresh["routes"] != results["routes"] and set(fresh["rows"]) == {"baseline", rows[0]}
     with pytest.raises(SystemExit, match="no shield row"):

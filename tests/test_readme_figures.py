@@ -308,6 +308,74 @@ def test_readme_shows_the_probe_tables(script, prefix, labelled, printer):
         assert f"{label}=docs/results/{prefix}-{stem}.json" in readme
 
 
+GATE_CHOICE = [
+    (f"TF++ seeds 0-2, {label}", f"{prefix}-tfpp-quick-{kind}-expert-seed{n}{tag}")
+    for label, prefix, kind, tag in (
+        ("constant velocity", "fresh-routes", "oracle-cv", ""),
+        ("lookahead", "fresh-routes", "oracle-lookahead", ""),
+        ("takeover", "sweep", "oracle-lookahead", "+takeover"),
+        ("token shield runs", "fresh-routes", "vehicle", ""),
+    )
+    for n in range(3)
+]
+"""The probes the README's road gates are chosen on (``--choose-gate``): the fresh routes."""
+
+
+def _gate_files(label: str, stem: str) -> list[tuple[str, str]]:
+    return [(label, stem.format(n=n)) for n in range(3)]
+
+
+CV_EVAL = _gate_files(
+    "TF++ seeds 0-2, constant velocity, evaluation routes", "tfpp-quick-oracle-cv-expert-seed{n}"
+)
+LA_EVAL = _gate_files(
+    "TF++ seeds 0-2, lookahead, evaluation routes", "tfpp-quick-oracle-lookahead-expert-seed{n}"
+)
+RERUN_EVAL = _gate_files(
+    "TF++ seeds 0-2, constant velocity, re-run, evaluation routes",
+    "tfpp-quick-oracle-cv-expert-rerun-seed{n}",
+)
+CV_NEW = _gate_files(
+    "TF++ seeds 0-2, constant velocity, re-run, routes from 9600000",
+    "fresh-routes-tfpp-quick-oracle-cv-expert-rerun-seed{n}",
+)
+GATE_TABLES = [
+    ("choose", GATE_CHOICE, "road", None),
+    ("choose", GATE_CHOICE, "scenario", None),
+    ("gate", CV_EVAL, "road", ["intersection", "roundabout"]),
+    ("gate", LA_EVAL, "road", ["roundabout"]),
+    ("gate", CV_EVAL, "scenario", ["highway"]),
+    ("choose", CV_EVAL + LA_EVAL, "road", None),
+    ("pool", RERUN_EVAL + CV_NEW, "road", None),
+    ("gate", RERUN_EVAL + CV_NEW, "road", ["intersection", "roundabout"]),
+    ("gate", RERUN_EVAL + CV_NEW, "scenario", ["highway"]),
+]
+"""The README's gate tables: (what, the files as LABEL, stem, gate by, the gate or None)."""
+
+
+@pytest.mark.parametrize(("what", "labelled", "by", "on"), GATE_TABLES)
+def test_readme_shows_the_gate_tables_and_their_commands(what, labelled, by, on):
+    bench = benchmark("probe_fresh_routes")
+    docs = ROOT / "docs" / "results"
+    found = bench.as_probes(
+        [(label, json.loads((docs / f"{stem}.json").read_text())) for label, stem in labelled]
+    )
+    if what == "choose":
+        table = bench.gate_choices(found, 0.1, by)
+    elif what == "pool":
+        table = bench.pooled_table(found)
+    else:
+        table = bench.pooled_table([(label, bench.gated(f, on, by)) for label, f in found])
+    readme = (ROOT / "README.md").read_text()
+    assert table in readme, f"README.md does not show the gate table:\n{table}"
+    flat = " ".join(readme.replace("\\\n", " ").split())
+    for label, stem in labelled:
+        assert f"{label}=docs/results/{stem}.json" in flat
+    if what != "pool":
+        option = "--choose-gate 0.1" if on is None else f"--gate {'+'.join(on)}"
+        assert option + (" --gate-by scenario" if by == "scenario" else "") in flat
+
+
 SCENARIO_TABLES = [
     [f"tfpp-quick-{kind}-expert-seed{n}" for n in range(3)]
     for kind in ("vehicle", "oracle-lookahead", "oracle-cv")

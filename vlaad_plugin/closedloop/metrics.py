@@ -58,6 +58,7 @@ __all__ = [
     "driving_score",
     "episode_record",
     "aggregate",
+    "scenario_of",
 ]
 
 # Leaderboard 2.1 severity coefficients c_j in P = 1 / (1 + sum c_j n_j).
@@ -211,6 +212,11 @@ def episode_record(
         "driving_score": driving_score(rc, penalty),
         **extra,
     }
+
+
+def scenario_of(record: Mapping[str, Any]) -> str:
+    """``"merge"`` of an episode on ``"merge/v3@9000001"`` (its record's scenario, else route)."""
+    return str(record.get("scenario") or record["route"].split("@")[0]).split("/")[0]
 
 
 def aggregate(records: list[Mapping[str, Any]]) -> dict[str, Any]:

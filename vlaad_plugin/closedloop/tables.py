@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from vlaad_plugin.closedloop.metrics import aggregate
+from vlaad_plugin.closedloop.metrics import aggregate, scenario_of
 from vlaad_plugin.closedloop.shield_metrics import (
     first_contact_s,
     horizon_ticks,
@@ -148,11 +148,6 @@ def shield_summaries(results: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     }
 
 
-def _scenario(record: Mapping[str, Any]) -> str:
-    """``"merge"`` of an episode on ``"merge/v3@9000001"`` (its record's scenario, else route)."""
-    return str(record.get("scenario") or record["route"].split("@")[0]).split("/")[0]
-
-
 def scenario_table(*results: Mapping[str, Any]) -> str:
     """Col/km and DS of every row per scenario (the route configuration's scenario, its variant
     dropped), recomputed from the records with `metrics.aggregate`; a shield row's cell adds its
@@ -163,7 +158,7 @@ def scenario_table(*results: Mapping[str, Any]) -> str:
     if not names or any(n != names[0] for n in names):
         raise ValueError(f"scenario_table: expected results with the same rows, got {names}")
     rows = {row: [rec for r in results for rec in r["rows"][row]] for row in names[0]}
-    scenarios = sorted({_scenario(rec) for recs in rows.values() for rec in recs})
+    scenarios = sorted({scenario_of(rec) for recs in rows.values() for rec in recs})
     lines = [
         "| row | " + " | ".join(scenarios) + " |",
         "|---|" + "---:|" * len(scenarios),
@@ -172,13 +167,13 @@ def scenario_table(*results: Mapping[str, Any]) -> str:
         cells = []
         for scenario in scenarios:
             # [episodes of the row in this scenario]
-            mine = [r for r in records if _scenario(r) == scenario]
+            mine = [r for r in records if scenario_of(r) == scenario]
             if not mine:
                 cells.append("–")
                 continue
             a = aggregate(mine)
             cell = f"{_fmt(a['col_per_km'], 1)} / {_fmt(a['ds'], 1)}"
-            if row.partition("@")[0] in SHIELD_ROWS:  # also a sweep's "ROW@T"
+            if row.partition("[")[0].partition("@")[0] in SHIELD_ROWS:  # also "ROW@T", "ROW[a]"
                 logs = [shield_episode(r) for r in mine]
                 if None in logs:
                     raise ValueError(f"scenario_table: a {row} episode has no shield log")
@@ -191,10 +186,13 @@ def scenario_table(*results: Mapping[str, Any]) -> str:
 
 
 def _row_label(row: str) -> str:
-    """A row's label; a sweep's ``"ROW@T"`` is ROW's label "at T"."""
-    base, at, threshold = row.partition("@")
+    """A row's label; a sweep's ``"ROW@T"`` is ROW's label "at T", and a row gated on some
+    scenarios (`scenario_gate.gate_label`: ``"ROW[a+b]"``) adds "on a, b"."""
+    name, bracket, gated = row.partition("[")
+    base, at, threshold = name.partition("@")
     label = ROW_LABELS.get(base, base)
-    return f"{label} at {threshold}" if at else label
+    label = f"{label} at {threshold}" if at else label
+    return f"{label} on {', '.join(gated.rstrip(']').split('+'))}" if bracket else label
 
 
 def shield_table(results: Mapping[str, Any]) -> str | None:
