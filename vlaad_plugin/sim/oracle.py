@@ -225,8 +225,7 @@ def time_to_collision(
                 f"action type {type(u.action_type).__name__}"
             )
         # The scenario as the expert reads it off the env it is handed (`make_env`'s wrapper).
-        view = _View(getattr(env, "scenario", None), u.config)
-        return _lookahead_ttc(u, ego, config, driver=driver, view=view)
+        return _lookahead_ttc(u, ego, config, driver, getattr(env, "scenario", None))
     actors = _actors(u, ego)
     if not actors:
         return math.inf
@@ -244,10 +243,8 @@ def time_to_collision(
 class _View:
     """What the takeover driver sees of a copy of the road (the env surface the expert reads)."""
 
-    def __init__(self, scenario: Any, config: Any) -> None:
-        self.scenario, self.config = scenario, config
-        self.road: Any = None
-        self.vehicle: Any = None
+    def __init__(self, road: Any, vehicle: Any, config: Any, scenario: Any) -> None:
+        self.road, self.vehicle, self.config, self.scenario = road, vehicle, config, scenario
 
     @property
     def controlled_vehicles(self) -> list[Any]:
@@ -255,7 +252,7 @@ class _View:
 
 
 def _lookahead_ttc(
-    u: Any, ego: Any, config: OracleConfig, driver: Any = None, view: _View | None = None
+    u: Any, ego: Any, config: OracleConfig, driver: Any = None, scenario: Any = None
 ) -> float:
     """The lookahead model's time to collision (module docstring): a copy of the road, run on;
     with ``driver``, it drives the ego's copy from control tick ``takeover_ticks`` on."""
@@ -276,7 +273,7 @@ def _lookahead_ttc(
     sim_hz = float(u.config["simulation_frequency"])
     per_tick = max(1, int(sim_hz // float(u.config["policy_frequency"])))
     if driver is not None:
-        view.road, view.vehicle = sim, twin
+        view = _View(sim, twin, u.config, scenario)
         action_type = u.action_type
         takeover = config.period_ticks if config.takeover_ticks is None else config.takeover_ticks
     for k in range(1, int(round(config.horizon_s * sim_hz)) + 1):
