@@ -21,6 +21,9 @@ The decision is `vlaad_plugin.shield.RiskShield`'s (threshold, hysteresis, minim
 threshold the agent's action passes through untouched (the same object). The risk source is a
 `RiskToken` (``step(frame)``) or an env-bound one (``bind(env)`` then ``step``: the oracle,
 `vlaad_plugin.sim.oracle.OracleToken`, and the placebo, `vlaad_plugin.placebo.PlaceboToken`).
+The agent acts first each tick; a source with ``propose(action)`` is handed that action before
+it is stepped, so it can judge the proposal itself (the brake oracle: a safety filter that
+engages only when the agent's action leaves no room to brake).
 
 Example (TF++; any closed-loop agent the same way)::
 
@@ -291,6 +294,11 @@ class ShieldedRisk:
         if bind is not None:
             bind(env)
 
+    def propose(self, action: Any) -> None:
+        """Hand the agent's proposed action of this tick to a source that reads it (the brake
+        oracle, `vlaad_plugin.sim.oracle.OracleToken.propose`); others ignore it."""
+        _propose(self.source, action)
+
     def reset(self, *args: Any, **kwargs: Any) -> None:
         """A new episode: the source, the shield's state and the episode log start afresh."""
         self.source.reset(*args, **kwargs)
@@ -325,13 +333,21 @@ class ShieldedRisk:
         return risk
 
 
+def _propose(source: Any, action: Any) -> None:
+    propose = getattr(source, "propose", None)
+    if propose is not None:
+        propose(action)
+
+
 class ShieldedAgent:
     """A closed-loop agent (``reset()`` / ``act(env, frame)``) behind a risk shield.
 
     Args:
         agent: the agent (or a callable ``agent(env, frame)``); it is called on every tick, also
             while the shield is engaged, so its own state (controllers, action queues, its own
-            token) runs on as without the shield.
+            token) runs on as without the shield. It acts first; its action is then proposed to
+            the risk source (read by the brake oracle, ignored by the others) and the source is
+            stepped, so the shield decides on this tick's proposal.
         risk: the shield's risk source (a `RiskToken`, or an env-bound `OracleToken`).
         config: a `ShieldConfig` (or a `RiskShield`); choose its threshold on training
             configurations.
@@ -370,9 +386,10 @@ class ShieldedAgent:
 
     def act(self, env: Any, frame: Any) -> Any:
         self.token.bind(env)
-        self.token.step(frame)  # updates the shield (through the rollout's timer, if any)
         act = self.agent.act if hasattr(self.agent, "act") else self.agent
         action = act(env, frame)
+        self.token.propose(action)
+        self.token.step(frame)  # updates the shield (through the rollout's timer, if any)
         return self.safe_action(action, env) if self.shield.engaged else action
 
 
@@ -463,6 +480,10 @@ class RiskTraces:
             source.reset(*args, **kwargs)
         self.traces = {k: [] for k in self.sources}
 
+    def propose(self, action: Any) -> None:
+        for source in self.sources.values():
+            _propose(source, action)
+
     @property
     def stats(self) -> dict[str, Any]:
         return {"traces": {k: [round(r, 5) for r in v] for k, v in self.traces.items()}}
@@ -497,9 +518,11 @@ class TracedAgent:
 
     def act(self, env: Any, frame: Any) -> Any:
         self.token.bind(env)
-        self.token.step(frame)
         act = self.agent.act if hasattr(self.agent, "act") else self.agent
-        return act(env, frame)
+        action = act(env, frame)
+        self.token.propose(action)
+        self.token.step(frame)
+        return action
 
 
 @dataclass(frozen=True)

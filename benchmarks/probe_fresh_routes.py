@@ -3,7 +3,7 @@
     ./run python benchmarks/probe_fresh_routes.py RUN --seed-base N
         [--rows baseline_oracle_shield,baseline_shield] [--workers 2] [--out F.json]
     ./run python benchmarks/probe_fresh_routes.py RUN --seed-base N --sweep 0.8,0.9 [--out F.json]
-        [--oracle model:lookahead,period_ticks:5]
+        [--oracle model:lookahead,period_ticks:5] [--hold TICKS] [--action brake]
     ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...] [--pool]
         [--scenarios] [--gate motorway+roundabout] [--gate-by road|scenario]
     ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...]
@@ -25,7 +25,10 @@ sweep characterises; it chooses nothing (the rows' thresholds stay the calibrate
 The oracle shield reads the oracle its run calibrated (``vlaad demo --shield-oracle``). With
 ``--oracle KEY:VALUE,...`` it reads an oracle with those `vlaad_plugin.sim.oracle.OracleConfig`
 fields instead (e.g. ``model:lookahead,period_ticks:5``); unless that is the run's own, the
-thresholds then come from ``--sweep``, since the run calibrated none for it.
+thresholds then come from ``--sweep``, since the run calibrated none for it. ``--hold TICKS``
+and ``--action NAME`` (a `vlaad_plugin.adapters.shield.SAFE_ACTIONS` name) change the shields'
+minimum hold and safe action the same way, with ``--sweep`` (the brake filter, for one, is
+asked on every tick and holds one: ``--oracle model:brake,horizon_s:6,proposal:true --hold 1``).
 
 With ``--pool``, the ``--table`` files that share a label are one line per shield row: runs of
 one stack at different pipeline seeds on the same fresh routes, each (pipeline seed, route) its
@@ -48,6 +51,7 @@ those files (`scenario_gate.choose_gate`), and the next best: choose on one set 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -55,6 +59,7 @@ from pathlib import Path
 from typing import Any
 
 from vlaad_plugin import recipes
+from vlaad_plugin.adapters.shield import SAFE_ACTIONS
 from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.published import add_probe_arguments, print_labelled_table, write_probe
 from vlaad_plugin.closedloop.report import FORMAT as RESULTS_FORMAT
@@ -79,6 +84,8 @@ def probe(
     progress: bool = True,
     sweep: Sequence[float] = (),
     oracle: tuple[tuple[str, Any], ...] | None = None,
+    hold_ticks: int | None = None,
+    action: str | None = None,
 ) -> dict[str, Any]:
     results = json.loads((run / "results.json").read_text())
     recipe = recipes.get(results["policy"])
@@ -89,6 +96,20 @@ def probe(
         raise SystemExit(f"{run}: no shield row(s) {unknown} (shield rows: {list(kinds)})")
     calibration = config["diagnosis"]["shield_calibration"]
     shield = DiagnosisConfig.from_dict(calibration["config"])  # hold, safe action, oracle
+    if hold_ticks is not None and hold_ticks != shield.shield_min_hold_ticks:
+        if not sweep:
+            raise ValueError(
+                "--hold: the run calibrated its thresholds at a hold of "
+                f"{shield.shield_min_hold_ticks} ticks; give the thresholds to drive with --sweep"
+            )
+        shield = dataclasses.replace(shield, shield_min_hold_ticks=hold_ticks)
+    if action is not None and action != shield.shield_action:
+        if not sweep:
+            raise ValueError(
+                f"--action: the run calibrated its thresholds with the {shield.shield_action!r} "
+                "safe action; give the thresholds to drive with --sweep"
+            )
+        shield = dataclasses.replace(shield, shield_action=action)
     own = shield.oracle()  # the oracle it calibrated
     if oracle is None:
         oracle = own
@@ -128,6 +149,7 @@ def probe(
         "seeds": results["seeds"],
         "safe_action": shield.shield_action,
         "oracle": dict(oracle),
+        "min_hold_ticks": shield.shield_min_hold_ticks,
         "thresholds": thresholds,
         "command": config["command"],
         "versions": results["versions"],
@@ -366,6 +388,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         "default: the oracle the run calibrated (vlaad demo --shield-oracle)",
     )
     parser.add_argument(
+        "--hold",
+        type=int,
+        default=None,
+        metavar="TICKS",
+        help="the shields' minimum hold in control ticks (default: the run's); with --sweep",
+    )
+    parser.add_argument(
+        "--action",
+        choices=sorted(SAFE_ACTIONS),
+        default=None,
+        help="the shields' safe action (default: the run's); with --sweep",
+    )
+    parser.add_argument(
         "--gate",
         default="",
         metavar="ROAD[+ROAD]",
@@ -410,7 +445,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         sweep = [float(t) for t in args.sweep.split(",") if t]
         oracle = oracle_pairs(args.oracle) if args.oracle else None
-        found = probe(args.run, args.seed_base, rows, args.workers, sweep=sweep, oracle=oracle)
+        found = probe(
+            args.run,
+            args.seed_base,
+            rows,
+            args.workers,
+            sweep=sweep,
+            oracle=oracle,
+            hold_ticks=args.hold,
+            action=args.action,
+        )
     except ValueError as err:
         parser.error(str(err))
     print(f"{len(found['routes'])} fresh routes from seed {args.seed_base} x {found['seeds']}")

@@ -443,6 +443,31 @@ def test_takeover_shield_engages_at_the_last_moment_the_expert_can_still_act():
     assert 0 < logs["takeover"]["interventions"] < logs["lookahead"]["interventions"]
 
 
+def test_the_brake_filter_hands_over_only_at_the_last_moment_in_closed_loop():
+    """Checked on every tick, the brake filter lets the agent push on until braking would no
+    longer be enough, then hands the car to the expert, which goes round the stalled car; the
+    lookahead shield (any predicted contact, 4 Hz) avoids it too, with more overrides."""
+    from vlaad_plugin.closedloop.progress import RouteGoal
+    from vlaad_plugin.closedloop.rollout import RolloutConfig, run_episode
+    from vlaad_plugin.closedloop.routes import Route
+
+    config = RolloutConfig(frame_size=32, stuck_seconds=2.0)
+    route = Route("highway", 0, 1, 12.0, RouteGoal("ahead", 1000.0))
+    logs = {}
+    for name, pairs, hold in (
+        ("brake", (("model", "brake"), ("horizon_s", 6.0), ("proposal", True)), 1),
+        ("lookahead", (("model", "lookahead"), ("period_ticks", 5)), 10),
+    ):
+        source = ShieldAgentFactory(None, "oracle", oracle=pairs).source()
+        shield = ShieldConfig(threshold=0.01, min_hold_ticks=hold)
+        agent = ShieldedAgent(IntoStalledCar(), source, shield, safe_action=expert_action)
+        rec = run_episode(agent, route, 0, config)
+        assert rec["outcome"] != "collision" and not rec["infractions"], name
+        logs[name] = rec["token_stats"]["shield_episode"]
+    assert logs["brake"]["intervals"][0][0] > logs["lookahead"]["intervals"][0][0]
+    assert 0 < logs["brake"]["interventions"] < logs["lookahead"]["interventions"]
+
+
 class IntoTheRoadside:
     """Clears the road and steers hard towards the roadside at 15 m/s."""
 

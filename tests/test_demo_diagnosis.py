@@ -419,6 +419,25 @@ def test_fresh_routes_probe_reproduces_the_run_on_its_own_routes(tfpp_run):
     assert "| TF++ | oracle, lookahead (brake) | 1.000 |" in bench.table([("TF++", ahead)])
     with pytest.raises(ValueError, match="oracle differs"):
         bench.pool([found, dict(other, oracle=dict(lookahead))])
+    # --hold / --action: the brake filter of every tick's proposal, its own hold and safe action
+    brake = (("model", "brake"), ("horizon_s", 6.0), ("proposal", True))
+    for changed in ({"hold_ticks": 1}, {"action": "expert"}):
+        with pytest.raises(ValueError, match="--sweep"):
+            bench.probe(tfpp_run, ROUTE_SEED_BASE, rows[:1], workers=1, progress=False, **changed)
+    filtered = bench.probe(
+        tfpp_run,
+        ROUTE_SEED_BASE,
+        rows[:1],
+        workers=1,
+        progress=False,
+        sweep=[0.01],
+        oracle=brake,
+        hold_ticks=1,
+        action="expert",
+    )
+    assert (filtered["min_hold_ticks"], filtered["safe_action"]) == (1, "expert")
+    assert filtered["rows"]["baseline"] == same["rows"]["baseline"]
+    assert "| TF++ | oracle, brake (expert) | 0.010 |" in bench.table([("TF++", filtered)])
 
 
 def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_path):

@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 from benchmark_scripts import benchmark
 
+from vlaad_plugin.adapters.shield import SAFE_ACTIONS
 from vlaad_plugin.closedloop import seeds, tables
 from vlaad_plugin.closedloop.metrics import aggregate
 from vlaad_plugin.closedloop.published import load_results
@@ -206,6 +207,23 @@ SWEEP_TAKEOVER = [
 """The takeover oracle's shield (``--oracle model:takeover,...``) on the lookahead runs'
 checkpoints, fresh routes: ``sweep-<results stem>+<tag>.json``."""
 SWEEP_TAKEOVER_POOLED = [("TF++ seeds 0-2, takeover", stem) for _, stem in SWEEP_TAKEOVER[:3]]
+BRAKES = (
+    ("brake filter", "brake"),
+    ("brake filter, others on their routes", "brake-route"),
+    ("brake filter, braking as the safe action", "brake-brake"),
+)
+SWEEP_BRAKE = [
+    (f"TF++ seed {n}, {label}", f"tfpp-quick-oracle-cv-expert-rerun-seed{n}+{tag}")
+    for label, tag in BRAKES
+    for n in range(3)
+]
+"""The brake filter's shield (``--oracle model:brake,...``, ``--hold 1``) on the re-run
+constant-velocity checkpoints, routes from 9600000: ``sweep-<results stem>+<tag>.json``."""
+SWEEP_BRAKE_POOLED = [
+    (f"TF++ seeds 0-2, {label}", f"tfpp-quick-oracle-cv-expert-rerun-seed{n}+{tag}")
+    for label, tag in BRAKES
+    for n in range(3)
+]
 SWEEP_FILES = sorted((ROOT / "docs" / "results").glob("sweep-*.json"))
 
 
@@ -220,7 +238,10 @@ def test_sweep_files_recompute_from_their_records(path):
     stem, tagged, _ = path.stem.removeprefix("sweep-").partition("+")  # "+TAG": another oracle
     results = load_results(ROOT / "docs" / "results" / f"{stem}.json")
     cal = results["config"]["diagnosis"]["shield_calibration"]
-    assert doc["safe_action"] == cal["config"]["shield_action"]
+    # --action: another safe action, only in a tagged file
+    assert doc["safe_action"] == cal["config"]["shield_action"] or (
+        tagged and doc["safe_action"] in SAFE_ACTIONS
+    )
     assert not {r["name"] for r in doc["routes"]} & {r["name"] for r in results["routes"]}
     own = dict(DiagnosisConfig.from_dict(cal["config"]).oracle())
     if tagged:  # --oracle: a valid oracle other than the run's
@@ -277,6 +298,9 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         ("probe_fresh_routes", "sweep", SWEEP_TAKEOVER, "table"),
         ("probe_fresh_routes", "sweep", SWEEP_TAKEOVER_POOLED, "pooled_table"),
         ("probe_fresh_routes", "sweep", SWEEP_TAKEOVER_POOLED, "scenario_tables"),
+        ("probe_fresh_routes", "sweep", SWEEP_BRAKE, "table"),
+        ("probe_fresh_routes", "sweep", SWEEP_BRAKE_POOLED, "pooled_table"),
+        ("probe_fresh_routes", "sweep", SWEEP_BRAKE_POOLED, "scenario_tables"),
     ],
     ids=[
         "timing",
@@ -293,6 +317,9 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         "sweep-takeover",
         "sweep-takeover-pooled",
         "sweep-takeover-scenarios",
+        "sweep-brake",
+        "sweep-brake-pooled",
+        "sweep-brake-scenarios",
     ],
 )
 def test_readme_shows_the_probe_tables(script, prefix, labelled, printer):

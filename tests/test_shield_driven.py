@@ -24,6 +24,7 @@ from vlaad_plugin.closedloop.shield_metrics import (
 )
 from vlaad_plugin.pipeline import cli as demo_cli
 from vlaad_plugin.pipeline import diagnosis as D
+from vlaad_plugin.sim.oracle import BRAKE_HORIZON_S
 
 
 def _log(ticks, intervals):
@@ -326,3 +327,8 @@ def test_shield_oracle_flag_reaches_the_calibration_and_the_row(monkeypatch, tmp
             config=config,
         )
     assert traced["calibration"].oracle_config == config.oracle()
+    # the brake filter reads every tick's proposal, over the braking time
+    brake = D.DiagnosisConfig(shield_oracle="brake")
+    source = D.shield_factory(SimpleNamespace(), "oracle", 0.01, None, brake).source()
+    assert source.wants_proposal and source.config.period_ticks == 1
+    assert (source.config.model, source.config.horizon_s) == ("brake", BRAKE_HORIZON_S)

@@ -101,7 +101,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(the default) or lookahead (highway-env's physics and drivers run 3 s ahead on a copy "
         "of the road, the ego holding its controls) or takeover (whether the privileged expert "
         "taking over at the next check would still avoid that contact; use with --shield-action "
-        "expert)",
+        "expert) or brake (a filter of the agent's proposed action on every tick: would full "
+        "braking from the next tick still avoid every contact at constant velocities; use with "
+        "--shield-hold 0.05)",
     )
     parser.add_argument(
         "--scorers",

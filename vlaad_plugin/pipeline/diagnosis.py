@@ -82,7 +82,7 @@ from vlaad_plugin.recipes.diagnosis import (
     write_placebo_traces,
 )
 from vlaad_plugin.shield import ShieldConfig
-from vlaad_plugin.sim.oracle import DEFAULT_HORIZON_S
+from vlaad_plugin.sim.oracle import BRAKE_HORIZON_S, DEFAULT_HORIZON_S
 from vlaad_plugin.sim.oracle import MODELS as ORACLE_MODELS
 from vlaad_plugin.strict import StrictConfig, check_choice, check_float, check_int
 
@@ -135,7 +135,8 @@ class DiagnosisConfig(StrictConfig):
             ``"follow"``, ``"expert"``).
         shield_oracle: the oracle shield's model, in its calibration and its row
             (`vlaad_plugin.sim.oracle.MODELS`; the lookahead and takeover models recomputed at
-            the token's frame rate, `ORACLE_PERIOD_TICKS`).
+            the token's frame rate, `ORACLE_PERIOD_TICKS`; the brake model on every tick's
+            proposed action, over `vlaad_plugin.sim.oracle.BRAKE_HORIZON_S`).
     """
 
     shield_rule: str = DEFAULT_SHIELD_RULE
@@ -167,6 +168,8 @@ class DiagnosisConfig(StrictConfig):
         """The oracle shield's `OracleConfig` as ``(name, value)`` pairs (empty: the defaults)."""
         if self.shield_oracle == "constant_velocity":
             return ()
+        if self.shield_oracle == "brake":  # a filter of every tick's proposal
+            return (("model", "brake"), ("horizon_s", BRAKE_HORIZON_S), ("proposal", True))
         return (("model", self.shield_oracle), ("period_ticks", ORACLE_PERIOD_TICKS))
 
     def shield(self, threshold: float) -> ShieldConfig:

@@ -49,6 +49,25 @@ privileged expert that is its safe action (`vlaad_plugin.adapters.shield.expert_
 next check would come too late, the latest moment the fallback can still act, so a tight but
 recoverable moment costs no override.
 
+**The brake model** (``OracleConfig(model="brake")``) asks a safety filter's question of the
+agent's *proposed* action: "if the ego applied these controls for ``takeover_ticks`` control
+ticks and then braked as hard as the env allows, steering held, until it stands, would it
+still touch anybody or hit the roadside?" Everybody else keeps their current velocity (the
+constant-velocity model's assumption), except vehicles behind the ego driving its way (within
+45 degrees of its heading): they are its followers, and braking for a car ahead is their
+driver's task (their IDM does it). The ego's path is the env's own kinematic bicycle model
+(`Vehicle.step`: position, heading and speed integrated at the simulation rate, the speed
+floored at 0 while braking); the boxes' overlap is tested at every sub-step in the ego's frame
+of that moment, and the roadside at every control tick by the env's rule over the lanes of the
+ego's road segment. ``ttc`` is the first contact within ``horizon_s``. A horizon shorter than
+the braking time misses contacts the braking car would still reach, so a shield gives it
+``BRAKE_HORIZON_S`` (6 s: full braking from 30 m/s). With ``proposal=True`` the controls are
+the agent's action of this tick (``OracleToken.propose``, which
+`vlaad_plugin.adapters.shield.ShieldedAgent` calls before stepping the risk); without, the last
+controls the ego applied. No copy of the road is made (1.2-1.7 ms a call on this VM, against
+30-500 ms for the lookahead), so a shield can ask it on every tick: it engages only when the
+proposal leaves no room to brake, and then hands that tick to its safe action.
+
 `OracleToken` puts it behind the `RiskToken` surface the agents call (``reset()``,
 ``step(frame) -> float``, ``ready``, ``stats``); since agents hand their token frames, not the
 env, the token reads the env it was last `OracleToken.bind`-ed to (the shield and the oracle
@@ -65,9 +84,10 @@ from typing import Any
 
 import numpy as np
 
-from vlaad_plugin.sim.env import beyond_roadside
+from vlaad_plugin.sim.env import OFFROAD_MARGIN_M, beyond_roadside
 from vlaad_plugin.strict import (
     StrictConfig,
+    check_bool,
     check_choice,
     check_float,
     check_int,
@@ -75,6 +95,8 @@ from vlaad_plugin.strict import (
 )
 
 __all__ = [
+    "ACTOR_MODELS",
+    "BRAKE_HORIZON_S",
     "DEFAULT_HORIZON_S",
     "MODELS",
     "OracleConfig",
@@ -88,7 +110,12 @@ __all__ = [
 DEFAULT_HORIZON_S = 3.0
 """The oracle's horizon, and "a collision within the horizon" of the shield's threshold labels
 and false interventions (`vlaad_plugin.closedloop.shield_metrics`)."""
-MODELS = ("constant_velocity", "lookahead", "takeover")
+BRAKE_HORIZON_S = 6.0
+"""The brake model's horizon as the shield asks it (``vlaad demo --shield-oracle brake``): the
+time full braking takes to stop a car at 30 m/s at 5 m/s^2, so no reachable contact is missed."""
+MODELS = ("constant_velocity", "lookahead", "takeover", "brake")
+ACTOR_MODELS = ("constant_velocity", "route")
+"""How the brake model moves everybody else (`OracleConfig.actors`)."""
 """How the oracle predicts the next ``horizon_s`` seconds (see the module docstring)."""
 
 
@@ -105,8 +132,15 @@ class OracleConfig(StrictConfig):
         radius_m: lookahead only: actors farther than this from the ego are left out of the copy.
         period_ticks: `OracleToken` recomputes the risk every this many ticks and holds it in
             between (1: every tick).
-        takeover_ticks: takeover only: control ticks the ego holds its controls before the
-            driver takes over (None: ``period_ticks``, i.e. until the token's next check).
+        takeover_ticks: takeover and brake: control ticks the ego holds its controls before the
+            driver takes over or the brake starts (None: ``period_ticks``, i.e. until the
+            token's next check).
+        proposal: the ego's controls in the prediction are the agent's proposed action of this
+            tick (`OracleToken.propose`) instead of the last ones it applied (lookahead,
+            takeover and brake models; the constant-velocity model ignores the ego's controls).
+        actors: brake model only: how the others move, ``"constant_velocity"`` (current
+            heading) or ``"route"`` (along their planned routes at constant speed, on lane
+            centres: highway-env's own conflict prediction; actors beyond ``radius_m`` left out).
     """
 
     horizon_s: float = DEFAULT_HORIZON_S
@@ -115,6 +149,8 @@ class OracleConfig(StrictConfig):
     radius_m: float = 100.0
     period_ticks: int = 1
     takeover_ticks: int | None = None
+    proposal: bool = False
+    actors: str = "constant_velocity"
 
     def __post_init__(self) -> None:
         check_float(self, "horizon_s", minimum=0.0, inclusive=False)
@@ -123,6 +159,18 @@ class OracleConfig(StrictConfig):
         check_float(self, "radius_m", minimum=0.0, inclusive=False)
         check_int(self, "period_ticks", minimum=1)
         check_optional_int(self, "takeover_ticks", minimum=0)
+        check_bool(self, "proposal")
+        check_choice(self, "actors", ACTOR_MODELS)
+        if self.actors != "constant_velocity" and self.model != "brake":
+            raise ValueError(
+                f"OracleConfig.actors: only the brake model predicts the others along their "
+                f"routes; got actors={self.actors!r} with model={self.model!r}"
+            )
+        if self.proposal and self.model == "constant_velocity":
+            raise ValueError(
+                "OracleConfig.proposal: the constant_velocity model ignores the ego's controls; "
+                "use the lookahead, takeover or brake model"
+            )
         if self.model != "constant_velocity" and self.margin_m:
             raise ValueError(
                 f"OracleConfig.margin_m: the {self.model} model uses highway-env's own collision "
@@ -145,12 +193,20 @@ def oracle_pairs(spec: str) -> tuple[tuple[str, Any], ...]:
         default = getattr(defaults, key)
         kind = int if default is None else type(default)  # the optional fields are counts
         try:
-            value = kind(text)
+            value = _flag(text) if kind is bool else kind(text)
         except ValueError as err:
             raise ValueError(f"oracle spec {spec!r}: {key}: {err}") from None
         pairs.append((key, value))
     OracleConfig(**dict(pairs))  # validates
     return tuple(pairs)
+
+
+def _flag(text: str) -> bool:
+    if text.lower() in ("true", "1"):
+        return True
+    if text.lower() in ("false", "0"):
+        return False
+    raise ValueError(f"expected true or false, got {text!r}")
 
 
 def _actors(u: Any, ego: Any) -> list[Any]:
@@ -189,7 +245,11 @@ def _axis_window(p: np.ndarray, v: np.ndarray, bound: np.ndarray) -> tuple[np.nd
 
 
 def time_to_collision(
-    env: Any, config: OracleConfig | None = None, vehicle: Any = None, driver: Any = None
+    env: Any,
+    config: OracleConfig | None = None,
+    vehicle: Any = None,
+    driver: Any = None,
+    proposal: Any = None,
 ) -> float:
     """Seconds until the ego's box first overlaps an actor's, under the config's model.
 
@@ -200,6 +260,8 @@ def time_to_collision(
             other controlled vehicle of a multi-agent env).
         driver: the takeover model's driver (module docstring); required by it, refused by the
             other models.
+        proposal: the agent's proposed ``(2,)`` action in the env's continuous convention;
+            required when ``config.proposal``, refused otherwise.
 
     Returns:
         The time to collision in ``[0, horizon_s]``, or ``inf`` when no contact is predicted
@@ -214,18 +276,23 @@ def time_to_collision(
             f"time_to_collision: the takeover model needs a driver and the others take none; "
             f"got model={config.model!r}, driver={driver!r}"
         )
+    if (proposal is not None) != config.proposal:
+        raise ValueError(
+            "time_to_collision: OracleConfig(proposal=True) needs the agent's proposed action "
+            f"and proposal=False takes none; got proposal={config.proposal}, {proposal!r}"
+        )
+    controls = None if proposal is None else _controls(u, proposal, config.model)
+    if config.model == "brake":
+        return _brake_ttc(u, ego, config, controls)
     if config.model == "lookahead":
-        return _lookahead_ttc(u, ego, config)
+        return _lookahead_ttc(u, ego, config, controls=controls)
     if config.model == "takeover":
-        if math.isinf(_lookahead_ttc(u, ego, config)):
+        if math.isinf(_lookahead_ttc(u, ego, config, controls=controls)):
             return math.inf  # holding on is safe: nothing for the fallback to avoid
-        if not hasattr(u.action_type, "get_action"):
-            raise ValueError(
-                "time_to_collision: the takeover model drives one continuous-action ego; got "
-                f"action type {type(u.action_type).__name__}"
-            )
+        _continuous(u, "takeover")
         # The scenario as the expert reads it off the env it is handed (`make_env`'s wrapper).
-        return _lookahead_ttc(u, ego, config, driver, getattr(env, "scenario", None))
+        scenario = getattr(env, "scenario", None)
+        return _lookahead_ttc(u, ego, config, driver, scenario, controls)
     actors = _actors(u, ego)
     if not actors:
         return math.inf
@@ -240,6 +307,136 @@ def time_to_collision(
     return float(hits.min()) if hits.size else math.inf
 
 
+def _continuous(u: Any, model: str) -> None:
+    if not hasattr(u.action_type, "get_action"):
+        raise ValueError(
+            f"time_to_collision: the {model} model drives one continuous-action ego; got "
+            f"action type {type(u.action_type).__name__}"
+        )
+
+
+def _controls(u: Any, proposal: Any, model: str) -> dict[str, float]:
+    """A proposed ``(2,)`` normalised action -> the ego's ``{"acceleration", "steering"}``."""
+    _continuous(u, model)
+    action = np.asarray(proposal, dtype=np.float64)
+    if action.shape != (2,) or not np.all(np.isfinite(action)):
+        raise ValueError(
+            f"time_to_collision: expected a finite (2,) [acceleration, steering] proposal, got "
+            f"{action.shape} {action.tolist()}"
+        )
+    return dict(u.action_type.get_action(action))
+
+
+def _brake_ttc(u: Any, ego: Any, config: OracleConfig, controls: dict | None) -> float:
+    """The brake model's time to collision (module docstring): the proposal, then full braking."""
+    if ego.crashed:
+        return 0.0
+    controls = dict(ego.action) if controls is None else controls
+    sim_hz = float(u.config["simulation_frequency"])
+    per_tick = max(1, int(sim_hz // float(u.config["policy_frequency"])))
+    hold = per_tick * (
+        config.period_ticks if config.takeover_ticks is None else config.takeover_ticks
+    )
+    brake = float(np.max(np.abs(u.config.get("action", {}).get("acceleration_range", (-5, 5)))))
+    steps = int(round(config.horizon_s * sim_hz))
+    dt = 1.0 / sim_hz
+    # The ego's path, highway-env's kinematic bicycle (`Vehicle.step`), steering held.
+    beta = math.atan(0.5 * math.tan(float(controls["steering"])))
+    x, y = (float(c) for c in ego.position)
+    heading, speed = float(ego.heading), float(ego.speed)
+    path = np.empty((steps + 1, 3))  # (K + 1, [x, y, heading]) world, at t = k dt
+    path[0] = x, y, heading
+    for k in range(steps):
+        x += speed * math.cos(heading + beta) * dt
+        y += speed * math.sin(heading + beta) * dt
+        heading += speed * math.sin(beta) / (float(ego.LENGTH) / 2) * dt
+        if k < hold:
+            speed += float(controls["acceleration"]) * dt
+        else:  # full braking to a standstill (never reversing)
+            speed = max(speed - brake * dt, 0.0) if speed >= 0 else min(speed + brake * dt, 0.0)
+        path[k + 1] = x, y, heading
+    first = _first_overlap(ego, _actors(u, ego), path, dt, config)
+    roadside = _first_beyond_roadside(u, ego, path[:first, :2], per_tick)
+    first = min(first, steps + 1 if roadside is None else roadside)
+    return float(first * dt) if first <= steps else math.inf
+
+
+def _first_overlap(
+    ego: Any, actors: list[Any], path: np.ndarray, dt: float, config: OracleConfig
+) -> int:
+    """The first sample of the ego's ``path`` ((K + 1, 3) world x, y, heading, every ``dt``)
+    at which its box overlaps an actor's on the actor's predicted path (``config.actors``),
+    followers left out; K + 1: none."""
+    steps = len(path) - 1
+    if config.actors == "route":
+        actors = [a for a in actors if _distance(a, ego) <= config.radius_m]
+    if not actors:
+        return steps + 1
+    times = np.arange(steps + 1) * dt  # (K + 1,)
+    paths = np.stack([_actor_path(a, times, config.actors) for a in actors], 1)  # (K + 1, N, 3)
+    length = np.array([float(a.LENGTH) for a in actors])
+    width = np.array([float(a.WIDTH) for a in actors])
+    d = paths[..., :2] - path[:, None, :2]  # (K + 1, N, 2) ego to actor, world
+    c, s = np.cos(path[:, 2])[:, None], np.sin(path[:, 2])[:, None]  # (K + 1, 1)
+    along = d[..., 0] * c + d[..., 1] * s  # (K + 1, N) in the ego's frame of that moment
+    across = d[..., 1] * c - d[..., 0] * s
+    rel = paths[..., 2] - path[:, 2:3]  # (K + 1, N)
+    ac, as_ = np.abs(np.cos(rel)), np.abs(np.sin(rel))
+    overlap = (np.abs(along) < float(ego.LENGTH) / 2 + ac * length / 2 + as_ * width / 2) & (
+        np.abs(across) < float(ego.WIDTH) / 2 + as_ * length / 2 + ac * width / 2
+    )  # (K + 1, N)
+    follower = (along[0] < 0.0) & (np.cos(rel[0]) > math.cos(math.pi / 4))  # (N,) behind, our way
+    hit = np.flatnonzero(overlap[:, ~follower].any(axis=1))
+    return int(hit[0]) if hit.size else steps + 1
+
+
+def _actor_path(actor: Any, times: np.ndarray, mode: str) -> np.ndarray:
+    """(K + 1, 3) world x, y, heading of ``actor`` at ``times`` (``times[0] = 0``: now): at
+    constant velocity, or (``"route"``) along its planned route at constant speed where it
+    has one (highway-env's ``predict_trajectory_constant_speed``; lane centres after now)."""
+    position = np.asarray(actor.position, dtype=np.float64)
+    heading, speed = float(actor.heading), float(actor.speed)
+    predict = getattr(actor, "predict_trajectory_constant_speed", None)
+    if mode == "route" and predict is not None:
+        try:
+            positions, headings = predict(times[1:])
+        except (IndexError, KeyError, ValueError):  # highway-env's route lookup on some ids
+            pass
+        else:
+            out = np.empty((len(times), 3))
+            out[0] = *position, heading
+            out[1:, :2] = np.asarray(positions, dtype=np.float64)
+            out[1:, 2] = np.asarray(headings, dtype=np.float64)
+            return out
+    velocity = speed * np.array([math.cos(heading), math.sin(heading)])
+    out = np.empty((len(times), 3))
+    out[:, :2] = position + times[:, None] * velocity
+    out[:, 2] = heading
+    return out
+
+
+def _first_beyond_roadside(u: Any, ego: Any, points: np.ndarray, every: int) -> int | None:
+    """The first sample (every ``every``-th of ``points``) past the roadside, by the env's rule
+    (`vlaad_plugin.sim.env.beyond_roadside`) applied to the lanes of the ego's road segment: the
+    point lies beyond every one of them, more than the margin past its edge, and within its
+    length (past a lane's end is an exit)."""
+    index = getattr(ego, "lane_index", None)
+    if index is None:
+        return None
+    start, end, _ = index
+    lanes = list(u.road.network.graph[start][end])
+    for k in range(0, len(points), every):
+        outside = True
+        for lane in lanes:
+            s, lat = lane.local_coordinates(points[k])
+            if not 0.0 <= s <= lane.length or abs(lat) <= lane.width_at(s) / 2 + OFFROAD_MARGIN_M:
+                outside = False
+                break
+        if outside:
+            return k
+    return None
+
+
 class _View:
     """What the takeover driver sees of a copy of the road (the env surface the expert reads)."""
 
@@ -252,10 +449,16 @@ class _View:
 
 
 def _lookahead_ttc(
-    u: Any, ego: Any, config: OracleConfig, driver: Any = None, scenario: Any = None
+    u: Any,
+    ego: Any,
+    config: OracleConfig,
+    driver: Any = None,
+    scenario: Any = None,
+    controls: dict | None = None,
 ) -> float:
     """The lookahead model's time to collision (module docstring): a copy of the road, run on;
-    with ``driver``, it drives the ego's copy from control tick ``takeover_ticks`` on."""
+    with ``driver``, it drives the ego's copy from control tick ``takeover_ticks`` on; with
+    ``controls``, the ego's copy holds those instead of its last ones."""
     if ego.crashed:
         return 0.0
     road = u.road
@@ -270,6 +473,8 @@ def _lookahead_ttc(
     sim.vehicles = [v for v in sim.vehicles if v is not None]
     sim.objects = [o for o in sim.objects if o is not None]
     twin = memo[id(ego)]  # the ego's copy
+    if controls is not None:
+        twin.action = dict(controls)
     sim_hz = float(u.config["simulation_frequency"])
     per_tick = max(1, int(sim_hz // float(u.config["policy_frequency"])))
     if driver is not None:
@@ -292,11 +497,15 @@ def _distance(a: Any, ego: Any) -> float:
 
 
 def oracle_risk(
-    env: Any, config: OracleConfig | None = None, vehicle: Any = None, driver: Any = None
+    env: Any,
+    config: OracleConfig | None = None,
+    vehicle: Any = None,
+    driver: Any = None,
+    proposal: Any = None,
 ) -> float:
     """``clip(1 - ttc / horizon_s, 0, 1)`` of `time_to_collision` (see the module docstring)."""
     config = config or OracleConfig()
-    ttc = time_to_collision(env, config, vehicle, driver)
+    ttc = time_to_collision(env, config, vehicle, driver, proposal)
     if math.isinf(ttc):
         return 0.0
     return float(min(1.0, max(0.0, 1.0 - ttc / config.horizon_s)))
@@ -312,6 +521,8 @@ class OracleToken:
     ``bind(env)`` before the agent acts each tick (the agent hands ``step`` a frame, which the
     oracle ignores); ``step`` returns the bound env's current `oracle_risk`, recomputed on the
     first tick of an episode and every ``config.period_ticks`` ticks after it, held in between.
+    With ``config.proposal``, ``propose(action)`` hands it the agent's action of this tick
+    before ``step`` (`wants_proposal` says so; each proposal serves one step).
     """
 
     def __init__(self, config: OracleConfig | None = None, driver: Any = None) -> None:
@@ -321,6 +532,18 @@ class OracleToken:
         self._stats = {"ticks": 0}
         self._since = 0  # ticks since the held risk was computed (0: compute on the next step)
         self._held = 0.0
+        self._proposal: Any = None
+
+    @property
+    def wants_proposal(self) -> bool:
+        """Whether `step` reads the agent's proposed action (`propose`) of each tick."""
+        return self.config.proposal
+
+    def propose(self, action: Any) -> None:
+        """The agent's proposed action of this tick, for the next `step` (ignored unless
+        `wants_proposal`)."""
+        if self.config.proposal:
+            self._proposal = np.array(action, dtype=np.float64, copy=True)
 
     def bind(self, env: Any) -> OracleToken:
         """Read the risk from ``env`` from now on (returns self)."""
@@ -330,6 +553,7 @@ class OracleToken:
     def reset(self, streams: Any = None) -> None:
         """A new episode: the next step computes afresh (the oracle keeps no other history)."""
         self._since = 0
+        self._proposal = None
 
     @property
     def ready(self) -> bool:
@@ -348,8 +572,14 @@ class OracleToken:
                 "OracleToken.step: no env bound; call bind(env) before the agent acts"
             )
         self._stats["ticks"] += 1
+        proposal, self._proposal = self._proposal, None
+        if self.config.proposal and proposal is None:
+            raise RuntimeError(
+                "OracleToken.step: this oracle reads the agent's proposed action; call "
+                "propose(action) before each step (ShieldedAgent does)"
+            )
         if self._since == 0:
-            self._held = oracle_risk(self.env, self.config, driver=self.driver)
+            self._held = oracle_risk(self.env, self.config, driver=self.driver, proposal=proposal)
         self._since = (self._since + 1) % self.config.period_ticks
         return self._held
 

@@ -1,0 +1,215 @@
+"""The brake oracle: a safety filter's question of the agent's proposed action, exact for its model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from highway_env.vehicle.kinematics import Vehicle
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vlaad_plugin.adapters.shield import ShieldedAgent
+from vlaad_plugin.shield import ShieldConfig
+from vlaad_plugin.sim import make_env
+from vlaad_plugin.sim.oracle import OracleConfig, OracleToken, oracle_pairs, time_to_collision
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
+
+BRAKE = OracleConfig(model="brake", horizon_s=6.0, proposal=True, takeover_ticks=1)
+CONTROL_HZ, SIM_HZ = 4, 20  # one control tick = 5 sub-steps of 0.05 s
+DECEL = 5.0  # m/s^2: the env's acceleration range is [-5, 5]
+
+
+def _road(speed: float, *others: tuple[float, float, float, float]):
+    """A highway with the ego alone at ``speed``, plus ``(ahead_m, lateral_m, heading, speed)``
+    vehicles placed on its lane's frame."""
+    env = make_env(
+        "highway",
+        seed=0,
+        frame_size=64,
+        observation="none",
+        control_hz=CONTROL_HZ,
+        simulation_hz=SIM_HZ,
+        frame_hz=CONTROL_HZ,
+    )
+    env.reset(seed=0)
+    u = env.unwrapped
+    ego = u.vehicle
+    u.road.vehicles[:] = [ego]
+    u.road.objects[:] = []
+    ego.speed = speed
+    lane = ego.lane
+    s, _ = lane.local_coordinates(ego.position)
+    ego.position = lane.position(s, 0.0)
+    ego.heading = lane.heading_at(s)
+    for ahead, lateral, heading, v in others:
+        at = lane.position(s + ahead, lateral)
+        u.road.vehicles.append(Vehicle(u.road, at, heading=ego.heading + heading, speed=v))
+    return env
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    gap=st.floats(12.0, 90.0),
+    speed=st.floats(5.0, 20.0),
+    accel=st.floats(0.0, 0.5),
+    ticks=st.tuples(st.integers(0, 4), st.integers(0, 4)),
+)
+def test_a_stalled_car_is_hit_exactly_when_the_stopping_distance_exceeds_the_gap(
+    gap, speed, accel, ticks
+):
+    """Ego straight towards a stalled car, its proposal held ``k`` control ticks and then full
+    braking: a contact exactly when the distance to a standstill exceeds the free gap (up to one
+    sub-step of discretisation); a later brake and a harder push are never safer."""
+    env = _road(speed, (gap, 0.0, 0.0, 0.0))
+    proposal = np.array([accel, 0.0])
+    free = gap - 5.0  # bumper to bumper: both cars are 5 m long
+    dt = 1.0 / SIM_HZ
+    values = {}
+    for k in sorted(ticks):
+        config = OracleConfig(model="brake", horizon_s=6.0, proposal=True, takeover_ticks=k)
+        values[k] = time_to_collision(env, config, proposal=proposal)
+        hold = k / CONTROL_HZ
+        v1 = speed + DECEL * accel * hold
+        need = speed * hold + DECEL * accel * hold**2 / 2 + v1**2 / (2 * DECEL)
+        slack = v1 * dt + DECEL * dt  # one sub-step of Euler
+        if need < free - slack:
+            assert math.isinf(values[k]), (k, need, free)
+        elif need > free + slack:
+            assert math.isfinite(values[k]), (k, need, free)
+    a, b = sorted(ticks)
+    assert values[a] >= values[b]  # braking later is never safer
+    harder = time_to_collision(
+        env,
+        OracleConfig(model="brake", horizon_s=6.0, proposal=True, takeover_ticks=b),
+        proposal=np.array([min(accel + 0.3, 1.0), 0.0]),
+    )
+    assert harder <= values[b]
+    env.close()
+
+
+def test_followers_are_left_to_their_own_driver_and_crossing_traffic_is_not():
+    """A faster car right behind would rear-end a braking ego at constant velocity; it is a
+    follower, so it is ignored. The same car crossing the ego's path is not."""
+    behind = _road(10.0, (-15.0, 0.0, 0.0, 30.0))
+    assert time_to_collision(behind, BRAKE, proposal=np.array([-1.0, 0.0])) == math.inf
+    assert math.isfinite(time_to_collision(behind, OracleConfig(horizon_s=6.0)))  # cv counts it
+    crossing = _road(10.0, (12.0, 20.0, -math.pi / 2, 10.0))  # from the right, across its lane
+    assert math.isfinite(time_to_collision(crossing, BRAKE, proposal=np.array([0.0, 0.0])))
+    for env in (behind, crossing):
+        env.close()
+
+
+def test_the_roadside_counts_and_the_proposal_decides():
+    """An empty straight road: holding the lane is safe; steering hard, the braking car still
+    leaves the road. The state is only read: asking twice gives the same answer."""
+    env = _road(20.0)
+    assert time_to_collision(env, BRAKE, proposal=np.array([0.0, 0.0])) == math.inf
+    hard = time_to_collision(env, BRAKE, proposal=np.array([0.0, 0.6]))
+    assert math.isfinite(hard) and hard == time_to_collision(
+        env, BRAKE, proposal=np.array([0.0, 0.6])
+    )
+    env.close()
+
+
+def test_proposals_are_required_refused_and_parsed():
+    env = _road(10.0, (30.0, 0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="proposed action"):
+        time_to_collision(env, BRAKE)
+    with pytest.raises(ValueError, match="proposed action"):
+        time_to_collision(env, OracleConfig(model="brake"), proposal=np.zeros(2))
+    with pytest.raises(ValueError, match=r"\(2,\)"):
+        time_to_collision(env, BRAKE, proposal=np.zeros(3))
+    with pytest.raises(ValueError, match=r"\(2,\)"):
+        time_to_collision(env, BRAKE, proposal=np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="constant_velocity model ignores"):
+        OracleConfig(proposal=True)
+    with pytest.raises(TypeError, match="proposal"):
+        OracleConfig(model="brake", proposal=1)
+    assert oracle_pairs("model:brake,proposal:true,horizon_s:6") == (
+        ("model", "brake"),
+        ("proposal", True),
+        ("horizon_s", 6.0),
+    )
+    with pytest.raises(ValueError, match="true or false"):
+        oracle_pairs("model:brake,proposal:maybe")
+    # Without a proposal the brake model reads the controls the ego applied last.
+    near = _road(10.0, (18.0, 0.0, 0.0, 0.0))  # 13 m free: 12.5 m to stop at 0, 15.5 at +5 m/s^2
+    applied = OracleConfig(model="brake", horizon_s=6.0)
+    near.unwrapped.vehicle.action = {"acceleration": 0.0, "steering": 0.0}
+    assert time_to_collision(near, applied) == math.inf
+    near.unwrapped.vehicle.action = {"acceleration": 5.0, "steering": 0.0}
+    assert math.isfinite(time_to_collision(near, applied))
+    token = OracleToken(BRAKE).bind(near)
+    assert token.wants_proposal and not OracleToken().wants_proposal
+    with pytest.raises(RuntimeError, match="propose"):
+        token.step()
+    token.propose(np.array([1.0, 0.0]))
+    assert token.step() > 0.0
+    with pytest.raises(RuntimeError, match="propose"):  # each proposal serves one step
+        token.step()
+    token.propose(np.array([0.0, 0.0]))
+    assert token.step() == 0.0
+    near.close()
+    env.close()
+
+
+class _Recorder:
+    """A risk source that records what it was proposed and when it was stepped."""
+
+    def __init__(self):
+        self.log = []
+
+    def reset(self, *args, **kwargs):
+        self.log.clear()
+
+    def propose(self, action):
+        self.log.append(("propose", action))
+
+    def step(self, frames=None):
+        self.log.append(("step", None))
+        return 0.0
+
+
+def test_the_shield_proposes_the_agents_own_action_before_it_decides():
+    source = _Recorder()
+    mine = np.array([0.3, -0.1], np.float32)
+    agent = ShieldedAgent(lambda env, frame: mine, source, ShieldConfig(threshold=0.5))
+    agent.reset()
+    out = agent.act(None, None)
+    assert out is mine  # below the threshold: the agent's own action object
+    assert [kind for kind, _ in source.log] == ["propose", "step"] and source.log[0][1] is mine
+
+
+def test_others_along_their_routes_stay_in_their_lanes():
+    """A car beside the ego heading towards its lane: at constant velocity it cuts in within
+    half a second; along its planned route (its lane, at constant speed) it never does."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    env = _road(15.0)
+    u = env.unwrapped
+    ego = u.vehicle
+    lane = ego.lane
+    s, _ = lane.local_coordinates(ego.position)
+    beside = IDMVehicle(u.road, lane.position(s + 3.0, -4.0), heading=ego.heading + 0.3, speed=15.0)
+    u.road.vehicles.append(beside)
+    hold = np.zeros(2)
+    cv = time_to_collision(env, BRAKE, proposal=hold)
+    assert 0.0 < cv < 0.6
+    route = OracleConfig(model="brake", horizon_s=6.0, proposal=True, actors="route")
+    assert time_to_collision(env, route, proposal=hold) == math.inf
+    # A stalled car dead ahead is as close either way (nothing to follow: constant velocity).
+    near = _road(10.0, (18.0, 0.0, 0.0, 0.0))
+    push = np.array([1.0, 0.0])
+    assert time_to_collision(near, route, proposal=push) == time_to_collision(
+        near, BRAKE, proposal=push
+    )
+    with pytest.raises(ValueError, match="only the brake model"):
+        OracleConfig(model="lookahead", actors="route")
+    with pytest.raises(ValueError, match="actors"):
+        OracleConfig(model="brake", actors="psychic")
+    assert oracle_pairs("model:brake,actors:route") == (("model", "brake"), ("actors", "route"))
+    for e in (env, near):
+        e.close()
