@@ -96,20 +96,17 @@ def probe(
         raise SystemExit(f"{run}: no shield row(s) {unknown} (shield rows: {list(kinds)})")
     calibration = config["diagnosis"]["shield_calibration"]
     shield = DiagnosisConfig.from_dict(calibration["config"])  # hold, safe action, oracle
-    if hold_ticks is not None and hold_ticks != shield.shield_min_hold_ticks:
-        if not sweep:
-            raise ValueError(
-                "--hold: the run calibrated its thresholds at a hold of "
-                f"{shield.shield_min_hold_ticks} ticks; give the thresholds to drive with --sweep"
-            )
-        shield = dataclasses.replace(shield, shield_min_hold_ticks=hold_ticks)
-    if action is not None and action != shield.shield_action:
-        if not sweep:
-            raise ValueError(
-                f"--action: the run calibrated its thresholds with the {shield.shield_action!r} "
-                "safe action; give the thresholds to drive with --sweep"
-            )
-        shield = dataclasses.replace(shield, shield_action=action)
+    for flag, field, value in (
+        ("--hold", "shield_min_hold_ticks", hold_ticks),
+        ("--action", "shield_action", action),
+    ):
+        if value is not None and value != getattr(shield, field):
+            if not sweep:
+                raise ValueError(
+                    f"{flag}: the run calibrated its thresholds with {field}="
+                    f"{getattr(shield, field)!r}; give the thresholds to drive with --sweep"
+                )
+            shield = dataclasses.replace(shield, **{field: value})
     own = shield.oracle()  # the oracle it calibrated
     if oracle is None:
         oracle = own

@@ -38,6 +38,7 @@ __all__ = [
     "make_env",
     "render_frame",
     "beyond_roadside",
+    "past_lane_edge",
     "ego_frame",
     "OBSERVATIONS",
     "EGO_COLOR",
@@ -77,9 +78,14 @@ def beyond_roadside(vehicle) -> float | None:
     the closest lane (within the mapped road: past a lane's end is an exit, not a roadside).
     """
     lane = vehicle.lane
-    if lane is None:
-        return None
-    s, lat = lane.local_coordinates(vehicle.position)
+    return None if lane is None else past_lane_edge(lane, vehicle.position)
+
+
+def past_lane_edge(lane, point) -> float | None:
+    """Metres past ``lane``'s edge at ``point`` when more than `OFFROAD_MARGIN_M` past it and
+    within the lane's length (past its end is an exit), else None: the roadside rule of
+    `beyond_roadside` for one lane and any point."""
+    s, lat = lane.local_coordinates(point)
     if not 0.0 <= s <= lane.length:
         return None
     half = lane.width_at(s) / 2

@@ -84,7 +84,7 @@ from typing import Any
 
 import numpy as np
 
-from vlaad_plugin.sim.env import OFFROAD_MARGIN_M, beyond_roadside
+from vlaad_plugin.sim.env import beyond_roadside, past_lane_edge
 from vlaad_plugin.strict import (
     StrictConfig,
     check_bool,
@@ -426,13 +426,7 @@ def _first_beyond_roadside(u: Any, ego: Any, points: np.ndarray, every: int) -> 
     start, end, _ = index
     lanes = list(u.road.network.graph[start][end])
     for k in range(0, len(points), every):
-        outside = True
-        for lane in lanes:
-            s, lat = lane.local_coordinates(points[k])
-            if not 0.0 <= s <= lane.length or abs(lat) <= lane.width_at(s) / 2 + OFFROAD_MARGIN_M:
-                outside = False
-                break
-        if outside:
+        if all(past_lane_edge(lane, points[k]) is not None for lane in lanes):
             return k
     return None
 
