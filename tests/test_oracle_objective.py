@@ -3,11 +3,13 @@ objective and the streaming evaluation's privileged reference row."""
 
 from __future__ import annotations
 
+import argparse
 import json
 
 import numpy as np
 import pytest
 import torch
+from benchmark_scripts import benchmark
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_collect import TINY
@@ -84,6 +86,75 @@ def test_collection_records_the_oracle_risk_per_frame_only_when_asked(tmp_path):
     assert [r.clip_id for r in plain] == [r.clip_id for r in records]
     with pytest.raises(TypeError, match="record_oracle"):
         CollectConfig(**TINY, record_oracle="yes")
+
+
+BRAKE = "model:brake,horizon_s:6"
+
+
+def test_collection_records_the_oracle_its_spec_names(tmp_path, monkeypatch):
+    """``oracle`` picks the recorded oracle: every frame asks it of the filmed vehicle, the
+    clips are the same as with the default one, and the spec travels with the config."""
+    from vlaad_plugin.collect import shards
+    from vlaad_plugin.sim.oracle import OracleConfig
+
+    config = CollectConfig(**TINY, record_oracle=True, oracle=BRAKE)
+    assert config.oracle_configs() == (OracleConfig(model="brake", horizon_s=6.0),)
+    assert CollectConfig(**TINY, record_oracle=True).oracle_configs() == (OracleConfig(),)
+    assert CollectConfig.from_dict(config.to_dict()) == config
+    assert "oracle" not in CollectConfig(**TINY, record_oracle=True).to_dict()
+    shard = next(s for s in make_shards(config) if s.role == "failure")
+    asked = []
+    real = shards.oracle_risk
+    monkeypatch.setattr(
+        shards, "oracle_risk", lambda env, c, vehicle: asked.append(c) or real(env, c, vehicle)
+    )
+    records = collect_shard(config, shard, tmp_path / "brake")
+    assert asked and set(asked) == {OracleConfig(model="brake", horizon_s=6.0)}
+    for r in records:
+        assert len(r.meta["oracle_risk"]) == r.num_frames
+        assert all(0.0 <= v <= 1.0 for v in r.meta["oracle_risk"])
+        if r.label == "collision" and r.collision_frame is not None:
+            assert r.meta["oracle_risk"][r.collision_frame] == 1.0
+    plain = collect_shard(CollectConfig(**TINY, record_oracle=True), shard, tmp_path / "cv")
+    assert [r.clip_id for r in plain] == [r.clip_id for r in records]
+    # "A+B": the mean of both risks, frame by frame (each recording rounds to 4 digits)
+    mixed = config.replace(oracle=f"model:constant_velocity+{BRAKE}")
+    assert [c.model for c in mixed.oracle_configs()] == ["constant_velocity", "brake"]
+    both = collect_shard(mixed, shard, tmp_path / "mean")
+    for m, a, b in zip(both, plain, records, strict=True):
+        mean = (np.asarray(a.meta["oracle_risk"]) + np.asarray(b.meta["oracle_risk"])) / 2
+        np.testing.assert_allclose(m.meta["oracle_risk"], mean, atol=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("changes", "error", "match"),
+    [
+        (dict(oracle=BRAKE), ValueError, "record_oracle is off"),
+        (dict(record_oracle=True, oracle="model:takeover"), ValueError, "takeover"),
+        (dict(record_oracle=True, oracle="model:brake,proposal:true"), ValueError, "proposal"),
+        (dict(record_oracle=True, oracle="model:warp"), ValueError, "model"),
+        (dict(record_oracle=True, oracle=f"{BRAKE}+model:takeover"), ValueError, "takeover"),
+        (dict(record_oracle=True, oracle="speed:3"), ValueError, "KEY:VALUE"),
+        (dict(record_oracle=True, oracle=3), TypeError, "oracle spec"),
+    ],
+)
+def test_a_bad_recorded_oracle_is_refused_before_any_work(changes, error, match):
+    with pytest.raises(error, match=match):
+        CollectConfig(**TINY, **changes)
+
+
+def test_record_oracle_flag_takes_an_optional_spec():
+    from vlaad_plugin.collect.cli import add_arguments, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    base = ["--preset", "smoke", "--out", "x"]
+    default = config_from_args(parser.parse_args([*base, "--record-oracle"]))
+    assert default.record_oracle and default.oracle == ""
+    brake = config_from_args(parser.parse_args([*base, "--record-oracle", BRAKE]))
+    assert brake.record_oracle and brake.oracle_configs()[0].model == "brake"
+    off = config_from_args(parser.parse_args(base))
+    assert not off.record_oracle and off.oracle == ""
 
 
 # ----------------------------------------------------------------------------- stitching
@@ -167,24 +238,31 @@ def test_oracle_objective_trains_the_video_encoder(data):
 
 
 # ----------------------------------------------------------------------------- reference row
-class _Episodes:
-    def __init__(self, episodes):
-        self.episodes = episodes
-
-
 def test_oracle_reference_traces_are_the_recorded_risk(data):
     man, plain, _, _ = data
     eps = stitch_episodes(man.records)
-    traces = oracle_traces(_Episodes(eps), range(len(eps)))
+    traces = oracle_traces(eps, range(len(eps)))
     assert ORACLE_ROW == "oracle" and len(traces) == len(eps)
     for tr, ep in zip(traces, eps, strict=True):
         np.testing.assert_array_equal(tr.risk, episode_oracle(ep).astype(np.float64))
         assert tr.collision_tick == ep.collision_frame and tr.hz == ep.fps
     none = stitch_episodes(plain.records)
-    assert oracle_traces(_Episodes(none), range(len(none))) is None
+    assert oracle_traces(none, range(len(none))) is None
 
 
 # ----------------------------------------------------------------------------- redraw
+def _same(a, b) -> bool:
+    """Equal after a JSON round trip, NaN equal to NaN."""
+    a, b = json.loads(json.dumps(a)), json.loads(json.dumps(b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float) and a != a and b != b:
+        return True
+    return a == b
+
+
 def test_redraw_draws_chosen_heads_beside_the_oracle(tmp_path):
     from vlaad_plugin.cli import main as vlaad
     from vlaad_plugin.training import streaming_eval as SE
@@ -198,6 +276,31 @@ def test_redraw_draws_chosen_heads_beside_the_oracle(tmp_path):
     assert vlaad(["train", "--manifest", str(man.path), "--out", str(run), *args]) == 0
     summary = json.loads((run / "metrics.json").read_text())["streaming"]
     assert ORACLE_ROW in summary["variants"]  # the reference row of a recorded collection
+    # the oracle row alone, from the manifest (no scorer, no embedding): the same figures
+    alone, _ = SE.oracle_streaming(man.records)
+    assert _same(alone["variants"][ORACLE_ROW], summary["variants"][ORACLE_ROW])
+    with pytest.raises(ValueError, match="--record-oracle"):
+        SE.oracle_streaming(load_manifest(path).records)
+    compare = benchmark("compare_recorded_oracles")
+    out = tmp_path / "oracles.json"
+    assert compare.main([f"synthetic={man.path}", "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    test = alone["variants"][ORACLE_ROW]["per_seed"][0]["overall"]
+    assert _same(doc["oracles"]["synthetic"]["test"], {k: test[k] for k in compare.FIGURES})
+    # NAME=A+B: the mean of two recordings of the same clips; other clips are refused
+    lines = [json.loads(line) for line in man.path.read_text().splitlines()]
+    for rec in lines:
+        rec["meta"]["oracle_risk"] = [v / 2 for v in rec["meta"]["oracle_risk"]]
+    half = man.path.parent / "half.jsonl"
+    half.write_text("".join(json.dumps(r) + "\n" for r in lines))
+    mean = compare.mean_records([man.path, half])
+    for m, r in zip(mean, man.records, strict=True):
+        np.testing.assert_allclose(m.meta["oracle_risk"], np.asarray(r.meta["oracle_risk"]) * 0.75)
+    assert compare.main([f"mean={man.path}+{half}"]) == 0
+    other = man.path.parent / "other.jsonl"
+    other.write_text("".join(json.dumps(r) + "\n" for r in lines[1:]))
+    with pytest.raises(ValueError, match="not the clips"):
+        compare.mean_records([man.path, other])
     png = tmp_path / "traces.png"
     assert SE.main([str(run), str(man.path), str(png), "--variants", "anticipation"]) == 0
     assert png.stat().st_size > 0

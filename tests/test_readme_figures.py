@@ -441,3 +441,29 @@ def test_readme_shows_the_merged_camera_tables_and_their_command(stems):
     assert table in readme or indented in readme, f"README.md lacks the camera table:\n{table}"
     command = "summarize_cameras.py " + " ".join(f"docs/results/{s}.json" for s in stems)
     assert command in " ".join(readme.replace("\\\n", " ").split())
+
+
+def test_readme_shows_the_recorded_oracle_table_and_the_row_validation_chose():
+    compare = benchmark("compare_recorded_oracles")
+    doc = json.loads((ROOT / "docs" / "results" / "scorer-recorded-oracles.json").read_text())
+    readme = (ROOT / "README.md").read_text()
+    assert compare.table(doc) in readme
+    assert "benchmarks/compare_recorded_oracles.py cv=L/manifest.jsonl" in readme
+    rows = doc["oracles"]
+    chosen = max(rows, key=lambda name: rows[name]["val"]["window_ap"])
+    assert chosen in ("cv+hold-route", "recorded-mean")  # the same oracle, recorded two ways
+    assert "`cv+hold-route` (0.796, AUC 0.934), the row chosen there" in readme
+    for key in ("window_auc", "window_ap"):  # one collection's mean = the two collections' mean
+        mixed, recorded = rows["cv+hold-route"]["test"][key], rows["recorded-mean"]["test"][key]
+        assert abs(mixed - recorded) < 1e-3
+
+
+def test_readme_shows_the_oracle_target_table():
+    summarize = benchmark("summarize_scorer_runs")
+    doc = json.loads((ROOT / "docs" / "results" / "scorer-oracle-target-mean.json").read_text())
+    readme = (ROOT / "README.md").read_text()
+    assert summarize.table(doc) in readme
+    rows = {
+        name: run["variants"]["anticipation_mil"]["mean_std"] for name, run in doc["runs"].items()
+    }
+    assert rows["cv-target"]["window_ap"]["mean"] > rows["mean-target"]["window_ap"]["mean"]

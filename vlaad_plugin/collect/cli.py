@@ -62,10 +62,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--record-oracle",
-        action="store_true",
+        nargs="?",
+        const="",
         default=None,
+        metavar="SPEC",
         help="record the privileged oracle risk of every clip frame (meta['oracle_risk']): the "
-        "target of --backbone-objective oracle and the streaming metrics' oracle row",
+        "target of --backbone-objective oracle and the streaming metrics' oracle row; SPEC "
+        "picks the oracle (default: constant velocity), e.g. model:brake,horizon_s:6",
     )
     parser.add_argument(
         "--set",
@@ -94,15 +97,18 @@ def parse_set(items: list[str]) -> dict:
 
 def config_from_args(args: argparse.Namespace) -> CollectConfig:
     """The `CollectConfig` that parsed `vlaad collect` flags ask for: the preset, then
-    ``--seed`` / ``--frame-size`` / ... / ``--camera`` / ``--record-oracle``, then each ``--set``."""
+    ``--seed`` / ``--frame-size`` / ... / ``--camera`` / ``--record-oracle [SPEC]``, then each
+    ``--set``."""
     config = preset(args.preset)
     changes = {}
     names = ("seed", "frame_size", "captions", "failing_agent", "failing_agent_checkpoint",
-             "camera", "record_oracle")  # fmt: skip
+             "camera")  # fmt: skip
     for name in names:
         value = getattr(args, name)
         if value is not None:
             changes[name] = value
+    if args.record_oracle is not None:  # --record-oracle [SPEC]
+        changes.update(record_oracle=True, oracle=args.record_oracle)
     changes.update(parse_set(args.set))
     if changes:
         config = type(config).from_dict({**config.to_dict(), **changes})

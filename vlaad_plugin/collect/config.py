@@ -9,6 +9,7 @@ from vlaad_plugin._checks import check_number
 from vlaad_plugin.rates import DEFAULT_RATES, Rates
 from vlaad_plugin.sim.cameras import CAMERAS, check_scaling_range
 from vlaad_plugin.sim.clocks import check_simulation_hz
+from vlaad_plugin.sim.oracle import OracleConfig, oracle_pairs
 from vlaad_plugin.sim.scenarios import SCENARIOS
 from vlaad_plugin.strict import StrictConfig, check_bool, check_choice, check_int
 
@@ -33,6 +34,7 @@ _OPTIONAL_FIELDS = (
     "camera_scaling_range",
     "camera_centering_jitter",
     "record_oracle",
+    "oracle",
     "failing_agent_checkpoint",
 )
 _INT_BOUNDS = (
@@ -122,6 +124,12 @@ class CollectConfig(StrictConfig):
             that frame) in ``meta["oracle_risk"]``: the dense target of the ``"oracle"``
             backbone objective and the oracle reference row of the streaming metrics. Off by
             default (a default collection stays byte-identical).
+        oracle: which oracle ``record_oracle`` records, as an `oracle_pairs` spec (e.g.
+            ``"model:brake,horizon_s:6,actors:route"``), or several joined by ``+`` to record
+            the mean of their risks; ``""``: ``OracleConfig()``, the constant-velocity model.
+            Each frame reads the state after that frame's tick, and the ego's controls are the
+            ones it last applied: the ``takeover`` model (it needs a driver) and ``proposal``
+            (there is no proposed action) are refused.
     """
 
     name: str = "custom"
@@ -168,6 +176,7 @@ class CollectConfig(StrictConfig):
     camera_scaling_range: tuple[float, float] = (1.0, 1.0)
     camera_centering_jitter: float = 0.0
     record_oracle: bool = False
+    oracle: str = ""
     failing_agent_checkpoint: str = ""
 
     def __post_init__(self) -> None:
@@ -205,9 +214,33 @@ class CollectConfig(StrictConfig):
             )
         check_choice(self, "captions", ("template", "ollama"))
         check_bool(self, "record_oracle")
+        self.oracle_configs()  # validates `oracle`
         self._check_camera()
         # The clocks must fit together (checked again by make_env, but fail before any work).
         check_simulation_hz(self.rates, self.simulation_hz)
+
+    def oracle_configs(self) -> tuple[OracleConfig, ...]:
+        """The oracle configs whose mean risk ``record_oracle`` records (from ``oracle``)."""
+        if not isinstance(self.oracle, str):
+            raise TypeError(
+                f"CollectConfig.oracle: expected an oracle spec (str), got "
+                f"{type(self.oracle).__name__}"
+            )
+        if self.oracle and not self.record_oracle:
+            raise ValueError(
+                f"CollectConfig.oracle: names the recorded oracle, but record_oracle is off; got "
+                f"oracle={self.oracle!r} (use --record-oracle {self.oracle})"
+            )
+        if not self.oracle:
+            return (OracleConfig(),)
+        configs = tuple(OracleConfig(**dict(oracle_pairs(part))) for part in self.oracle.split("+"))
+        if any(c.model == "takeover" or c.proposal for c in configs):
+            raise ValueError(
+                f"CollectConfig.oracle: a collection records the oracle of the state alone; the "
+                f"takeover model (it needs a driver) and proposal:true (no proposed action) are "
+                f"refused, got {self.oracle!r}"
+            )
+        return configs
 
     def _check_scenarios(self) -> None:
         bad = [s for s in self.scenarios if s not in SCENARIOS]

@@ -31,7 +31,7 @@ from vlaad_plugin.sim import (
     render_frame,
     stock_camera,
 )
-from vlaad_plugin.sim.oracle import oracle_risk
+from vlaad_plugin.sim.oracle import OracleConfig, oracle_risk
 
 __all__ = [
     "Shard",
@@ -181,12 +181,13 @@ def _film(env, cameras, vehicle) -> list[np.ndarray]:
     ]
 
 
-def _oracle(env, vehicle) -> float:
-    """The filmed vehicle's privileged oracle risk now, rounded for the manifest (a crashed
-    vehicle has no risk left to predict: 1)."""
+def _oracle(env, vehicle, configs: tuple[OracleConfig, ...]) -> float:
+    """The filmed vehicle's privileged oracle risk now (the mean over ``configs``), rounded for
+    the manifest (a crashed vehicle has no risk left to predict: 1)."""
     if vehicle.crashed:
         return 1.0
-    return round(oracle_risk(env, vehicle=vehicle), 4)
+    risks = [oracle_risk(env, c, vehicle=vehicle) for c in configs]
+    return round(sum(risks) / len(risks), 4)
 
 
 def _json_safe(obj):
@@ -238,7 +239,8 @@ def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int
     stride = env.frame_stride
     frames = [[_film(env, cameras, v if n > 1 else None)] for v in vehicles]
     facts = [[frame_facts(env, k)] for k in range(n)]
-    oracle = [[_oracle(env, v)] for v in vehicles] if config.record_oracle else None
+    oracle_configs = config.oracle_configs()
+    oracle = [[_oracle(env, v, oracle_configs)] for v in vehicles] if config.record_oracle else None
     collisions: list[dict | None] = [None] * n
     ticks = 0
     while True:
@@ -265,7 +267,7 @@ def _episode(config: CollectConfig, shard: Shard, max_s: float, post_frames: int
                 frames[k].append(_film(env, cameras, v if n > 1 else None))
                 facts[k].append(frame_facts(env, k))
                 if oracle is not None:
-                    oracle[k].append(_oracle(env, v))
+                    oracle[k].append(_oracle(env, v, oracle_configs))
         n_frames = len(frames[0])
         done = [c is not None and n_frames > c["frame"] + post_frames for c in collisions]
         if shard.role == "failure" and all(done):

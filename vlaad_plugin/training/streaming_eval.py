@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +27,7 @@ from vlaad_plugin.training import metrics as M
 from vlaad_plugin.training.anticipation import default_horizon_s
 from vlaad_plugin.training.cache import LoadedManifest
 from vlaad_plugin.training.episodes import (
+    Episode,
     EpisodeEmbeddings,
     embed_episodes,
     episode_oracle,
@@ -45,6 +46,7 @@ from vlaad_plugin.training.streaming import (
 __all__ = [
     "ORACLE_ROW",
     "STREAM_KEYS",
+    "oracle_streaming",
     "oracle_traces",
     "StreamingConfig",
     "resolve_horizon",
@@ -143,20 +145,16 @@ def head_from_result(scorer, res: HeadResult):
     return head.eval()
 
 
-def _split_index(emb: EpisodeEmbeddings, split: str) -> list[int]:
-    return [i for i, e in enumerate(emb.episodes) if e.split == split]
-
-
 ORACLE_ROW = "oracle"
 """Variant key of the streaming reference row read off the recorded oracle risk (a collection
 made with ``record_oracle``): what a scorer that matched the privileged oracle would score."""
 
 
-def oracle_traces(emb: EpisodeEmbeddings, select: Sequence[int]) -> list[RiskTrace] | None:
+def oracle_traces(episodes: Sequence[Episode], select: Sequence[int]) -> list[RiskTrace] | None:
     """`RiskTrace` of the recorded oracle risk per selected episode, or None when any lacks it."""
     traces = []
     for i in select:
-        ep = emb.episodes[i]
+        ep = episodes[i]
         risk = episode_oracle(ep)
         if risk is None:
             return None
@@ -187,8 +185,43 @@ def streaming_evaluation(
         scenario / per source, and mean ± std over seeds) and, per variant, the first seed's
         report-split traces (for plots).
     """
-    val = _split_index(emb, config.threshold_split)
-    test = _split_index(emb, config.report_split)
+    rows = []
+    for res in results:
+        if res.variant == "zero_shot":
+            continue
+        head = head_from_result(scorer, res)
+        rows.append((res.variant, res.seed, lambda sel, head=head: episode_traces(head, emb, sel)))
+    return _evaluate(emb.episodes, rows, config, horizon_s)
+
+
+def oracle_streaming(
+    records: Sequence, config: StreamingConfig | None = None
+) -> tuple[dict[str, Any], dict[str, list[RiskTrace]]]:
+    """`streaming_evaluation`'s `ORACLE_ROW` alone, from a manifest's records: no scorer and no
+    embedding, so comparing recorded oracles (``vlaad collect --record-oracle SPEC``) costs
+    seconds. A ValueError when the threshold or report episodes lack a recorded oracle risk."""
+    config = config or StreamingConfig()
+    wanted = {config.threshold_split, config.report_split}
+    episodes = [e for e in stitch_episodes(records) if e.split in wanted]
+    summary, traces = _evaluate(episodes, [], config, resolve_horizon(config.horizon_s, records))
+    if ORACLE_ROW not in summary["variants"]:
+        raise ValueError(
+            "oracle_streaming: an episode has no recorded oracle risk; collect with "
+            "--record-oracle [SPEC]"
+        )
+    return summary, traces
+
+
+def _evaluate(
+    episodes: Sequence[Episode],
+    rows: Sequence[tuple[str, int, Callable[[Sequence[int]], list[RiskTrace]]]],
+    config: StreamingConfig,
+    horizon_s: float,
+) -> tuple[dict[str, Any], dict[str, list[RiskTrace]]]:
+    """The summary of `streaming_evaluation`: each ``(variant, seed, traces_of)`` row, whose
+    ``traces_of(select)`` gives the traces of those episodes, then the oracle reference."""
+    val = [i for i, e in enumerate(episodes) if e.split == config.threshold_split]
+    test = [i for i, e in enumerate(episodes) if e.split == config.report_split]
     note = ""
     if not test:
         test = val
@@ -208,8 +241,8 @@ def streaming_evaluation(
         "report_split": config.report_split if not note else config.threshold_split,
         "report_episodes": len(test),
         "report_collision_events": sum(
-            emb.episodes[i].collision_frame is not None
-            and 0 < emb.episodes[i].collision_frame <= emb.episodes[i].length
+            episodes[i].collision_frame is not None
+            and 0 < episodes[i].collision_frame <= episodes[i].length
             for i in test
         ),
         "note": note,
@@ -230,12 +263,9 @@ def streaming_evaluation(
         bucket["per_seed"].append({"seed": seed, "threshold": threshold, **report})
         traces_out.setdefault(variant, test_traces)
 
-    for res in results:
-        if res.variant == "zero_shot":
-            continue
-        head = head_from_result(scorer, res)
-        add(res.variant, res.seed, episode_traces(head, emb, val), episode_traces(head, emb, test))
-    oracle_val, oracle_test = oracle_traces(emb, val), oracle_traces(emb, test)
+    for variant, seed, traces_of in rows:
+        add(variant, seed, traces_of(val), traces_of(test))
+    oracle_val, oracle_test = oracle_traces(episodes, val), oracle_traces(episodes, test)
     if oracle_val is not None and oracle_test is not None:  # the privileged reference row
         add(ORACLE_ROW, 0, oracle_val, oracle_test)
     for bucket in summary["variants"].values():
