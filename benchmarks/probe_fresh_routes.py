@@ -4,6 +4,7 @@
         [--rows baseline_oracle_shield,baseline_shield] [--workers 2] [--out F.json]
     ./run python benchmarks/probe_fresh_routes.py RUN --seed-base N --sweep 0.8,0.9 [--out F.json]
         [--oracle model:lookahead,period_ticks:5] [--hold TICKS] [--action brake]
+        [--policy finetune_no_token]
     ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...] [--pool]
         [--scenarios] [--gate motorway+roundabout] [--gate-by road|scenario]
     ./run python benchmarks/probe_fresh_routes.py --table LABEL=F.json [LABEL=F.json ...]
@@ -29,6 +30,9 @@ thresholds then come from ``--sweep``, since the run calibrated none for it. ``-
 and ``--action NAME`` (a `vlaad_plugin.adapters.shield.SAFE_ACTIONS` name) change the shields'
 minimum hold and safe action the same way, with ``--sweep`` (the brake filter, for one, is
 asked on every tick and holds one: ``--oracle model:brake,horizon_s:6,proposal:true --hold 1``).
+``--policy finetune_no_token`` puts the run's fine-tune without the token in the pretrained
+policy's place, alone and behind every shield (with ``--sweep``): does a better agent need
+fewer overrides?
 
 With ``--pool``, the ``--table`` files that share a label are one line per shield row: runs of
 one stack at different pipeline seeds on the same fresh routes, each (pipeline seed, route) its
@@ -75,6 +79,9 @@ from vlaad_plugin.pipeline.report import git_head
 from vlaad_plugin.recipes.diagnosis import SHIELD_ROWS
 from vlaad_plugin.sim.oracle import oracle_pairs
 
+AGENT_POLICIES = ("pretrained", "finetune_no_token")
+"""The run's policies a probe can shield (``--policy``): those without a risk input."""
+
 
 def probe(
     run: Path,
@@ -86,7 +93,15 @@ def probe(
     oracle: tuple[tuple[str, Any], ...] | None = None,
     hold_ticks: int | None = None,
     action: str | None = None,
+    policy: str = "pretrained",
 ) -> dict[str, Any]:
+    if policy not in AGENT_POLICIES:
+        raise ValueError(f"--policy: expected one of {list(AGENT_POLICIES)}, got {policy!r}")
+    if policy != "pretrained" and not sweep:
+        raise ValueError(
+            f"--policy: the run calibrated its thresholds behind the pretrained policy; give the "
+            f"thresholds to drive {policy} with --sweep"
+        )
     results = json.loads((run / "results.json").read_text())
     recipe = recipes.get(results["policy"])
     config = results["config"]
@@ -115,8 +130,8 @@ def probe(
             "--oracle: the run calibrated its oracle shield's threshold for another oracle "
             f"({dict(own) or 'constant velocity'}); give the thresholds to drive with --sweep"
         )
-    pretrained = run / f"policies{recipe.dir_suffix}" / "pretrained"
-    base = recipe.agent_factory(str(pretrained.resolve()), None)
+    agent = run / f"policies{recipe.dir_suffix}" / policy
+    base = recipe.agent_factory(str(agent.resolve()), None)
     mil = str((run / "scorers" / "vlaad_mil").resolve())
     factories: dict[str, Any] = {"baseline": base}
     thresholds = {}
@@ -144,6 +159,7 @@ def probe(
         "seed_base": seed_base,
         "routes": [r.to_dict() for r in routes],
         "seeds": results["seeds"],
+        "policy": policy,
         "safe_action": shield.shield_action,
         "oracle": dict(oracle),
         "min_hold_ticks": shield.shield_min_hold_ticks,
@@ -398,6 +414,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="the shields' safe action (default: the run's); with --sweep",
     )
     parser.add_argument(
+        "--policy",
+        choices=AGENT_POLICIES,
+        default="pretrained",
+        help="the run's policy that drives, alone (the baseline row) and behind each shield "
+        "(default: pretrained); another one with --sweep",
+    )
+    parser.add_argument(
         "--gate",
         default="",
         metavar="ROAD[+ROAD]",
@@ -451,6 +474,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             oracle=oracle,
             hold_ticks=args.hold,
             action=args.action,
+            policy=args.policy,
         )
     except ValueError as err:
         parser.error(str(err))

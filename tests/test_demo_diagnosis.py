@@ -438,6 +438,18 @@ def test_fresh_routes_probe_reproduces_the_run_on_its_own_routes(tfpp_run):
     assert (filtered["min_hold_ticks"], filtered["safe_action"]) == (1, "expert")
     assert filtered["rows"]["baseline"] == same["rows"]["baseline"]
     assert "| TF++ | oracle, brake (expert) | 0.010 |" in bench.table([("TF++", filtered)])
+    # --policy: the fine-tune without the token drives instead; alone it is the run's own row
+    with pytest.raises(ValueError, match="--sweep"):
+        bench.probe(tfpp_run, ROUTE_SEED_BASE, rows[:1], 1, False, policy="finetune_no_token")
+    with pytest.raises(ValueError, match="--policy"):
+        bench.probe(tfpp_run, ROUTE_SEED_BASE, rows[:1], 1, False, [1.0], policy="finetune_vlaad")
+    tuned = bench.probe(
+        tfpp_run, ROUTE_SEED_BASE, rows[:1], 1, False, [0.01], brake, 1, "expert",
+        policy="finetune_no_token",
+    )  # fmt: skip
+    assert tuned["policy"] == "finetune_no_token" and filtered["policy"] == "pretrained"
+    own_row = json.loads(json.dumps(aggregate(results["rows"]["finetune_no_token"])))
+    assert tuned["rows"]["baseline"] == own_row
 
 
 def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_path):
