@@ -73,7 +73,7 @@ from vlaad_plugin.closedloop.scenario_gate import GATE_KEYS, choose_gate, gate, 
 from vlaad_plugin.closedloop.seeds import pooled_rows
 from vlaad_plugin.closedloop.shield_metrics import horizon_ticks, intervention_summary
 from vlaad_plugin.closedloop.stats import compare_rows
-from vlaad_plugin.closedloop.tables import format_p, scenario_table
+from vlaad_plugin.closedloop.tables import ROW_LABELS, format_p, scenario_table
 from vlaad_plugin.pipeline.diagnosis import DiagnosisConfig, shield_factory
 from vlaad_plugin.pipeline.report import git_head
 from vlaad_plugin.recipes.diagnosis import SHIELD_ROWS
@@ -354,11 +354,23 @@ def pooled_table(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
 
 
 def scenario_tables(labelled: Sequence[tuple[str, dict[str, Any]]]) -> str:
-    """Per label, `tables.scenario_table` of its probes' episodes together (same rows each)."""
+    """Per label, `tables.scenario_table` of its probes' episodes together (same rows each); a
+    ``--policy`` probe's rows are named after the policy that drove."""
     groups: dict[str, list[dict[str, Any]]] = {}
+    policies: dict[str, set[str]] = {}
     for label, found in labelled:
         groups.setdefault(label, []).append({"rows": found["records"]})
-    return "\n\n".join(f"{label}:\n\n{scenario_table(*docs)}" for label, docs in groups.items())
+        policies.setdefault(label, set()).add(found.get("policy", "pretrained"))
+    out = []
+    for label, docs in groups.items():
+        if len(policies[label]) > 1:
+            raise ValueError(f"{label}: probes of different policies {sorted(policies[label])}")
+        text = scenario_table(*docs)
+        (policy,) = policies[label]
+        if policy != "pretrained":  # "| pretrained (baseline) |", "| pretrained + shield ..."
+            text = text.replace("\n| pretrained ", f"\n| {ROW_LABELS[policy]} ")
+        out.append(f"{label}:\n\n{text}")
+    return "\n\n".join(out)
 
 
 def _source(row: str, found: dict[str, Any]) -> str:

@@ -450,6 +450,9 @@ def test_fresh_routes_probe_reproduces_the_run_on_its_own_routes(tfpp_run):
     assert tuned["policy"] == "finetune_no_token" and filtered["policy"] == "pretrained"
     own_row = json.loads(json.dumps(aggregate(results["rows"]["finetune_no_token"])))
     assert tuned["rows"]["baseline"] == own_row
+    assert "\n| fine-tuned 5 ep, w/o VLAAD (baseline) |" in bench.scenario_tables([("T", tuned)])
+    with pytest.raises(ValueError, match="different policies"):
+        bench.scenario_tables([("T", tuned), ("T", filtered)])
 
 
 def test_warmup_probe_reproduces_the_calibration_without_a_warmup(tfpp_run, tmp_path):

@@ -224,6 +224,14 @@ SWEEP_BRAKE_POOLED = [
     for label, tag in BRAKES
     for n in range(3)
 ]
+FT_LABEL = "brake filter behind the no-token fine-tune"
+SWEEP_BRAKE_FT = [
+    (f"TF++ seed {n}, {FT_LABEL}", f"tfpp-quick-oracle-cv-expert-rerun-seed{n}+brake-ft")
+    for n in range(3)
+]
+"""The same brake filter with the run's no-token fine-tune driving (``--policy
+finetune_no_token``): ``sweep-<results stem>+brake-ft.json``."""
+SWEEP_BRAKE_FT_POOLED = [(f"TF++ seeds 0-2, {FT_LABEL}", stem) for _, stem in SWEEP_BRAKE_FT]
 SWEEP_FILES = sorted((ROOT / "docs" / "results").glob("sweep-*.json"))
 
 
@@ -244,6 +252,10 @@ def test_sweep_files_recompute_from_their_records(path):
     )
     assert not {r["name"] for r in doc["routes"]} & {r["name"] for r in results["routes"]}
     own = dict(DiagnosisConfig.from_dict(cal["config"]).oracle())
+    # --policy: another of the run's no-token policies drives, only in a tagged file
+    assert doc.get("policy", "pretrained") == "pretrained" or (
+        tagged and doc["policy"] == "finetune_no_token"
+    )
     if tagged:  # --oracle: a valid oracle other than the run's
         assert doc["oracle"] != own and OracleConfig(**doc["oracle"])
     else:  # files before --oracle have none: the run's own
@@ -301,6 +313,9 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         ("probe_fresh_routes", "sweep", SWEEP_BRAKE, "table"),
         ("probe_fresh_routes", "sweep", SWEEP_BRAKE_POOLED, "pooled_table"),
         ("probe_fresh_routes", "sweep", SWEEP_BRAKE_POOLED, "scenario_tables"),
+        ("probe_fresh_routes", "sweep", SWEEP_BRAKE_FT, "table"),
+        ("probe_fresh_routes", "sweep", SWEEP_BRAKE_FT_POOLED, "pooled_table"),
+        ("probe_fresh_routes", "sweep", SWEEP_BRAKE_FT_POOLED, "scenario_tables"),
     ],
     ids=[
         "timing",
@@ -320,6 +335,9 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         "sweep-brake",
         "sweep-brake-pooled",
         "sweep-brake-scenarios",
+        "sweep-brake-ft",
+        "sweep-brake-ft-pooled",
+        "sweep-brake-ft-scenarios",
     ],
 )
 def test_readme_shows_the_probe_tables(script, prefix, labelled, printer):
