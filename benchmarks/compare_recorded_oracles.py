@@ -99,6 +99,8 @@ def table(doc: dict) -> str:
     ]
     for name, r in doc["oracles"].items():
         v, t = r["val"], r["test"]
+        if r["report_split"] != doc["streaming_config"]["report_split"]:  # no test episodes
+            name = f"{name} (no test split: reported on {r['report_split']})"
         lines.append(
             f"| {name} | {_n(v['window_auc'])} / {_n(v['window_ap'])} | {_n(t['window_auc'])} / "
             f"{_n(t['window_ap'])} | {_n(t['episode_auc'])} | {_n(t['tta_at_recall_s'], 2)} | "

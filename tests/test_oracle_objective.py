@@ -157,6 +157,16 @@ def test_record_oracle_flag_takes_an_optional_spec():
     assert not off.record_oracle and off.oracle == ""
 
 
+def test_a_bad_spec_is_a_clean_cli_error(tmp_path, capsys):
+    from vlaad_plugin.cli import main
+
+    base = ["collect", "--preset", "smoke", "--out", str(tmp_path / "x"), "--no-progress"]
+    assert main([*base, "--set", f"oracle={BRAKE}"]) == 2
+    assert "use --record-oracle model:brake" in capsys.readouterr().err
+    assert main([*base, "--record-oracle", "model:warp"]) == 2
+    assert "model" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
 # ----------------------------------------------------------------------------- stitching
 @settings(max_examples=40, deadline=None)
 @given(

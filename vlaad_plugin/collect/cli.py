@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from vlaad_plugin.collect.config import PRESETS, CollectConfig, preset
 from vlaad_plugin.collect.runner import collect
@@ -116,7 +117,11 @@ def config_from_args(args: argparse.Namespace) -> CollectConfig:
 
 
 def run(args: argparse.Namespace) -> int:
-    config = config_from_args(args)
+    try:
+        config = config_from_args(args)
+    except (ValueError, TypeError) as err:  # a bad preset field, --set or --record-oracle SPEC
+        print(f"vlaad collect: error: {err}", file=sys.stderr)
+        return 2
     executor = executor_from_args(args)  # None: the local process pool of --workers
     try:
         summary = collect(
