@@ -5,6 +5,11 @@ highway-env has no pedestrians and does not remember who hit whom (`handle_colli
 and order, and additionally steps the `Pedestrian` objects and records every contact that newly
 crashes a party in ``road.contacts`` as ``(sim_step, a, b)`` (``b`` is None when the partner of a
 crash could not be attributed).
+
+Two of its searches skip work and keep highway-env's answers (``tests/test_road_drawing.py``):
+collisions are checked only for pairs that highway-env's own first test does not rule out
+(`collision_candidates`), and `neighbour_vehicles` looks only at actors near the searched lanes
+(`neighbour_candidates`).
 """
 
 from __future__ import annotations
@@ -15,12 +20,16 @@ from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.objects import RoadObject
 
+from vlaad_plugin.sim.lane_search import IndexedRoadNetwork, lane_table
+
 __all__ = [
     "Pedestrian",
     "InstrumentedRoad",
     "InstrumentedRegulatedRoad",
     "UrbanIDMVehicle",
     "instrument_road",
+    "collision_candidates",
+    "neighbour_candidates",
     "actor_id",
     "actor_class",
     "ContinuousMergeGenericEnv",
@@ -122,28 +131,114 @@ def _instrumented_step(road: Road, dt: float) -> None:
         if vehicle.crashed and not was:
             partner = getattr(vehicle, "vlaad_impact_partner", None)
             road.contacts.append((road.sim_steps, vehicle, partner))
-    for i, vehicle in enumerate(road.vehicles):
-        for other in road.vehicles[i + 1 :]:
-            _collide(road, vehicle, other, dt)
-        for other in road.objects:
-            _collide(road, vehicle, other, dt)
+    for vehicle, other in collision_candidates(road, dt):
+        _collide(road, vehicle, other, dt)
+
+
+def collision_candidates(road: Road, dt: float):
+    """The (vehicle, other) pairs `Road.step` checks (each vehicle against the vehicles after it,
+    then every object), in its order, minus pairs highway-env's own first test rules out.
+
+    `RoadObject._is_colliding` returns "no contact, none predicted" at once when two centres lie
+    farther apart than ``(diagonal_a + diagonal_b) / 2 + speed_a * dt``; such a pair changes
+    nothing, so it is skipped here (with a 1e-6 m slack against rounding, and never on NaN). Any
+    actor class with its own collision methods makes every pair a candidate.
+    """
+    vehicles, actors = road.vehicles, list(road.vehicles) + list(road.objects)
+    n = len(vehicles)
+    if n == 0:
+        return []
+    stock = all(
+        type(a).handle_collisions is RoadObject.handle_collisions
+        and type(a)._is_colliding is RoadObject._is_colliding
+        for a in actors
+    )
+    if not stock:
+        return [(v, o) for i, v in enumerate(vehicles) for o in actors[i + 1 :]]
+    pos = np.array([a.position for a in actors], dtype=np.float64)  # (N, 2)
+    diag = np.array([a.diagonal for a in actors], dtype=np.float64)  # (N,)
+    speed = np.array([v.speed for v in vehicles], dtype=np.float64)  # (n,)
+    gap = np.hypot(*(pos[None, :, :] - pos[:n, None, :]).transpose(2, 0, 1))  # (n, N)
+    reach = (diag[:n, None] + diag[None, :]) / 2 + speed[:, None] * dt + 1e-6  # (n, N)
+    near = ~(gap > reach)  # NaN stays a candidate
+    return [
+        (vehicles[i], actors[j]) for i in range(n) for j in np.flatnonzero(near[i, i + 1 :]) + i + 1
+    ]
+
+
+def neighbour_candidates(road: Road, lane_index) -> tuple[list, list] | None:
+    """The vehicles and objects (each in road order) that `Road.neighbour_vehicles` could find
+    on ``lane_index`` or, with ``neighbour_vehicles_connected_lanes``, on a lane leading into or
+    out of it; None when the stock search is as fast (`LaneTable.large`) or no bound applies (an
+    unindexed network, a lane not in the table).
+
+    An actor counts there only if ``lane.on_lane(position, margin=1)`` holds for a searched
+    lane; `LaneTable.maybe_on_lane` rules the others out.
+    """
+    net = road.network
+    if not isinstance(net, IndexedRoadNetwork):
+        return None
+    table = lane_table(net)
+    if not table.large:
+        return None
+    searched = [net.get_lane(lane_index)]
+    if road.neighbour_vehicles_connected_lanes:
+        _from, _to, _ = lane_index
+        searched += [lane for group in net.graph.get(_to, {}).values() for lane in group]
+        searched += [lane for ends in net.graph.values() for lane in ends.get(_from, ())]
+    columns = [table.column.get(id(lane)) for lane in searched]
+    if None in columns:
+        return None
+    vehicles, objects = road.vehicles, road.objects
+    actors = list(vehicles) + list(objects)
+    if not actors:
+        return [], []
+    pos = np.array([a.position for a in actors], dtype=np.float64)  # (N, 2)
+    near = table.maybe_on_lane(pos, columns).any(axis=1)  # (N,)
+    n = len(vehicles)
+    return (
+        [v for v, keep in zip(vehicles, near[:n], strict=True) if keep],
+        [o for o, keep in zip(objects, near[n:], strict=True) if keep],
+    )
+
+
+def _neighbours(road: Road, stock, vehicle, lane_index):
+    """``stock(vehicle, lane_index)`` (highway-env's search) over `neighbour_candidates` only."""
+    lane_index = lane_index or vehicle.lane_index
+    kept = neighbour_candidates(road, lane_index) if lane_index else None
+    if kept is None:
+        return stock(vehicle, lane_index)
+    everyone = road.vehicles, road.objects
+    road.vehicles, road.objects = kept
+    try:
+        return stock(vehicle, lane_index)
+    finally:
+        road.vehicles, road.objects = everyone
 
 
 class InstrumentedRoad(Road):
-    """`Road` that steps pedestrians and logs contacts in ``self.contacts``."""
+    """`Road` that steps pedestrians, logs contacts in ``self.contacts`` and searches neighbours
+    among the actors near the lane only (`neighbour_candidates`: same answers)."""
 
     def step(self, dt: float) -> None:
         _instrumented_step(self, dt)
 
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        return _neighbours(self, super().neighbour_vehicles, vehicle, lane_index)
+
 
 class InstrumentedRegulatedRoad(RegulatedRoad):
-    """`RegulatedRoad` (intersection priority rules) with pedestrians and the contact log."""
+    """`RegulatedRoad` (intersection priority rules) with pedestrians, the contact log and the
+    same neighbour search as `InstrumentedRoad`."""
 
     def step(self, dt: float) -> None:
         self.steps += 1
         if self.steps % int(1 / dt / self.REGULATION_FREQUENCY) == 0:
             self.enforce_road_rules()
         _instrumented_step(self, dt)
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        return _neighbours(self, super().neighbour_vehicles, vehicle, lane_index)
 
 
 def instrument_road(road: Road) -> Road:

@@ -21,6 +21,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")  # before pygame initialis
 
 import numpy as np  # noqa: E402
 
+from vlaad_plugin.sim import road_drawing  # noqa: E402
 from vlaad_plugin.sim.actors import Pedestrian  # noqa: E402
 from vlaad_plugin.strict import StrictConfig, check_float, check_int  # noqa: E402
 
@@ -187,7 +188,7 @@ def draw_frame(u, viewer, vehicle=None) -> np.ndarray:
     for a in actors:
         a.crashed = False
     try:
-        viewer.display()
+        road_drawing.display(viewer)  # viewer.display(), pixel for pixel, off-frame lines skipped
     finally:
         for a, c in zip(actors, crashed, strict=True):
             a.crashed = c

@@ -30,6 +30,7 @@ from vlaad_plugin.sim.actors import (  # noqa: E402
 )
 from vlaad_plugin.sim.cameras import PEDESTRIAN_COLOR, draw_frame  # noqa: E402
 from vlaad_plugin.sim.clocks import check_simulation_hz, resolve_rates  # noqa: E402
+from vlaad_plugin.sim.lane_search import index_network  # noqa: E402
 from vlaad_plugin.sim.scenarios import get_scenario, scenario_config_name  # noqa: E402
 
 __all__ = [
@@ -228,6 +229,7 @@ class CollideEnv(gym.Wrapper, RecordConstructorArgs):
         extra_seed = seed if seed is not None else int(u.np_random.integers(2**31))
         self._extra_rng = np.random.default_rng([int(extra_seed), 7919])
         instrument_road(u.road)
+        index_network(u.road.network)  # same lane answers, fewer lanes measured
         self.tick = 0
         self.infraction_log = []
         self._setup_scene()
