@@ -20,6 +20,7 @@ import time
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 import numpy as np  # noqa: E402
+from highway_env.envs.common.graphics import EnvViewer  # noqa: E402
 from highway_env.road.road import RoadNetwork  # noqa: E402
 
 from vlaad_plugin.sim import actors, make_env, road_drawing  # noqa: E402
@@ -43,8 +44,6 @@ def drive(scenario: str, seed: int, ticks: int, frame_size: int, stock: bool):
         u = env.unwrapped
         if stock:
             u.road.network.__class__ = RoadNetwork
-        from highway_env.envs.common.graphics import EnvViewer
-
         viewer = EnvViewer(u)
         rng = np.random.default_rng(seed)
         frames, path, t_draw, t_step = [], [], 0.0, 0.0

@@ -93,6 +93,16 @@ def test_swapped_oracle_agent_in_closed_loop():
     assert rec["token_stats"] == {"ticks": rec["ticks"]}
 
 
+def test_token_stats_count_the_episode_not_what_the_worker_ran_before():
+    # The oracle's counter runs since construction; a record holds this episode's share only,
+    # so records do not depend on how episodes were spread over worker processes.
+    agent = SwappedTokenAgentFactory(TokenAgentFactory(), "oracle").build()
+    first, second = (run_episode(agent, ROUTE, s, CONFIG) for s in (0, 1))
+    assert first["token_stats"] == {"ticks": first["ticks"]}
+    assert second["token_stats"] == {"ticks": second["ticks"]}
+    assert agent.token.stats == {"ticks": first["ticks"] + second["ticks"]}
+
+
 def test_swapped_placebo_agent_replays_by_episode_seed(tmp_path):
     path = tmp_path / "traces.json"
     s0, s1 = episode_seed(ROUTE.seed, 0), episode_seed(ROUTE.seed, 1)

@@ -35,6 +35,7 @@ from tqdm.auto import tqdm
 from vlaad_plugin.closedloop.metrics import episode_record
 from vlaad_plugin.closedloop.progress import RouteProgress, plan_route
 from vlaad_plugin.closedloop.routes import Route, episode_seed
+from vlaad_plugin.closedloop.timed_token import TimedToken
 from vlaad_plugin.executors import LocalExecutor
 from vlaad_plugin.policies.expert import PrivilegedExpert
 from vlaad_plugin.rates import DEFAULT_RATES
@@ -53,7 +54,6 @@ __all__ = [
     "CollectionDriver",
     "ConstantAgentFactory",
     "ExpertAgentFactory",
-    "TimedToken",
     "WarmupAgentFactory",
 ]
 
@@ -109,35 +109,6 @@ class RolloutConfig(StrictConfig):
         check_float(self, "off_route_seconds", minimum=0.0, inclusive=False)
         check_bool(self, "record_risk")
         check_bool(self, "record_frames")
-
-
-class TimedToken:
-    """Wraps a ``RiskToken``: forwards every call, times ``step`` and keeps the returned risks."""
-
-    def __init__(self, token: Any) -> None:
-        self.inner = token
-        self.seconds = 0.0
-        self.calls = 0
-        self.trace: list[float] = []
-
-    def step(self, frames: Any = None):
-        t0 = time.perf_counter()
-        out = self.inner.step(frames)
-        self.seconds += time.perf_counter() - t0
-        self.calls += 1
-        if isinstance(out, float | int):
-            self.trace.append(float(out))
-        return out
-
-    def reset(self, *args: Any, **kwargs: Any) -> None:
-        self.inner.reset(*args, **kwargs)
-
-    def clear(self) -> None:
-        self.seconds, self.calls, self.trace = 0.0, 0, []
-
-    def __getattr__(self, name: str) -> Any:
-        # Only reached for attributes this proxy does not define (stats, needs_frame, ...).
-        return getattr(self.inner, name)
 
 
 def _compact(inf: Mapping[str, Any]) -> dict[str, Any]:
@@ -320,7 +291,8 @@ def run_episode(
         A results.json record (`metrics.episode_record`) with ``outcome`` (completed | collision |
         stuck | off_route | timeout), ``progress_m`` and ``route_length_m`` (the plan's),
         ``route_plan``, ``ticks``, ``sim_seconds``, ``timing_ms`` (per-tick means of policy,
-        token, sim step, render), ``token_stats``, optionally ``risk`` (per tick) and ``frames``
+        token, sim step, render), ``token_stats`` (the token's counters over this episode),
+        optionally ``risk`` (per tick) and ``frames``
         ((F, S, S, 3) uint8 at ``frame_stride``).
     """
     config = config or RolloutConfig()
@@ -331,6 +303,8 @@ def run_episode(
         env.reset(seed=seed)
         if hasattr(agent, "reset"):
             agent.reset()
+        if timed is not None:
+            timed.start_episode()
         progress = RouteProgress(plan_route(env, route.goal), env.unwrapped.road.network)
         d = _drive(env, agent.act if hasattr(agent, "act") else agent, route, config, progress)
     finally:
@@ -348,7 +322,7 @@ def run_episode(
         "timing_ms": _timing_ms(d.ticks, d.t_act, t_token, d.t_sim, d.t_render),
     }
     if timed is not None:
-        extra["token_stats"] = dict(getattr(timed.inner, "stats", {}) or {})
+        extra["token_stats"] = timed.episode_stats()
         if config.record_risk:
             extra["risk"] = [round(r, 5) for r in timed.trace]
     if config.record_frames:

@@ -37,6 +37,7 @@ def display(viewer) -> None:
     Only an offscreen viewer with no agent display and no image saving takes this path (every
     frame this project renders); any other viewer is drawn by ``viewer.display()`` itself.
     """
+    # highway_env.envs imports every env module: load it when a frame is drawn, not on import.
     from highway_env.envs.common.graphics import EnvViewer, ObservationGraphics
 
     if not viewer.enabled:
