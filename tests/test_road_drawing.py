@@ -8,6 +8,7 @@ with the stock code over random scenes, ticks, cameras and positions.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -226,12 +227,14 @@ def test_neighbours_equal_the_stock_search(scenario, variant, seed, ticks, offse
     road = _driven(scenario, variant, seed, ticks, 0.1).unwrapped.road
     others = list(road.vehicles[1:]) + list(road.objects)
     others[0].position = road.vehicles[0].position + np.array(offset)  # one actor close by
+    road.network.get_closest_lane_index(road.vehicles[0].position)  # the lane table is built
     indexes = _lane_indexes(road.network)
     lanes = [None] + indexes[:: max(1, len(indexes) // 8)]  # the vehicle's own, and others
-    for vehicle in road.vehicles:
-        for lane_index in lanes:
-            want = Road.neighbour_vehicles(road, vehicle, lane_index)  # highway-env's search
-            assert road.neighbour_vehicles(vehicle, lane_index) == want
+    for scene in (road, copy.deepcopy(road)):  # a copy (an expert's plan, a lookahead) as well
+        for vehicle in scene.vehicles:
+            for lane_index in lanes:
+                want = Road.neighbour_vehicles(scene, vehicle, lane_index)  # highway-env's own
+                assert scene.neighbour_vehicles(vehicle, lane_index) == want
     assert len(road.vehicles) + len(road.objects) == len(others) + 1  # the lists are whole again
 
 

@@ -181,12 +181,14 @@ def neighbour_candidates(road: Road, lane_index) -> tuple[list, list] | None:
     table = lane_table(net)
     if not table.large:
         return None
-    searched = [net.get_lane(lane_index)]
+    _from, _to, _ = lane_index
+    searched = [tuple(lane_index)]
     if road.neighbour_vehicles_connected_lanes:
-        _from, _to, _ = lane_index
-        searched += [lane for group in net.graph.get(_to, {}).values() for lane in group]
-        searched += [lane for ends in net.graph.values() for lane in ends.get(_from, ())]
-    columns = [table.column.get(id(lane)) for lane in searched]
+        searched += [(_to, b, i) for b, group in net.graph.get(_to, {}).items()
+                     for i in range(len(group))]  # fmt: skip
+        searched += [(a, _from, i) for a, ends in net.graph.items()
+                     for i in range(len(ends.get(_from, ())))]  # fmt: skip
+    columns = [table.column.get(index) for index in searched]
     if None in columns:
         return None
     vehicles, objects = road.vehicles, road.objects

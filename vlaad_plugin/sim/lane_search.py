@@ -65,7 +65,7 @@ class LaneTable:
 
     Attributes:
         lanes, indexes: the lanes and their ``(from, to, id)``, in ``network.graph``'s order.
-        column: ``id(lane) -> k``.
+        column: ``(from, to, id) -> k`` (by index, not object, so a deep copy's table holds).
         wave: (K,) a sine lane's amplitude, else 0.
         bounded: (K,) whether the lane is of a class whose geometry is known here (straight, sine,
             circular); the bounds below are 0 / True for the others.
@@ -81,7 +81,7 @@ class LaneTable:
                 for _id, lane in enumerate(group):
                     self.lanes.append(lane)
                     self.indexes.append((_from, _to, _id))
-        self.column = {id(lane): k for k, lane in enumerate(self.lanes)}
+        self.column = {index: k for k, index in enumerate(self.indexes)}
         k = len(self.lanes)
         g = {name: np.zeros(k) for name in ("x", "y", "ux", "uy", "length", "radius", "half")}
         self._segment, self._circle = np.zeros(k, bool), np.zeros(k, bool)
