@@ -3,7 +3,7 @@
 highway-env's viewer (`EnvViewer.display`) redraws the lane markings of the whole road network
 every frame: for each lane and side about ``2 (W + H) / (4.33 m × scaling)`` stripes around the
 camera, each one two `lane.position` calls and a `pygame.draw.line`, whether or not it lands in
-the frame. On this project's 128 px frames 70 to 80 % of those lines fall outside it, and computing
+the frame. On this project's 128 px frames most of those lines fall outside it, and computing
 their end points is most of a frame's drawing time. `display` draws the same frame with the same
 `pygame.draw.line` calls, in the same order, minus those that provably touch no pixel of the
 surface, so its frames equal highway-env's pixel for pixel
