@@ -250,3 +250,27 @@ def test_large_networks_take_the_bounded_search_and_small_ones_the_stock_one():
         assert (kept is not None) == large
         if large:
             assert len(kept[0]) + len(kept[1]) < len(road.vehicles) + len(road.objects)
+
+
+@pytest.mark.parametrize("scenario", ["roundabout", "intersection"])
+def test_neighbours_at_the_edge_of_on_lane_equal_the_stock_search(scenario):
+    # Two actors only, the second just inside or outside `on_lane(margin=1)` of each lane: the
+    # stock search finds it exactly when it is inside, and the bounded search must agree.
+    road = _driven(scenario, 0, 6, 5, 0.0).unwrapped.road
+    asking, placed = road.vehicles[0], road.vehicles[1]
+    road.vehicles, road.objects = [asking, placed], []
+    found = 0
+    for index in _lane_indexes(road.network):
+        lane = road.network.get_lane(index)
+        edge = lane.width / 2 + 1.0
+        spots = [(lane.length / 2, side * (edge + d)) for side in (-1, 1) for d in (-1e-3, 1e-3)]
+        spots += [
+            (-lane.VEHICLE_LENGTH + 1e-3, 0.0),
+            (lane.length + lane.VEHICLE_LENGTH - 1e-3, 0.0),
+        ]
+        for s, lat in spots:
+            placed.position = lane.position(s, lat)
+            want = Road.neighbour_vehicles(road, asking, index)
+            assert road.neighbour_vehicles(asking, index) == want, (index, s, lat)
+            found += placed in want
+    assert found > 0
