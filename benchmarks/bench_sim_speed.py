@@ -28,16 +28,11 @@ from vlaad_plugin.sim import actors, make_env, road_drawing  # noqa: E402
 SCENARIOS = ("highway", "highway-blocked", "merge", "roundabout", "intersection")
 
 
-def _every_pair(road, dt):
-    movers, actors_ = road.vehicles, list(road.vehicles) + list(road.objects)
-    return [(v, o) for i, v in enumerate(movers) for o in actors_[i + 1 :]]
-
-
 def drive(scenario: str, seed: int, ticks: int, frame_size: int, stock: bool):
     """One episode; returns (frames, ego positions, draw seconds, step seconds)."""
     candidates = actors.collision_candidates
     if stock:
-        actors.collision_candidates = _every_pair  # the stock Road.step pair loop
+        actors.collision_candidates = lambda road, dt: actors.collision_pairs(road)  # stock
     try:
         env = make_env(scenario, variant=3, frame_size=frame_size, observation="none")
         env.reset(seed=seed)

@@ -194,8 +194,7 @@ def test_skipped_pairs_are_those_highway_env_rules_out(
     near = (list(road.vehicles[1:]) + list(road.objects))[0]
     near.position = road.vehicles[0].position + np.array(offset)
     road.vehicles[0].speed = speed
-    actors = list(road.vehicles) + list(road.objects)
-    every = [(v, o) for i, v in enumerate(road.vehicles) for o in actors[i + 1 :]]
+    every = sim_actors.collision_pairs(road)
     kept = sim_actors.collision_candidates(road, dt)
     assert [pair for pair in every if pair in kept] == kept  # a subsequence, in stock order
     for a, b in every:
@@ -212,8 +211,7 @@ def test_actors_with_their_own_collision_rule_make_every_pair_a_candidate():
             return True, True, np.zeros(2)
 
     road.objects[0].__class__ = Odd
-    actors = list(road.vehicles) + list(road.objects)
-    every = [(v, o) for i, v in enumerate(road.vehicles) for o in actors[i + 1 :]]
+    every = sim_actors.collision_pairs(road)
     assert sim_actors.collision_candidates(road, 0.05) == every
 
 

@@ -29,6 +29,7 @@ __all__ = [
     "UrbanIDMVehicle",
     "instrument_road",
     "collision_candidates",
+    "collision_pairs",
     "neighbour_candidates",
     "actor_id",
     "actor_class",
@@ -135,9 +136,15 @@ def _instrumented_step(road: Road, dt: float) -> None:
         _collide(road, vehicle, other, dt)
 
 
+def collision_pairs(road: Road) -> list[tuple[RoadObject, RoadObject]]:
+    """Every (vehicle, other) pair `Road.step` checks, in its order: each vehicle against the
+    vehicles after it, then against every object."""
+    actors = list(road.vehicles) + list(road.objects)
+    return [(v, o) for i, v in enumerate(road.vehicles) for o in actors[i + 1 :]]
+
+
 def collision_candidates(road: Road, dt: float):
-    """The (vehicle, other) pairs `Road.step` checks (each vehicle against the vehicles after it,
-    then every object), in its order, minus pairs highway-env's own first test rules out.
+    """`collision_pairs`, in order, minus pairs highway-env's own first test rules out.
 
     `RoadObject._is_colliding` returns "no contact, none predicted" at once when two centres lie
     farther apart than ``(diagonal_a + diagonal_b) / 2 + speed_a * dt``; such a pair changes
@@ -154,7 +161,7 @@ def collision_candidates(road: Road, dt: float):
         for a in actors
     )
     if not stock:
-        return [(v, o) for i, v in enumerate(vehicles) for o in actors[i + 1 :]]
+        return collision_pairs(road)
     pos = np.array([a.position for a in actors], dtype=np.float64)  # (N, 2)
     diag = np.array([a.diagonal for a in actors], dtype=np.float64)  # (N,)
     speed = np.array([v.speed for v in vehicles], dtype=np.float64)  # (n,)

@@ -67,8 +67,6 @@ class LaneTable:
         lanes, indexes: the lanes and their ``(from, to, id)``, in ``network.graph``'s order.
         column: ``(from, to, id) -> k`` (by index, not object, so a deep copy's table holds).
         wave: (K,) a sine lane's amplitude, else 0.
-        bounded: (K,) whether the lane is of a class whose geometry is known here (straight, sine,
-            circular); the bounds below are 0 / True for the others.
         large: whether the network has enough lanes (>= 12: roundabouts, intersections) for the
             bounds to cost less than the stock searches they shorten (measured on this project's
             scenarios: `benchmarks/bench_sim_speed.py`).
@@ -83,38 +81,35 @@ class LaneTable:
                     self.indexes.append((_from, _to, _id))
         self.column = {index: k for k, index in enumerate(self.indexes)}
         k = len(self.lanes)
-        g = {name: np.zeros(k) for name in ("x", "y", "ux", "uy", "length", "radius", "half")}
-        self._segment, self._circle = np.zeros(k, bool), np.zeros(k, bool)
-        self.wave, self._reach = np.zeros(k), np.zeros(k)
+        names = ("x", "y", "ux", "uy", "length", "radius", "half", "wave", "reach")
+        g = {name: np.zeros(k) for name in names}
+        g["segment"], g["circle"] = np.zeros(k, bool), np.zeros(k, bool)
         for i, lane in enumerate(self.lanes):
             g["half"][i] = lane.width / 2 + 1.0  # `on_lane(margin=1)`'s lateral limit
             if type(lane) in (StraightLane, SineLane):
-                self._segment[i] = True
+                g["segment"][i] = True
                 g["x"][i], g["y"][i] = lane.start
                 g["ux"][i], g["uy"][i] = lane.direction
                 g["length"][i] = lane.length
-                self._reach[i] = lane.VEHICLE_LENGTH
-                self.wave[i] = abs(lane.amplitude) if type(lane) is SineLane else 0.0
+                g["reach"][i] = lane.VEHICLE_LENGTH
+                g["wave"][i] = abs(lane.amplitude) if type(lane) is SineLane else 0.0
             elif type(lane) is CircularLane:
-                self._circle[i] = True
+                g["circle"][i] = True
                 g["x"][i], g["y"][i] = lane.center
                 g["radius"][i] = lane.radius
         self._g = g
         self._sub: dict[tuple[int, ...], dict[str, np.ndarray]] = {}
-        self.bounded = self._segment | self._circle
+        self.wave = g["wave"]
         self.large = k >= _MIN_LANES
 
     def _columns(self, columns) -> dict[str, np.ndarray]:
-        """The geometry arrays of ``columns`` (a slice, or a list: cached per tuple)."""
+        """The geometry arrays of ``columns`` (a slice: all; a list: cached per tuple)."""
         if isinstance(columns, slice):
-            return {**self._g, "segment": self._segment, "circle": self._circle, "wave": self.wave,
-                    "reach": self._reach}  # fmt: skip
+            return self._g
         key = tuple(columns)
-        sub = self._sub.get(key)
-        if sub is None:
-            sub = self._sub[key] = {name: v[list(key)] for name, v in self._columns(
-                slice(None)).items()}  # fmt: skip
-        return sub
+        if key not in self._sub:
+            self._sub[key] = {name: v[list(key)] for name, v in self._g.items()}
+        return self._sub[key]
 
     def _local(self, points: np.ndarray, columns):
         """``(s, lat, r, geometry)``, (P, K') each: along and across each straight lane's axis,
