@@ -59,7 +59,8 @@ driver's task (their IDM does it). The ego's path is the env's own kinematic bic
 (`Vehicle.step`: position, heading and speed integrated at the simulation rate, the speed
 floored at 0 while braking); the boxes' overlap is tested at every sub-step in the ego's frame
 of that moment, and the roadside at every control tick by the env's rule over the lanes of the
-ego's road segment. ``ttc`` is the first contact within ``horizon_s``. A horizon shorter than
+ego's road segment (``roadside="closest"``: over the lane closest to the predicted pose, the one
+the env's own check would read). ``ttc`` is the first contact within ``horizon_s``. A horizon shorter than
 the braking time misses contacts the braking car would still reach, so a shield gives it
 ``BRAKE_HORIZON_S`` (6 s: full braking from 30 m/s). With ``proposal=True`` the controls are
 the agent's action of this tick (``OracleToken.propose``, which
@@ -101,6 +102,7 @@ __all__ = [
     "MODELS",
     "OracleConfig",
     "OracleToken",
+    "ROADSIDE_MODELS",
     "oracle_pairs",
     "oracle_risk",
     "time_to_collision",
@@ -114,9 +116,11 @@ BRAKE_HORIZON_S = 6.0
 """The brake model's horizon as the shield asks it (``vlaad demo --shield-oracle brake``): the
 time full braking takes to stop a car at 30 m/s at 5 m/s^2, so no reachable contact is missed."""
 MODELS = ("constant_velocity", "lookahead", "takeover", "brake")
+"""How the oracle predicts the next ``horizon_s`` seconds (see the module docstring)."""
 ACTOR_MODELS = ("constant_velocity", "route")
 """How the brake model moves everybody else (`OracleConfig.actors`)."""
-"""How the oracle predicts the next ``horizon_s`` seconds (see the module docstring)."""
+ROADSIDE_MODELS = ("segment", "closest")
+"""Which lanes the brake model's roadside test reads (`OracleConfig.roadside`)."""
 
 
 @dataclass(frozen=True)
@@ -141,6 +145,11 @@ class OracleConfig(StrictConfig):
         actors: brake model only: how the others move, ``"constant_velocity"`` (current
             heading) or ``"route"`` (along their planned routes at constant speed, on lane
             centres: highway-env's own conflict prediction; actors beyond ``radius_m`` left out).
+        roadside: brake model only: which lanes the roadside test reads at each predicted
+            control tick, ``"segment"`` (the lanes of the ego's current road segment, the
+            default: a path that merges onto the next road counts as leaving the road) or
+            ``"closest"`` (the env's own rule at the predicted pose: the lane of the whole
+            network closest to it, heading included, as ``Vehicle.on_state_update`` picks it).
     """
 
     horizon_s: float = DEFAULT_HORIZON_S
@@ -151,6 +160,7 @@ class OracleConfig(StrictConfig):
     takeover_ticks: int | None = None
     proposal: bool = False
     actors: str = "constant_velocity"
+    roadside: str = "segment"
 
     def __post_init__(self) -> None:
         check_float(self, "horizon_s", minimum=0.0, inclusive=False)
@@ -161,6 +171,13 @@ class OracleConfig(StrictConfig):
         check_optional_int(self, "takeover_ticks", minimum=0)
         check_bool(self, "proposal")
         check_choice(self, "actors", ACTOR_MODELS)
+        check_choice(self, "roadside", ROADSIDE_MODELS)
+        if self.roadside != "segment" and self.model != "brake":
+            raise ValueError(
+                f"OracleConfig.roadside: only the brake model reads lanes for its roadside test "
+                f"(the lookahead and takeover models apply the env's rule to their copy); got "
+                f"roadside={self.roadside!r} with model={self.model!r}"
+            )
         if self.actors != "constant_velocity" and self.model != "brake":
             raise ValueError(
                 f"OracleConfig.actors: only the brake model predicts the others along their "
@@ -356,7 +373,7 @@ def _brake_ttc(u: Any, ego: Any, config: OracleConfig, controls: dict | None) ->
             speed = max(speed - brake * dt, 0.0) if speed >= 0 else min(speed + brake * dt, 0.0)
         path[k + 1] = x, y, heading
     first = _first_overlap(ego, _actors(u, ego), path, dt, config)
-    roadside = _first_beyond_roadside(u, ego, path[:first, :2], per_tick)
+    roadside = _first_beyond_roadside(u, ego, path[:first], per_tick, config.roadside)
     first = min(first, steps + 1 if roadside is None else roadside)
     return float(first * dt) if first <= steps else math.inf
 
@@ -415,18 +432,31 @@ def _actor_path(actor: Any, times: np.ndarray, mode: str) -> np.ndarray:
     return out
 
 
-def _first_beyond_roadside(u: Any, ego: Any, points: np.ndarray, every: int) -> int | None:
-    """The first sample (every ``every``-th of ``points``) past the roadside, by the env's rule
-    (`vlaad_plugin.sim.env.beyond_roadside`) applied to the lanes of the ego's road segment: the
-    point lies beyond every one of them, more than the margin past its edge, and within its
-    length (past a lane's end is an exit)."""
+def _first_beyond_roadside(
+    u: Any, ego: Any, path: np.ndarray, every: int, lanes: str = "segment"
+) -> int | None:
+    """The first sample (every ``every``-th of ``path``, (K, 3) world x, y, heading) past the
+    roadside by the env's rule (`vlaad_plugin.sim.env.past_lane_edge`), None if none.
+
+    ``lanes="segment"``: the point lies beyond every lane of the ego's current road segment,
+    more than the margin past its edge and within its length (past a lane's end is an exit).
+    ``lanes="closest"``: beyond the network's lane closest to the pose (heading included), the
+    lane `CollideEnv`'s check would read for a vehicle there (`Vehicle.on_state_update`).
+    """
+    network = u.road.network
+    if lanes == "closest":
+        for k in range(0, len(path), every):
+            lane = network.get_lane(network.get_closest_lane_index(path[k, :2], path[k, 2]))
+            if past_lane_edge(lane, path[k, :2]) is not None:
+                return k
+        return None
     index = getattr(ego, "lane_index", None)
     if index is None:
         return None
     start, end, _ = index
-    lanes = list(u.road.network.graph[start][end])
-    for k in range(0, len(points), every):
-        if all(past_lane_edge(lane, points[k]) is not None for lane in lanes):
+    segment = list(network.graph[start][end])
+    for k in range(0, len(path), every):
+        if all(past_lane_edge(lane, path[k, :2]) is not None for lane in segment):
             return k
     return None
 
