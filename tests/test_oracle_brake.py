@@ -7,12 +7,13 @@ import math
 import numpy as np
 import pytest
 from highway_env.vehicle.kinematics import Vehicle
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from vlaad_plugin.adapters.shield import ShieldedAgent
 from vlaad_plugin.shield import ShieldConfig
 from vlaad_plugin.sim import make_env
+from vlaad_plugin.sim.env import past_lane_edge
 from vlaad_plugin.sim.oracle import OracleConfig, OracleToken, oracle_pairs, time_to_collision
 
 pytestmark = pytest.mark.filterwarnings("ignore::UserWarning")
@@ -213,3 +214,84 @@ def test_others_along_their_routes_stay_in_their_lanes():
     assert oracle_pairs("model:brake,actors:route") == (("model", "brake"), ("actors", "route"))
     for e in (env, near):
         e.close()
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    scenario=st.sampled_from(["merge", "roundabout", "intersection", "highway"]),
+    rates=st.sampled_from([(20, 20), (CONTROL_HZ, SIM_HZ)]),
+    where=st.tuples(st.integers(0, 10**6), st.floats(0.0, 1.0), st.floats(-6.0, 6.0)),
+    turn=st.floats(-0.6, 0.6),
+    speed=st.floats(3.0, 20.0),
+    proposal=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.2, 0.2)),
+    takeover=st.integers(0, 40),
+)
+def test_the_closest_lane_roadside_is_the_envs_own_check_to_the_tick(
+    scenario, rates, where, turn, speed, proposal, takeover
+):
+    """``roadside="closest"``: the ego placed anywhere near any lane of an empty road, its
+    proposal held for ``takeover`` control ticks and then full braking, steering held. The
+    oracle's first roadside contact is the tick at which the env itself, stepped with those
+    actions, ends the episode at the roadside (or neither does before the car stands)."""
+    control_hz, sim_hz = rates
+    env = make_env(
+        scenario,
+        seed=0,
+        frame_size=64,
+        observation="none",
+        control_hz=control_hz,
+        simulation_hz=sim_hz,
+        frame_hz=control_hz,
+        duration_s=60.0,
+    )
+    env.reset(seed=0)
+    u = env.unwrapped
+    ego = u.vehicle
+    lanes = [lane for ends in u.road.network.graph.values() for ls in ends.values() for lane in ls]
+    pick, along, lateral = where
+    lane = lanes[pick % len(lanes)]
+    s = along * lane.length
+    ego.position = lane.position(s, lateral)
+    ego.heading = lane.heading_at(s) + turn
+    ego.speed = speed
+    ego.on_state_update()
+    u.road.vehicles[:] = [ego]
+    u.road.objects[:] = []
+    act = np.array(proposal, np.float32)
+    config = OracleConfig(
+        model="brake", horizon_s=6.0, proposal=True, takeover_ticks=takeover, roadside="closest"
+    )
+    ttc = time_to_collision(env, config, proposal=act)
+    if ego.lane is not None and past_lane_edge(ego.lane, ego.position) is not None:
+        assert ttc == 0.0  # already beyond the roadside
+        event("starts beyond the roadside")
+        env.close()
+        return
+    brake = np.array([-1.0, act[1]], np.float32)
+    hit = None
+    for tick in range(1, 6 * control_hz + 1):
+        moving = ego.speed > 0.0
+        u.road.vehicles[:] = [ego]  # nobody spawned on the way
+        _, _, terminated, truncated, info = env.step(act if tick <= takeover else brake)
+        if any(i["type"] == "offroad" for i in info["infractions"]):
+            hit = tick
+            break
+        if terminated or truncated or not moving or ego.speed <= 0.0:
+            break  # the env's episode is over, or the car stands: nothing more to compare
+    event("the env hits the roadside" if hit else "no roadside before the episode ends")
+    if hit is None:
+        assert ttc > (tick - 1) / control_hz, (ttc, tick)
+    else:
+        assert round(ttc * control_hz) == hit and abs(ttc * control_hz - hit) < 1e-6, (ttc, hit)
+    env.close()
+
+
+def test_the_roadside_lanes_are_validated_and_parsed():
+    assert oracle_pairs("model:brake,roadside:closest") == (
+        ("model", "brake"),
+        ("roadside", "closest"),
+    )
+    with pytest.raises(ValueError, match="only the brake model reads lanes"):
+        OracleConfig(model="lookahead", roadside="closest")
+    with pytest.raises(ValueError, match="roadside"):
+        OracleConfig(model="brake", roadside="nearest")
