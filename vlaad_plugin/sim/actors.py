@@ -33,6 +33,8 @@ __all__ = [
     "neighbour_candidates",
     "actor_id",
     "actor_class",
+    "others",
+    "distance",
     "ContinuousMergeGenericEnv",
     "ContinuousRoundaboutGenericEnv",
 ]
@@ -313,3 +315,14 @@ def _make_continuous_envs():
 
 
 ContinuousMergeGenericEnv, ContinuousRoundaboutGenericEnv = _make_continuous_envs()
+
+
+def others(road: Road, ego: object) -> list:
+    """Every actor on ``road`` but ``ego``: its vehicles, then its objects (obstacles,
+    pedestrians), in the road's order."""
+    return [a for a in list(road.vehicles) + list(road.objects) if a is not ego]
+
+
+def distance(a: object, b: object) -> float:
+    """Metres between two actors' centres."""
+    return float(np.hypot(*(np.asarray(a.position) - np.asarray(b.position))))

@@ -49,7 +49,8 @@ privileged expert that is its safe action (`vlaad_plugin.adapters.shield.expert_
 next check would come too late, the latest moment the fallback can still act, so a tight but
 recoverable moment costs no override.
 
-**The brake model** (``OracleConfig(model="brake")``) asks a safety filter's question of the
+**The brake model** (``OracleConfig(model="brake")``, its arithmetic in
+`vlaad_plugin.sim.brake_model`) asks a safety filter's question of the
 agent's *proposed* action: "if the ego applied these controls for ``takeover_ticks`` control
 ticks and then braked as hard as the env allows, steering held, until it stands, would it
 still touch anybody or hit the roadside?" Everybody else keeps their current velocity (the
@@ -85,7 +86,9 @@ from typing import Any
 
 import numpy as np
 
-from vlaad_plugin.sim.env import beyond_roadside, past_lane_edge
+from vlaad_plugin.sim.actors import distance, others
+from vlaad_plugin.sim.brake_model import brake_ttc
+from vlaad_plugin.sim.env import beyond_roadside
 from vlaad_plugin.strict import (
     StrictConfig,
     check_bool,
@@ -226,10 +229,6 @@ def _flag(text: str) -> bool:
     raise ValueError(f"expected true or false, got {text!r}")
 
 
-def _actors(u: Any, ego: Any) -> list[Any]:
-    return [a for a in list(u.road.vehicles) + list(u.road.objects) if a is not ego]
-
-
 def _state_arrays(ego: Any, actors: list[Any]) -> tuple[np.ndarray, ...]:
     """Each actor's position, velocity (ego frame: x forward, y left) and half-extents."""
     c, s = math.cos(float(ego.heading)), math.sin(float(ego.heading))
@@ -300,7 +299,7 @@ def time_to_collision(
         )
     controls = None if proposal is None else _controls(u, proposal, config.model)
     if config.model == "brake":
-        return _brake_ttc(u, ego, config, controls)
+        return brake_ttc(u, ego, config, controls)
     if config.model == "lookahead":
         return _lookahead_ttc(u, ego, config, controls=controls)
     if config.model == "takeover":
@@ -310,7 +309,7 @@ def time_to_collision(
         # The scenario as the expert reads it off the env it is handed (`make_env`'s wrapper).
         scenario = getattr(env, "scenario", None)
         return _lookahead_ttc(u, ego, config, driver, scenario, controls)
-    actors = _actors(u, ego)
+    actors = others(u.road, ego)
     if not actors:
         return math.inf
     p, v, half = _state_arrays(ego, actors)
@@ -344,123 +343,6 @@ def _controls(u: Any, proposal: Any, model: str) -> dict[str, float]:
     return dict(u.action_type.get_action(action))
 
 
-def _brake_ttc(u: Any, ego: Any, config: OracleConfig, controls: dict | None) -> float:
-    """The brake model's time to collision (module docstring): the proposal, then full braking."""
-    if ego.crashed:
-        return 0.0
-    controls = dict(ego.action) if controls is None else controls
-    sim_hz = float(u.config["simulation_frequency"])
-    per_tick = max(1, int(sim_hz // float(u.config["policy_frequency"])))
-    hold = per_tick * (
-        config.period_ticks if config.takeover_ticks is None else config.takeover_ticks
-    )
-    brake = float(np.max(np.abs(u.config.get("action", {}).get("acceleration_range", (-5, 5)))))
-    steps = int(round(config.horizon_s * sim_hz))
-    dt = 1.0 / sim_hz
-    # The ego's path, highway-env's kinematic bicycle (`Vehicle.step`), steering held.
-    beta = math.atan(0.5 * math.tan(float(controls["steering"])))
-    x, y = (float(c) for c in ego.position)
-    heading, speed = float(ego.heading), float(ego.speed)
-    path = np.empty((steps + 1, 3))  # (K + 1, [x, y, heading]) world, at t = k dt
-    path[0] = x, y, heading
-    for k in range(steps):
-        x += speed * math.cos(heading + beta) * dt
-        y += speed * math.sin(heading + beta) * dt
-        heading += speed * math.sin(beta) / (float(ego.LENGTH) / 2) * dt
-        if k < hold:
-            speed += float(controls["acceleration"]) * dt
-        else:  # full braking to a standstill (never reversing)
-            speed = max(speed - brake * dt, 0.0) if speed >= 0 else min(speed + brake * dt, 0.0)
-        path[k + 1] = x, y, heading
-    first = _first_overlap(ego, _actors(u, ego), path, dt, config)
-    roadside = _first_beyond_roadside(u, ego, path[:first], per_tick, config.roadside)
-    first = min(first, steps + 1 if roadside is None else roadside)
-    return float(first * dt) if first <= steps else math.inf
-
-
-def _first_overlap(
-    ego: Any, actors: list[Any], path: np.ndarray, dt: float, config: OracleConfig
-) -> int:
-    """The first sample of the ego's ``path`` ((K + 1, 3) world x, y, heading, every ``dt``)
-    at which its box overlaps an actor's on the actor's predicted path (``config.actors``),
-    followers left out; K + 1: none."""
-    steps = len(path) - 1
-    if config.actors == "route":
-        actors = [a for a in actors if _distance(a, ego) <= config.radius_m]
-    if not actors:
-        return steps + 1
-    times = np.arange(steps + 1) * dt  # (K + 1,)
-    paths = np.stack([_actor_path(a, times, config.actors) for a in actors], 1)  # (K + 1, N, 3)
-    length = np.array([float(a.LENGTH) for a in actors])
-    width = np.array([float(a.WIDTH) for a in actors])
-    d = paths[..., :2] - path[:, None, :2]  # (K + 1, N, 2) ego to actor, world
-    c, s = np.cos(path[:, 2])[:, None], np.sin(path[:, 2])[:, None]  # (K + 1, 1)
-    along = d[..., 0] * c + d[..., 1] * s  # (K + 1, N) in the ego's frame of that moment
-    across = d[..., 1] * c - d[..., 0] * s
-    rel = paths[..., 2] - path[:, 2:3]  # (K + 1, N)
-    ac, as_ = np.abs(np.cos(rel)), np.abs(np.sin(rel))
-    overlap = (np.abs(along) < float(ego.LENGTH) / 2 + ac * length / 2 + as_ * width / 2) & (
-        np.abs(across) < float(ego.WIDTH) / 2 + as_ * length / 2 + ac * width / 2
-    )  # (K + 1, N)
-    follower = (along[0] < 0.0) & (np.cos(rel[0]) > math.cos(math.pi / 4))  # (N,) behind, our way
-    hit = np.flatnonzero(overlap[:, ~follower].any(axis=1))
-    return int(hit[0]) if hit.size else steps + 1
-
-
-def _actor_path(actor: Any, times: np.ndarray, mode: str) -> np.ndarray:
-    """(K + 1, 3) world x, y, heading of ``actor`` at ``times`` (``times[0] = 0``: now): at
-    constant velocity, or (``"route"``) along its planned route at constant speed where it
-    has one (highway-env's ``predict_trajectory_constant_speed``; lane centres after now)."""
-    position = np.asarray(actor.position, dtype=np.float64)
-    heading, speed = float(actor.heading), float(actor.speed)
-    predict = getattr(actor, "predict_trajectory_constant_speed", None)
-    if mode == "route" and predict is not None:
-        try:
-            positions, headings = predict(times[1:])
-        except (IndexError, KeyError, ValueError):  # highway-env's route lookup on some ids
-            pass
-        else:
-            out = np.empty((len(times), 3))
-            out[0] = *position, heading
-            out[1:, :2] = np.asarray(positions, dtype=np.float64)
-            out[1:, 2] = np.asarray(headings, dtype=np.float64)
-            return out
-    velocity = speed * np.array([math.cos(heading), math.sin(heading)])
-    out = np.empty((len(times), 3))
-    out[:, :2] = position + times[:, None] * velocity
-    out[:, 2] = heading
-    return out
-
-
-def _first_beyond_roadside(
-    u: Any, ego: Any, path: np.ndarray, every: int, lanes: str = "segment"
-) -> int | None:
-    """The first sample (every ``every``-th of ``path``, (K, 3) world x, y, heading) past the
-    roadside by the env's rule (`vlaad_plugin.sim.env.past_lane_edge`), None if none.
-
-    ``lanes="segment"``: the point lies beyond every lane of the ego's current road segment,
-    more than the margin past its edge and within its length (past a lane's end is an exit).
-    ``lanes="closest"``: beyond the network's lane closest to the pose (heading included), the
-    lane `CollideEnv`'s check would read for a vehicle there (`Vehicle.on_state_update`).
-    """
-    network = u.road.network
-    if lanes == "closest":
-        for k in range(0, len(path), every):
-            lane = network.get_lane(network.get_closest_lane_index(path[k, :2], path[k, 2]))
-            if past_lane_edge(lane, path[k, :2]) is not None:
-                return k
-        return None
-    index = getattr(ego, "lane_index", None)
-    if index is None:
-        return None
-    start, end, _ = index
-    segment = list(network.graph[start][end])
-    for k in range(0, len(path), every):
-        if all(past_lane_edge(lane, path[k, :2]) is not None for lane in segment):
-            return k
-    return None
-
-
 class _View:
     """What the takeover driver sees of a copy of the road (the env surface the expert reads)."""
 
@@ -490,8 +372,8 @@ def _lookahead_ttc(
     # and an actor farther than radius_m maps to None, dropped from the copy below.
     memo: dict[int, Any] = {id(road.network): road.network}
     memo.update((id(lane), lane) for lane in road.network.lanes_list())  # vehicles point at lanes
-    for actor in _actors(u, ego):
-        if _distance(actor, ego) > config.radius_m:
+    for actor in others(u.road, ego):
+        if distance(actor, ego) > config.radius_m:
             memo[id(actor)] = None
     sim = copy.deepcopy(road, memo)
     sim.vehicles = [v for v in sim.vehicles if v is not None]
@@ -514,10 +396,6 @@ def _lookahead_ttc(
         if twin.crashed or (k % per_tick == 0 and beyond_roadside(twin) is not None):
             return k / sim_hz
     return math.inf
-
-
-def _distance(a: Any, ego: Any) -> float:
-    return float(np.hypot(*(np.asarray(a.position) - np.asarray(ego.position))))
 
 
 def oracle_risk(
