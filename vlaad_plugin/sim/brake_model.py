@@ -5,7 +5,8 @@ applied its controls for a while and then braked as hard as the env allows?
 `brake_ttc`; this module is its arithmetic. The ego's path is integrated with highway-env's
 kinematic bicycle (`Vehicle.step`) at the simulation rate; the others move at constant velocity
 or along their routes (``config.actors``), the ego's followers left out; boxes are tested at
-every sub-step, the roadside at every control tick (``config.roadside``).
+every sub-step, the roadside at every control tick (``config.roadside``). While braking the
+steering is held, or steered by highway-env's own lane keeping (``config.brake_steering``).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import math
 from typing import Any
 
 import numpy as np
+from highway_env.vehicle.controller import ControlledVehicle
 
 from vlaad_plugin.sim.actors import distance, others
 from vlaad_plugin.sim.env import past_lane_edge
@@ -36,13 +38,18 @@ def brake_ttc(u: Any, ego: Any, config: Any, controls: dict | None) -> float:
     brake = float(np.max(np.abs(u.config.get("action", {}).get("acceleration_range", (-5, 5)))))
     steps = int(round(config.horizon_s * sim_hz))
     dt = 1.0 / sim_hz
-    # The ego's path, highway-env's kinematic bicycle (`Vehicle.step`), steering held.
+    # The ego's path, highway-env's kinematic bicycle (`Vehicle.step`); while braking the
+    # steering is held, or (``brake_steering="lane"``) highway-env's lane keeping steers.
     beta = math.atan(0.5 * math.tan(float(controls["steering"])))
     x, y = (float(c) for c in ego.position)
     heading, speed = float(ego.heading), float(ego.speed)
+    keeper = None
     path = np.empty((steps + 1, 3))  # (K + 1, [x, y, heading]) world, at t = k dt
     path[0] = x, y, heading
     for k in range(steps):
+        if k >= hold and config.brake_steering == "lane" and speed != 0.0:  # standing: no path
+            keeper = _lane_keeper(u, keeper, x, y, heading, speed)
+            beta = math.atan(0.5 * math.tan(_keep_lane(u, keeper)))
         x += speed * math.cos(heading + beta) * dt
         y += speed * math.sin(heading + beta) * dt
         heading += speed * math.sin(beta) / (float(ego.LENGTH) / 2) * dt
@@ -55,6 +62,26 @@ def brake_ttc(u: Any, ego: Any, config: Any, controls: dict | None) -> float:
     roadside = _first_beyond_roadside(u, ego, path[:first], per_tick, config.roadside)
     first = min(first, steps + 1 if roadside is None else roadside)
     return float(first * dt) if first <= steps else math.inf
+
+
+def _lane_keeper(u: Any, keeper: Any, x: float, y: float, heading: float, speed: float) -> Any:
+    """A highway-env `ControlledVehicle` at the predicted pose, off the road's vehicle list: made
+    at the brake's start on the lane closest to that pose (`Vehicle`'s own choice), then moved
+    along the path, switching lanes at a lane's end as highway-env's drivers do (`follow_road`:
+    no route, the next lane closest to the path)."""
+    if keeper is None:
+        return ControlledVehicle(u.road, np.array([x, y]), heading, speed)
+    keeper.position = np.array([x, y])
+    keeper.heading, keeper.speed = heading, speed
+    keeper.follow_road()
+    return keeper
+
+
+def _keep_lane(u: Any, keeper: Any) -> float:
+    """highway-env's lane-keeping steering angle for ``keeper`` (`steering_control`), within the
+    steering range of the env's continuous actions (radians)."""
+    low, high = u.action_type.steering_range
+    return float(np.clip(keeper.steering_control(keeper.target_lane_index), low, high))
 
 
 def _first_overlap(ego: Any, actors: list[Any], path: np.ndarray, dt: float, config: Any) -> int:

@@ -101,6 +101,7 @@ from vlaad_plugin.strict import (
 __all__ = [
     "ACTOR_MODELS",
     "BRAKE_HORIZON_S",
+    "BRAKE_STEERING",
     "DEFAULT_HORIZON_S",
     "MODELS",
     "OracleConfig",
@@ -124,6 +125,8 @@ ACTOR_MODELS = ("constant_velocity", "route")
 """How the brake model moves everybody else (`OracleConfig.actors`)."""
 ROADSIDE_MODELS = ("segment", "closest")
 """Which lanes the brake model's roadside test reads (`OracleConfig.roadside`)."""
+BRAKE_STEERING = ("hold", "lane")
+"""How the brake model steers while it brakes (`OracleConfig.brake_steering`)."""
 
 
 @dataclass(frozen=True)
@@ -153,6 +156,11 @@ class OracleConfig(StrictConfig):
             default: a path that merges onto the next road counts as leaving the road) or
             ``"closest"`` (the env's own rule at the predicted pose: the lane of the whole
             network closest to it, heading included, as ``Vehicle.on_state_update`` picks it).
+        brake_steering: brake model only: the steering while it brakes, ``"hold"`` (the
+            proposal's, the default) or ``"lane"`` (highway-env's lane keeping,
+            ``ControlledVehicle.steering_control``, on the lane closest to the pose where the
+            brake starts and the next ones at their ends, within the env's steering range): a
+            fallback that brakes in its lane, as an emergency brake with lane keeping would.
     """
 
     horizon_s: float = DEFAULT_HORIZON_S
@@ -164,6 +172,7 @@ class OracleConfig(StrictConfig):
     proposal: bool = False
     actors: str = "constant_velocity"
     roadside: str = "segment"
+    brake_steering: str = "hold"
 
     def __post_init__(self) -> None:
         check_float(self, "horizon_s", minimum=0.0, inclusive=False)
@@ -180,6 +189,13 @@ class OracleConfig(StrictConfig):
                 f"OracleConfig.roadside: only the brake model reads lanes for its roadside test "
                 f"(the lookahead and takeover models apply the env's rule to their copy); got "
                 f"roadside={self.roadside!r} with model={self.model!r}"
+            )
+        check_choice(self, "brake_steering", BRAKE_STEERING)
+        if self.brake_steering != "hold" and self.model != "brake":
+            raise ValueError(
+                f"OracleConfig.brake_steering: only the brake model brakes (the lookahead and "
+                f"takeover models drive a copy of the road); got brake_steering="
+                f"{self.brake_steering!r} with model={self.model!r}"
             )
         if self.actors != "constant_velocity" and self.model != "brake":
             raise ValueError(
