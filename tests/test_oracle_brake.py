@@ -286,7 +286,7 @@ def test_the_closest_lane_roadside_is_the_envs_own_check_to_the_tick(
     env.close()
 
 
-def test_the_roadside_lanes_are_validated_and_parsed():
+def test_the_roadside_lanes_and_the_brake_steering_are_validated_and_parsed():
     assert oracle_pairs("model:brake,roadside:closest") == (
         ("model", "brake"),
         ("roadside", "closest"),
@@ -295,3 +295,94 @@ def test_the_roadside_lanes_are_validated_and_parsed():
         OracleConfig(model="lookahead", roadside="closest")
     with pytest.raises(ValueError, match="roadside"):
         OracleConfig(model="brake", roadside="nearest")
+    assert oracle_pairs("model:brake,brake_steering:lane") == (
+        ("model", "brake"),
+        ("brake_steering", "lane"),
+    )
+    with pytest.raises(ValueError, match="only the brake model brakes"):
+        OracleConfig(model="takeover", brake_steering="lane")
+    with pytest.raises(ValueError, match="brake_steering"):
+        OracleConfig(model="brake", brake_steering="steer")
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    scenario=st.sampled_from(["merge", "roundabout", "intersection", "highway"]),
+    where=st.tuples(st.integers(0, 10**6), st.floats(0.0, 1.0), st.floats(-2.0, 2.0)),
+    turn=st.floats(-0.3, 0.3),
+    speed=st.floats(3.0, 20.0),
+    proposal=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3)),
+    takeover=st.integers(0, 8),
+)
+def test_braking_in_lane_is_highway_envs_own_lane_keeping(
+    scenario, where, turn, speed, proposal, takeover
+):
+    """``brake_steering="lane"``: after the proposal's ``takeover`` control ticks the oracle's
+    car brakes as a highway-env `ControlledVehicle` steering with its own lane keeping would,
+    stepped by highway-env's `Vehicle.step`; its roadside contact (the env's rule) comes at the
+    same tick, or neither has one."""
+    from highway_env.vehicle.controller import ControlledVehicle
+
+    env = make_env(
+        scenario,
+        seed=0,
+        frame_size=64,
+        observation="none",
+        control_hz=CONTROL_HZ,
+        simulation_hz=SIM_HZ,
+        frame_hz=CONTROL_HZ,
+    )
+    env.reset(seed=0)
+    u = env.unwrapped
+    ego = u.vehicle
+    lanes = [lane for ends in u.road.network.graph.values() for ls in ends.values() for lane in ls]
+    pick, along, lateral = where
+    lane = lanes[pick % len(lanes)]
+    s = along * lane.length
+    ego.position = lane.position(s, lateral)
+    ego.heading = lane.heading_at(s) + turn
+    ego.speed = speed
+    ego.on_state_update()
+    u.road.vehicles[:] = [ego]
+    u.road.objects[:] = []
+    act = np.array(proposal, np.float32)
+    config = OracleConfig(
+        model="brake",
+        horizon_s=6.0,
+        proposal=True,
+        takeover_ticks=takeover,
+        roadside="closest",
+        brake_steering="lane",
+    )
+    ttc = time_to_collision(env, config, proposal=act)
+    # The same car, stepped by highway-env: the proposal, then braking in lane (speed floored).
+    controls = dict(u.action_type.get_action(act.astype(np.float64)))
+    low, high = u.action_type.steering_range
+    car = Vehicle(u.road, ego.position.copy(), ego.heading, ego.speed)
+    per_tick, dt = SIM_HZ // CONTROL_HZ, 1.0 / SIM_HZ
+    hit = None
+    for k in range(6 * SIM_HZ + 1):
+        on_tick = k % per_tick == 0 and car.lane is not None
+        if on_tick and past_lane_edge(car.lane, car.position) is not None:
+            hit = k
+            break
+        if k == 6 * SIM_HZ:
+            break
+        if k < takeover * per_tick:
+            car.action = dict(controls)
+        else:
+            if not isinstance(car, ControlledVehicle):
+                car = ControlledVehicle(u.road, car.position.copy(), car.heading, car.speed)
+            if car.speed != 0.0:
+                car.follow_road()
+            steer = float(np.clip(car.steering_control(car.target_lane_index), low, high))
+            car.action = {"steering": steer, "acceleration": -DECEL}
+        Vehicle.step(car, dt)
+        if k >= takeover * per_tick:
+            car.speed = max(car.speed, 0.0)
+    event("the roadside" if hit is not None else "no roadside")
+    if hit is None:
+        assert ttc == math.inf, ttc
+    else:
+        assert round(ttc * SIM_HZ) == hit, (ttc, hit)
+    env.close()
