@@ -216,23 +216,10 @@ def test_others_along_their_routes_stay_in_their_lanes():
         e.close()
 
 
-@settings(max_examples=30, deadline=None)
-@given(
-    scenario=st.sampled_from(["merge", "roundabout", "intersection", "highway"]),
-    rates=st.sampled_from([(20, 20), (CONTROL_HZ, SIM_HZ)]),
-    where=st.tuples(st.integers(0, 10**6), st.floats(0.0, 1.0), st.floats(-6.0, 6.0)),
-    turn=st.floats(-0.6, 0.6),
-    speed=st.floats(3.0, 20.0),
-    proposal=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.2, 0.2)),
-    takeover=st.integers(0, 40),
-)
-def test_the_closest_lane_roadside_is_the_envs_own_check_to_the_tick(
-    scenario, rates, where, turn, speed, proposal, takeover
-):
-    """``roadside="closest"``: the ego placed anywhere near any lane of an empty road, its
-    proposal held for ``takeover`` control ticks and then full braking, steering held. The
-    oracle's first roadside contact is the tick at which the env itself, stepped with those
-    actions, ends the episode at the roadside (or neither does before the car stands)."""
+def _placed(scenario, rates, where, turn, speed):
+    """An empty road of ``scenario`` at ``rates`` (control, simulation Hz), the ego alone on it
+    at ``where = (lane pick, fraction along, lateral m)`` of one of its lanes, turned ``turn``
+    rad from the lane's heading, at ``speed``."""
     control_hz, sim_hz = rates
     env = make_env(
         scenario,
@@ -257,6 +244,30 @@ def test_the_closest_lane_roadside_is_the_envs_own_check_to_the_tick(
     ego.on_state_update()
     u.road.vehicles[:] = [ego]
     u.road.objects[:] = []
+    return env
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    scenario=st.sampled_from(["merge", "roundabout", "intersection", "highway"]),
+    rates=st.sampled_from([(20, 20), (CONTROL_HZ, SIM_HZ)]),
+    where=st.tuples(st.integers(0, 10**6), st.floats(0.0, 1.0), st.floats(-6.0, 6.0)),
+    turn=st.floats(-0.6, 0.6),
+    speed=st.floats(3.0, 20.0),
+    proposal=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.2, 0.2)),
+    takeover=st.integers(0, 40),
+)
+def test_the_closest_lane_roadside_is_the_envs_own_check_to_the_tick(
+    scenario, rates, where, turn, speed, proposal, takeover
+):
+    """``roadside="closest"``: the ego placed anywhere near any lane of an empty road, its
+    proposal held for ``takeover`` control ticks and then full braking, steering held. The
+    oracle's first roadside contact is the tick at which the env itself, stepped with those
+    actions, ends the episode at the roadside (or neither does before the car stands)."""
+    control_hz, sim_hz = rates
+    env = _placed(scenario, (control_hz, sim_hz), where, turn, speed)
+    u = env.unwrapped
+    ego = u.vehicle
     act = np.array(proposal, np.float32)
     config = OracleConfig(
         model="brake", horizon_s=6.0, proposal=True, takeover_ticks=takeover, roadside="closest"
@@ -323,28 +334,9 @@ def test_braking_in_lane_is_highway_envs_own_lane_keeping(
     same tick, or neither has one."""
     from highway_env.vehicle.controller import ControlledVehicle
 
-    env = make_env(
-        scenario,
-        seed=0,
-        frame_size=64,
-        observation="none",
-        control_hz=CONTROL_HZ,
-        simulation_hz=SIM_HZ,
-        frame_hz=CONTROL_HZ,
-    )
-    env.reset(seed=0)
+    env = _placed(scenario, (CONTROL_HZ, SIM_HZ), where, turn, speed)
     u = env.unwrapped
     ego = u.vehicle
-    lanes = [lane for ends in u.road.network.graph.values() for ls in ends.values() for lane in ls]
-    pick, along, lateral = where
-    lane = lanes[pick % len(lanes)]
-    s = along * lane.length
-    ego.position = lane.position(s, lateral)
-    ego.heading = lane.heading_at(s) + turn
-    ego.speed = speed
-    ego.on_state_update()
-    u.road.vehicles[:] = [ego]
-    u.road.objects[:] = []
     act = np.array(proposal, np.float32)
     config = OracleConfig(
         model="brake",

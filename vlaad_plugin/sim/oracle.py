@@ -185,24 +185,19 @@ class OracleConfig(StrictConfig):
         check_bool(self, "proposal")
         check_choice(self, "actors", ACTOR_MODELS)
         check_choice(self, "roadside", ROADSIDE_MODELS)
-        if self.roadside != "segment" and self.model != "brake":
-            raise ValueError(
-                f"OracleConfig.roadside: only the brake model reads lanes for its roadside test "
-                f"(the lookahead and takeover models apply the env's rule to their copy); got "
-                f"roadside={self.roadside!r} with model={self.model!r}"
-            )
         check_choice(self, "brake_steering", BRAKE_STEERING)
-        if self.brake_steering != "hold" and self.model != "brake":
-            raise ValueError(
-                f"OracleConfig.brake_steering: only the brake model brakes (the lookahead and "
-                f"takeover models drive a copy of the road); got brake_steering="
-                f"{self.brake_steering!r} with model={self.model!r}"
-            )
-        if self.actors != "constant_velocity" and self.model != "brake":
-            raise ValueError(
-                f"OracleConfig.actors: only the brake model predicts the others along their "
-                f"routes; got actors={self.actors!r} with model={self.model!r}"
-            )
+        for field, why in (
+            ("actors", "predicts the others along their routes"),
+            ("roadside", "reads lanes for its roadside test"),
+            ("brake_steering", "brakes"),
+        ):
+            value = getattr(self, field)
+            if value != type(self).__dataclass_fields__[field].default and self.model != "brake":
+                raise ValueError(
+                    f"OracleConfig.{field}: only the brake model {why} (the lookahead and "
+                    f"takeover models drive a copy of the road); got {field}={value!r} with "
+                    f"model={self.model!r}"
+                )
         if self.proposal and self.model == "constant_velocity":
             raise ValueError(
                 "OracleConfig.proposal: the constant_velocity model ignores the ego's controls; "
