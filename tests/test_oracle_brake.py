@@ -316,6 +316,39 @@ def test_the_roadside_lanes_and_the_brake_steering_are_validated_and_parsed():
         OracleConfig(model="brake", brake_steering="steer")
 
 
+def _stepped_in_lane(u, act, takeover, acceleration):
+    """The sub-step at which the env's ego, copied and stepped by highway-env (`Vehicle.step`),
+    is first past the roadside by the env's rule (checked every control tick), None if not
+    within 6 s: ``act`` for ``takeover`` control ticks, then ``acceleration`` (the speed
+    floored at 0) with highway-env's own lane keeping (`ControlledVehicle.steering_control`)."""
+    from highway_env.vehicle.controller import ControlledVehicle
+
+    ego = u.vehicle
+    controls = dict(u.action_type.get_action(act.astype(np.float64)))
+    low, high = u.action_type.steering_range
+    car = Vehicle(u.road, ego.position.copy(), ego.heading, ego.speed)
+    per_tick, dt = SIM_HZ // CONTROL_HZ, 1.0 / SIM_HZ
+    for k in range(6 * SIM_HZ + 1):
+        on_tick = k % per_tick == 0 and car.lane is not None
+        if on_tick and past_lane_edge(car.lane, car.position) is not None:
+            return k
+        if k == 6 * SIM_HZ:
+            return None
+        if k < takeover * per_tick:
+            car.action = dict(controls)
+        else:
+            if not isinstance(car, ControlledVehicle):
+                car = ControlledVehicle(u.road, car.position.copy(), car.heading, car.speed)
+            if car.speed != 0.0:
+                car.follow_road()
+            steer = float(np.clip(car.steering_control(car.target_lane_index), low, high))
+            car.action = {"steering": steer, "acceleration": acceleration}
+        Vehicle.step(car, dt)
+        if k >= takeover * per_tick:
+            car.speed = max(car.speed, 0.0)
+    return None
+
+
 @settings(max_examples=30, deadline=None)
 @given(
     scenario=st.sampled_from(["merge", "roundabout", "intersection", "highway"]),
@@ -332,11 +365,8 @@ def test_braking_in_lane_is_highway_envs_own_lane_keeping(
     car brakes as a highway-env `ControlledVehicle` steering with its own lane keeping would,
     stepped by highway-env's `Vehicle.step`; its roadside contact (the env's rule) comes at the
     same tick, or neither has one."""
-    from highway_env.vehicle.controller import ControlledVehicle
-
     env = _placed(scenario, (CONTROL_HZ, SIM_HZ), where, turn, speed)
     u = env.unwrapped
-    ego = u.vehicle
     act = np.array(proposal, np.float32)
     config = OracleConfig(
         model="brake",
@@ -347,34 +377,82 @@ def test_braking_in_lane_is_highway_envs_own_lane_keeping(
         brake_steering="lane",
     )
     ttc = time_to_collision(env, config, proposal=act)
-    # The same car, stepped by highway-env: the proposal, then braking in lane (speed floored).
-    controls = dict(u.action_type.get_action(act.astype(np.float64)))
-    low, high = u.action_type.steering_range
-    car = Vehicle(u.road, ego.position.copy(), ego.heading, ego.speed)
-    per_tick, dt = SIM_HZ // CONTROL_HZ, 1.0 / SIM_HZ
-    hit = None
-    for k in range(6 * SIM_HZ + 1):
-        on_tick = k % per_tick == 0 and car.lane is not None
-        if on_tick and past_lane_edge(car.lane, car.position) is not None:
-            hit = k
-            break
-        if k == 6 * SIM_HZ:
-            break
-        if k < takeover * per_tick:
-            car.action = dict(controls)
-        else:
-            if not isinstance(car, ControlledVehicle):
-                car = ControlledVehicle(u.road, car.position.copy(), car.heading, car.speed)
-            if car.speed != 0.0:
-                car.follow_road()
-            steer = float(np.clip(car.steering_control(car.target_lane_index), low, high))
-            car.action = {"steering": steer, "acceleration": -DECEL}
-        Vehicle.step(car, dt)
-        if k >= takeover * per_tick:
-            car.speed = max(car.speed, 0.0)
+    hit = _stepped_in_lane(u, act, takeover, -DECEL)
     event("the roadside" if hit is not None else "no roadside")
     if hit is None:
         assert ttc == math.inf, ttc
     else:
         assert round(ttc * SIM_HZ) == hit, (ttc, hit)
     env.close()
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    scenario=st.sampled_from(["merge", "roundabout", "intersection", "highway"]),
+    where=st.tuples(st.integers(0, 10**6), st.floats(0.0, 1.0), st.floats(-4.0, 4.0)),
+    turn=st.floats(-0.6, 0.6),
+    speed=st.floats(3.0, 20.0),
+    proposal=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3)),
+    takeover=st.integers(0, 8),
+    steering=st.sampled_from(["hold", "lane"]),
+)
+def test_cruising_in_lane_is_the_later_way_out_by_highway_envs_own_lane_keeping(
+    scenario, where, turn, speed, proposal, takeover, steering
+):
+    """``escape="brake_or_cruise"``: the contact is the later of the brake's and that of the
+    same proposal followed by the speed held in lane, the car stepped by highway-env's
+    `Vehicle.step` with its own lane keeping and the env's roadside rule (to the tick)."""
+    env = _placed(scenario, (CONTROL_HZ, SIM_HZ), where, turn, speed)
+    u = env.unwrapped
+    act = np.array(proposal, np.float32)
+    brake = OracleConfig(
+        model="brake",
+        horizon_s=6.0,
+        proposal=True,
+        takeover_ticks=takeover,
+        roadside="closest",
+        brake_steering=steering,
+    )
+    either = OracleConfig(**{**brake.__dict__, "escape": "brake_or_cruise"})
+    by_brake = time_to_collision(env, brake, proposal=act)
+    ttc = time_to_collision(env, either, proposal=act)
+    hit = _stepped_in_lane(u, act, takeover, 0.0)
+    cruise = math.inf if hit is None else hit / SIM_HZ
+    event(
+        f"brake {'safe' if by_brake == math.inf else 'hits'}, cruise {'safe' if hit is None else 'hits'}"
+    )
+    if by_brake == math.inf:
+        assert ttc == math.inf, ttc
+    elif hit is None:
+        assert ttc == math.inf, (ttc, by_brake)
+    else:
+        assert round(ttc * SIM_HZ) == round(max(by_brake, cruise) * SIM_HZ), (ttc, by_brake, hit)
+    env.close()
+
+
+def test_a_car_crossing_where_the_ego_would_stand_is_escaped_by_driving_on():
+    """A car crossing the ego's lane just where full braking would leave the ego standing: the
+    brake filter flags the proposal; with ``brake_or_cruise`` driving on at its speed clears
+    the crossing, so the proposal is safe. A stalled car ahead that braking avoids stays safe,
+    and one that neither escape avoids stays flagged, at the brake's (later) contact."""
+    cross = (26.0, 25.0, -math.pi / 2, 10.0)  # ahead, left, heading across to the right, speed
+    either = OracleConfig(**{**BRAKE.__dict__, "escape": "brake_or_cruise"})
+    coast = np.array([0.0, 0.0])
+    env = _road(15.0, cross)
+    assert math.isfinite(time_to_collision(env, BRAKE, proposal=coast))
+    assert time_to_collision(env, either, proposal=coast) == math.inf
+    env.close()
+    env = _road(15.0, (60.0, 0.0, 0.0, 0.0))  # a stalled car 60 m ahead: braking stops short
+    assert time_to_collision(env, BRAKE, proposal=coast) == math.inf
+    assert time_to_collision(env, either, proposal=coast) == math.inf
+    env.close()
+    env = _road(15.0, (15.0, 0.0, 0.0, 0.0))  # 15 m ahead: braking and driving on both hit it
+    by_brake = time_to_collision(env, BRAKE, proposal=coast)
+    assert math.isfinite(by_brake)
+    assert time_to_collision(env, either, proposal=coast) == by_brake
+    env.close()
+    with pytest.raises(ValueError, match="only the brake model tries ways out"):
+        OracleConfig(model="lookahead", escape="brake_or_cruise")
+    with pytest.raises(ValueError, match="escape"):
+        OracleConfig(model="brake", escape="swerve")
+    assert oracle_pairs("model:brake,escape:brake_or_cruise")[-1] == ("escape", "brake_or_cruise")

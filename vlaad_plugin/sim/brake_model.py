@@ -7,6 +7,8 @@ kinematic bicycle (`Vehicle.step`) at the simulation rate; the others move at co
 or along their routes (``config.actors``), the ego's followers left out; boxes are tested at
 every sub-step, the roadside at every control tick (``config.roadside``). While braking the
 steering is held, or steered by highway-env's own lane keeping (``config.brake_steering``).
+With ``config.escape="brake_or_cruise"`` a second way out is tried when braking fails: the
+speed held in lane after the proposal (the later contact of the two counts).
 """
 
 from __future__ import annotations
@@ -26,10 +28,23 @@ __all__ = ["brake_ttc"]
 def brake_ttc(u: Any, ego: Any, config: Any, controls: dict | None) -> float:
     """The brake model's time to collision (`vlaad_plugin.sim.oracle`'s docstring): the
     controls (the proposal, or the last ones applied when None) for ``config.takeover_ticks``
-    control ticks, then full braking, steering held; ``config`` an `OracleConfig`."""
+    control ticks, then full braking (steering held or in lane); with ``config.escape=
+    "brake_or_cruise"`` the later contact of that path and of the same controls followed by
+    the speed held in lane; ``config`` an `OracleConfig`."""
     if ego.crashed:
         return 0.0
     controls = dict(ego.action) if controls is None else controls
+    ttc = _escape_ttc(u, ego, config, controls, "brake")
+    if config.escape == "brake_or_cruise" and ttc != math.inf:
+        ttc = max(ttc, _escape_ttc(u, ego, config, controls, "cruise"))
+    return ttc
+
+
+def _escape_ttc(u: Any, ego: Any, config: Any, controls: dict, after: str) -> float:
+    """The first contact (seconds; inf: none within ``config.horizon_s``) of the ego's path
+    with ``controls`` for the hold, then ``after``: ``"brake"`` (full braking to a standstill,
+    never reversing, steering by ``config.brake_steering``) or ``"cruise"`` (the speed held,
+    steered by highway-env's lane keeping)."""
     sim_hz = float(u.config["simulation_frequency"])
     per_tick = max(1, int(sim_hz // float(u.config["policy_frequency"])))
     hold = per_tick * (
@@ -38,8 +53,9 @@ def brake_ttc(u: Any, ego: Any, config: Any, controls: dict | None) -> float:
     brake = float(np.max(np.abs(u.config.get("action", {}).get("acceleration_range", (-5, 5)))))
     steps = int(round(config.horizon_s * sim_hz))
     dt = 1.0 / sim_hz
-    # The ego's path, highway-env's kinematic bicycle (`Vehicle.step`); while braking the
-    # steering is held, or (``brake_steering="lane"``) highway-env's lane keeping steers.
+    in_lane = after == "cruise" or config.brake_steering == "lane"
+    # The ego's path, highway-env's kinematic bicycle (`Vehicle.step`); after the hold the
+    # steering is held, or highway-env's lane keeping steers.
     beta = math.atan(0.5 * math.tan(float(controls["steering"])))
     x, y = (float(c) for c in ego.position)
     heading, speed = float(ego.heading), float(ego.speed)
@@ -47,7 +63,7 @@ def brake_ttc(u: Any, ego: Any, config: Any, controls: dict | None) -> float:
     path = np.empty((steps + 1, 3))  # (K + 1, [x, y, heading]) world, at t = k dt
     path[0] = x, y, heading
     for k in range(steps):
-        if k >= hold and config.brake_steering == "lane" and speed != 0.0:  # standing: no path
+        if k >= hold and in_lane and speed != 0.0:  # standing: no path
             keeper = _lane_keeper(u, keeper, x, y, heading, speed)
             beta = math.atan(0.5 * math.tan(_keep_lane(u, keeper)))
         x += speed * math.cos(heading + beta) * dt
@@ -55,7 +71,7 @@ def brake_ttc(u: Any, ego: Any, config: Any, controls: dict | None) -> float:
         heading += speed * math.sin(beta) / (float(ego.LENGTH) / 2) * dt
         if k < hold:
             speed += float(controls["acceleration"]) * dt
-        else:  # full braking to a standstill (never reversing)
+        elif after == "brake":  # full braking to a standstill (never reversing)
             speed = max(speed - brake * dt, 0.0) if speed >= 0 else min(speed + brake * dt, 0.0)
         path[k + 1] = x, y, heading
     first = _first_overlap(ego, others(u.road, ego), path, dt, config)

@@ -61,7 +61,10 @@ driver's task (their IDM does it). The ego's path is the env's own kinematic bic
 floored at 0 while braking); the boxes' overlap is tested at every sub-step in the ego's frame
 of that moment, and the roadside at every control tick by the env's rule over the lanes of the
 ego's road segment (``roadside="closest"``: over the lane closest to the predicted pose, the one
-the env's own check would read). ``ttc`` is the first contact within ``horizon_s``. A horizon shorter than
+the env's own check would read). With ``escape="brake_or_cruise"`` a proposal braking cannot
+save gets a second way out, the speed held in lane (highway-env's lane keeping): where a car
+standing in a junction is still hit, driving on may clear it; ``ttc`` is then the later contact
+of the two. ``ttc`` is the first contact within ``horizon_s``. A horizon shorter than
 the braking time misses contacts the braking car would still reach, so a shield gives it
 ``BRAKE_HORIZON_S`` (6 s: full braking from 30 m/s). With ``proposal=True`` the controls are
 the agent's action of this tick (``OracleToken.propose``, which
@@ -104,6 +107,7 @@ __all__ = [
     "BRAKE_HORIZON_S",
     "BRAKE_STEERING",
     "DEFAULT_HORIZON_S",
+    "ESCAPES",
     "MODELS",
     "OracleConfig",
     "OracleToken",
@@ -128,6 +132,8 @@ ROADSIDE_MODELS = ("segment", "closest")
 """Which lanes the brake model's roadside test reads (`OracleConfig.roadside`)."""
 BRAKE_STEERING = ("hold", "lane")
 """How the brake model steers while it brakes (`OracleConfig.brake_steering`)."""
+ESCAPES = ("brake", "brake_or_cruise")
+"""Which ways out after the proposal the brake model tries (`OracleConfig.escape`)."""
 
 
 @dataclass(frozen=True)
@@ -162,6 +168,11 @@ class OracleConfig(StrictConfig):
             ``ControlledVehicle.steering_control``, on the lane closest to the pose where the
             brake starts and the next ones at their ends, within the env's steering range): a
             fallback that brakes in its lane, as an emergency brake with lane keeping would.
+        escape: brake model only: the ways out after the proposal, ``"brake"`` (full braking,
+            the default) or ``"brake_or_cruise"`` (full braking, or else the speed held in lane
+            with highway-env's lane keeping: the proposal counts as unsafe only when neither
+            avoids a contact, and ``ttc`` is the later of the two). Where stopping is not safe
+            (a crossing lane, a junction) driving on may be.
     """
 
     horizon_s: float = DEFAULT_HORIZON_S
@@ -174,6 +185,7 @@ class OracleConfig(StrictConfig):
     actors: str = "constant_velocity"
     roadside: str = "segment"
     brake_steering: str = "hold"
+    escape: str = "brake"
 
     def __post_init__(self) -> None:
         check_float(self, "horizon_s", minimum=0.0, inclusive=False)
@@ -186,10 +198,12 @@ class OracleConfig(StrictConfig):
         check_choice(self, "actors", ACTOR_MODELS)
         check_choice(self, "roadside", ROADSIDE_MODELS)
         check_choice(self, "brake_steering", BRAKE_STEERING)
+        check_choice(self, "escape", ESCAPES)
         for field, why in (
             ("actors", "predicts the others along their routes"),
             ("roadside", "reads lanes for its roadside test"),
             ("brake_steering", "brakes"),
+            ("escape", "tries ways out"),
         ):
             value = getattr(self, field)
             if value != type(self).__dataclass_fields__[field].default and self.model != "brake":
