@@ -13,8 +13,9 @@ the rate the shield calls it (every ``period_ticks`` = 5 ticks).
 
 ``--brake``: the brake filter's question of that throttle (`BRAKE_HORIZON_S`, the proposal),
 with its default rules against the env's roadside rule (``roadside="closest"``) and against
-braking in lane with it (``brake_steering="lane"``); the median ms per call and the ratios to
-the default.
+braking in lane with it (``brake_steering="lane"``), and against the default with a second
+way out (``escape="brake_or_cruise"``: the speed held in lane, tried only where braking fails);
+the median and the 90th percentile ms per call and the ratios to the default's.
 """
 
 from __future__ import annotations
@@ -33,9 +34,9 @@ THROTTLE = np.array([0.3, 0.0], np.float32)
 """The action every scenario is driven with, and the brake filter's proposal."""
 
 
-def median_ms(name: str, models: dict[str, OracleConfig], ticks: int, seed: int):
-    """Median ms per call of each model over the ticks of one scenario, and the mean number of
-    vehicles on its road."""
+def call_ms(name: str, models: dict[str, OracleConfig], ticks: int, seed: int):
+    """The ms of every call of each model over the ticks of one scenario, and the mean number
+    of vehicles on its road."""
     env = make_env(name, variant=0, seed=seed, observation="none")
     env.reset(seed=seed)
     times: dict[str, list[float]] = {m: [] for m in models}
@@ -45,13 +46,13 @@ def median_ms(name: str, models: dict[str, OracleConfig], ticks: int, seed: int)
             proposal = THROTTLE if config.proposal else None
             t0 = time.perf_counter()
             time_to_collision(env, config, proposal=proposal)
-            times[model].append(time.perf_counter() - t0)
+            times[model].append(1000 * (time.perf_counter() - t0))
         vehicles.append(len(env.unwrapped.road.vehicles))
         _, _, terminated, truncated, _ = env.step(THROTTLE)
         if terminated or truncated:
             break
     env.close()
-    return {m: 1000 * float(np.median(t)) for m, t in times.items()}, float(np.mean(vehicles))
+    return {m: np.asarray(t) for m, t in times.items()}, float(np.mean(vehicles))
 
 
 def main() -> None:
@@ -67,12 +68,14 @@ def main() -> None:
             "default": OracleConfig(**brake),
             "closest": OracleConfig(**brake, roadside="closest"),
             "lane": OracleConfig(**brake, roadside="closest", brake_steering="lane"),
+            "escape": OracleConfig(**brake, escape="brake_or_cruise"),
         }
         print(
             "| scenario | vehicles | brake filter, ms | roadside by the env's rule, ms (ratio) | "
-            "and braking in lane, ms (ratio) |"
+            "and braking in lane, ms (ratio) | or driving on in lane, ms (ratio) | "
+            "the same, 90th percentile, ms (ratio) |"
         )
-        print("|---|---:|---:|---:|---:|")
+        print("|---|---:|---:|---:|---:|---:|---:|")
     else:
         models = {
             "constant velocity": OracleConfig(),
@@ -84,12 +87,15 @@ def main() -> None:
         )
         print("|---|---:|---:|---:|---:|---:|")
     for name in SCENARIOS:
-        ms, vehicles = median_ms(name, models, args.ticks, args.seed)
+        times, vehicles = call_ms(name, models, args.ticks, args.seed)
+        ms = {m: float(np.median(t)) for m, t in times.items()}
         if args.brake:
-            base, closest, lane = ms.values()
+            base, closest, lane, escape = ms.values()
+            p90 = {m: float(np.percentile(times[m], 90)) for m in ("default", "escape")}
             print(
                 f"| {name} | {vehicles:.0f} | {base:.2f} | {closest:.2f} ({closest / base:.1f}×) "
-                f"| {lane:.2f} ({lane / base:.1f}×) |"
+                f"| {lane:.2f} ({lane / base:.1f}×) | {escape:.2f} ({escape / base:.1f}×) "
+                f"| {p90['escape']:.2f} ({p90['escape'] / p90['default']:.1f}×) |"
             )
         else:
             cv, la = ms.values()

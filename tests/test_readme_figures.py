@@ -207,31 +207,47 @@ SWEEP_TAKEOVER = [
 """The takeover oracle's shield (``--oracle model:takeover,...``) on the lookahead runs'
 checkpoints, fresh routes: ``sweep-<results stem>+<tag>.json``."""
 SWEEP_TAKEOVER_POOLED = [("TF++ seeds 0-2, takeover", stem) for _, stem in SWEEP_TAKEOVER[:3]]
+
+
+def _rerun_sweeps(pooled: bool, labelled) -> list[tuple[str, str]]:
+    """(label, results stem + tag) of the re-run constant-velocity checkpoints' sweeps, three
+    pipeline seeds per ``(label, tag)``: one label per seed, or (``pooled``) one for all three."""
+    return [
+        (
+            f"TF++ {'seeds 0-2' if pooled else f'seed {n}'}, {label}",
+            f"tfpp-quick-oracle-cv-expert-rerun-seed{n}+{tag}",
+        )
+        for label, tag in labelled
+        for n in range(3)
+    ]
+
+
 BRAKES = (
     ("brake filter", "brake"),
     ("brake filter, others on their routes", "brake-route"),
     ("brake filter, braking as the safe action", "brake-brake"),
+    ("brake filter, the roadside by the env's rule", "brake-closest"),
+    ("brake filter, braking in lane", "brake-lane"),
+    ("brake filter, or driving on in lane", "brake-cruise"),
 )
-SWEEP_BRAKE = [
-    (f"TF++ seed {n}, {label}", f"tfpp-quick-oracle-cv-expert-rerun-seed{n}+{tag}")
-    for label, tag in BRAKES
-    for n in range(3)
-]
+SWEEP_BRAKE = _rerun_sweeps(False, BRAKES)
 """The brake filter's shield (``--oracle model:brake,...``, ``--hold 1``) on the re-run
 constant-velocity checkpoints, routes from 9600000: ``sweep-<results stem>+<tag>.json``."""
-SWEEP_BRAKE_POOLED = [
-    (f"TF++ seeds 0-2, {label}", f"tfpp-quick-oracle-cv-expert-rerun-seed{n}+{tag}")
-    for label, tag in BRAKES
-    for n in range(3)
-]
+SWEEP_BRAKE_POOLED = _rerun_sweeps(True, BRAKES)
 FT_LABEL = "brake filter behind the no-token fine-tune"
-SWEEP_BRAKE_FT = [
-    (f"TF++ seed {n}, {FT_LABEL}", f"tfpp-quick-oracle-cv-expert-rerun-seed{n}+brake-ft")
-    for n in range(3)
-]
+SWEEP_BRAKE_FT = _rerun_sweeps(False, [(FT_LABEL, "brake-ft")])
 """The same brake filter with the run's no-token fine-tune driving (``--policy
 finetune_no_token``): ``sweep-<results stem>+brake-ft.json``."""
-SWEEP_BRAKE_FT_POOLED = [(f"TF++ seeds 0-2, {FT_LABEL}", stem) for _, stem in SWEEP_BRAKE_FT]
+SWEEP_BRAKE_FT_POOLED = _rerun_sweeps(True, [(FT_LABEL, "brake-ft")])
+CRUISE_ROUTES = (
+    ("driving on, routes from 9800000", "brake-cruise-select"),
+    ("driving on, routes from 9600000", "brake-cruise-late"),
+    ("driving on, routes from 9400000", "brake-cruise-unseen"),
+)
+SWEEP_CRUISE = _rerun_sweeps(False, CRUISE_ROUTES)
+"""The brake filter with driving on as a second way out (``escape:brake_or_cruise``) at late
+thresholds: chosen on the routes from 9800000, tested on those from 9600000 and 9400000."""
+SWEEP_CRUISE_POOLED = _rerun_sweeps(True, CRUISE_ROUTES)
 SWEEP_FILES = sorted((ROOT / "docs" / "results").glob("sweep-*.json"))
 
 
@@ -316,6 +332,9 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         ("probe_fresh_routes", "sweep", SWEEP_BRAKE_FT, "table"),
         ("probe_fresh_routes", "sweep", SWEEP_BRAKE_FT_POOLED, "pooled_table"),
         ("probe_fresh_routes", "sweep", SWEEP_BRAKE_FT_POOLED, "scenario_tables"),
+        ("probe_fresh_routes", "sweep", SWEEP_CRUISE, "table"),
+        ("probe_fresh_routes", "sweep", SWEEP_CRUISE_POOLED, "pooled_table"),
+        ("probe_fresh_routes", "sweep", SWEEP_CRUISE_POOLED, "scenario_tables"),
     ],
     ids=[
         "timing",
@@ -338,6 +357,9 @@ def test_fresh_routes_files_recompute_from_their_records(path):
         "sweep-brake-ft",
         "sweep-brake-ft-pooled",
         "sweep-brake-ft-scenarios",
+        "sweep-cruise",
+        "sweep-cruise-pooled",
+        "sweep-cruise-scenarios",
     ],
 )
 def test_readme_shows_the_probe_tables(script, prefix, labelled, printer):

@@ -69,7 +69,7 @@ the braking time misses contacts the braking car would still reach, so a shield 
 ``BRAKE_HORIZON_S`` (6 s: full braking from 30 m/s). With ``proposal=True`` the controls are
 the agent's action of this tick (``OracleToken.propose``, which
 `vlaad_plugin.adapters.shield.ShieldedAgent` calls before stepping the risk); without, the last
-controls the ego applied. No copy of the road is made (1.0-2.4 ms a call on this VM with the
+controls the ego applied. No copy of the road is made (0.9-2.4 ms a call on this VM with the
 default rules, `benchmarks/bench_oracle.py --brake`, against 30-500 ms for the lookahead), so a
 shield can ask it on every tick: it engages only when the proposal leaves no room to brake, and
 then hands that tick to its safe action.
