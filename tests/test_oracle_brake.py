@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -316,6 +317,18 @@ def test_the_roadside_lanes_and_the_brake_steering_are_validated_and_parsed():
         OracleConfig(model="brake", brake_steering="steer")
 
 
+def _closest(takeover, **fields):
+    """The brake filter with the env's roadside rule, the proposal held ``takeover`` ticks."""
+    return OracleConfig(
+        model="brake",
+        horizon_s=6.0,
+        proposal=True,
+        takeover_ticks=takeover,
+        roadside="closest",
+        **fields,
+    )
+
+
 def _stepped_in_lane(u, act, takeover, acceleration):
     """The sub-step at which the env's ego, copied and stepped by highway-env (`Vehicle.step`),
     is first past the roadside by the env's rule (checked every control tick), None if not
@@ -368,15 +381,7 @@ def test_braking_in_lane_is_highway_envs_own_lane_keeping(
     env = _placed(scenario, (CONTROL_HZ, SIM_HZ), where, turn, speed)
     u = env.unwrapped
     act = np.array(proposal, np.float32)
-    config = OracleConfig(
-        model="brake",
-        horizon_s=6.0,
-        proposal=True,
-        takeover_ticks=takeover,
-        roadside="closest",
-        brake_steering="lane",
-    )
-    ttc = time_to_collision(env, config, proposal=act)
+    ttc = time_to_collision(env, _closest(takeover, brake_steering="lane"), proposal=act)
     hit = _stepped_in_lane(u, act, takeover, -DECEL)
     event("the roadside" if hit is not None else "no roadside")
     if hit is None:
@@ -405,15 +410,8 @@ def test_cruising_in_lane_is_the_later_way_out_by_highway_envs_own_lane_keeping(
     env = _placed(scenario, (CONTROL_HZ, SIM_HZ), where, turn, speed)
     u = env.unwrapped
     act = np.array(proposal, np.float32)
-    brake = OracleConfig(
-        model="brake",
-        horizon_s=6.0,
-        proposal=True,
-        takeover_ticks=takeover,
-        roadside="closest",
-        brake_steering=steering,
-    )
-    either = OracleConfig(**{**brake.__dict__, "escape": "brake_or_cruise"})
+    brake = _closest(takeover, brake_steering=steering)
+    either = dataclasses.replace(brake, escape="brake_or_cruise")
     by_brake = time_to_collision(env, brake, proposal=act)
     ttc = time_to_collision(env, either, proposal=act)
     hit = _stepped_in_lane(u, act, takeover, 0.0)
@@ -436,7 +434,7 @@ def test_a_car_crossing_where_the_ego_would_stand_is_escaped_by_driving_on():
     the crossing, so the proposal is safe. A stalled car ahead that braking avoids stays safe,
     and one that neither escape avoids stays flagged, at the brake's (later) contact."""
     cross = (26.0, 25.0, -math.pi / 2, 10.0)  # ahead, left, heading across to the right, speed
-    either = OracleConfig(**{**BRAKE.__dict__, "escape": "brake_or_cruise"})
+    either = dataclasses.replace(BRAKE, escape="brake_or_cruise")
     coast = np.array([0.0, 0.0])
     env = _road(15.0, cross)
     assert math.isfinite(time_to_collision(env, BRAKE, proposal=coast))
